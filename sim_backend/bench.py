@@ -28,9 +28,12 @@ def _realtime_factor(
     return samples / stage.fs / best, samples, ok
 
 
-def measure(repetitions: int = 20, rounds: int = 7) -> dict:
+def measure(repetitions: int = 20, rounds: int = 25) -> dict:
     """Realtime factors of the forward+back 2 mm task (``repetitions`` back to back per call,
-    full ``run_motion`` cost included), best of ``rounds``; numba compile time separately."""
+    1.04 s simulated, full ``run_motion`` cost included: validation, noise, feedforward), best
+    of ``rounds`` (a call is ~0.5 ms, so the best of few is at the mercy of the shared
+    machine); ``first_call_s`` is the first call of the process, which loads the compiled
+    kernels from numba's cache (or compiles them, ~10 s, on a fresh install)."""
     stage = load_stage("wb-ref")
     t0 = time.perf_counter()
     from sim_backend import kernels  # noqa: F401  (import triggers nothing; first call compiles)

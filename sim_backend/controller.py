@@ -15,9 +15,11 @@ This module is plain data plus validation; :mod:`sim_backend.runtime` executes i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 
 class ControllerError(ValueError):
@@ -123,31 +125,54 @@ def clegg(omega_i: float, fs: float) -> Reset:
     return reset_from_continuous([[0.0]], [[omega_i]], [[1.0]], [[0.0]], [[0.0]], fs)
 
 
+_SOS_OK, _SOS_NON_FINITE, _SOS_A0, _SOS_RADIUS = range(4)
+
+
+@njit(cache=True)
+def _pole_radius(a1: float, a2: float) -> float:
+    disc = a1 * a1 - 4.0 * a2
+    if disc < 0.0:
+        return math.sqrt(a2)  # complex pair: |p|^2 = a2
+    root = math.sqrt(disc)
+    return max(abs(-a1 + root), abs(-a1 - root)) / 2.0
+
+
+@njit(cache=True)
+def _sos_problem(sos: np.ndarray, max_radius: float) -> tuple[int, int, float]:
+    """First problem of an (n, 6) sos array: (code, section, pole radius); compiled, as every
+    experiment validates its filters and numpy calls on a few rows cost ~10x more."""
+    for i in range(sos.shape[0]):
+        for j in range(6):
+            if not np.isfinite(sos[i, j]):
+                return _SOS_NON_FINITE, i, 0.0
+        if sos[i, 3] != 1.0:
+            return _SOS_A0, i, 0.0
+        radius = _pole_radius(sos[i, 4], sos[i, 5])
+        if radius >= max_radius:
+            return _SOS_RADIUS, i, radius
+    return _SOS_OK, 0, 0.0
+
+
 def section_pole_radius(sos: np.ndarray) -> np.ndarray:
-    """Largest pole magnitude of each section ``z^2 + a1 z + a2`` (vectorised quadratic)."""
-    a1, a2 = sos[:, 4], sos[:, 5]
-    root = np.sqrt((a1 * a1 - 4.0 * a2).astype(complex))
-    return np.maximum(np.abs((-a1 + root) / 2.0), np.abs((-a1 - root) / 2.0))
+    """Largest pole magnitude of each section ``z^2 + a1 z + a2``."""
+    arr = np.asarray(sos, float)
+    return np.array([_pole_radius(a1, a2) for a1, a2 in arr[:, 4:6].tolist()])
 
 
-def _check_poles(name: str, sos: np.ndarray, limit: float, reason: str) -> None:
-    radius = section_pole_radius(sos)
-    bad = np.nonzero(radius >= limit)[0]
-    if bad.size:
-        i = int(bad[0])
-        raise ControllerError(f"{name}[{i}]", f"{reason}, pole magnitude {radius[i]:.6g}")
-
-
-def _check_sos(name: str, sos: np.ndarray, *, stable: bool) -> np.ndarray:
-    arr = np.asarray(sos, dtype=float)
+def _check_sos(name: str, sos: np.ndarray, *, stable: bool, max_radius: float = 1.0) -> np.ndarray:
+    """Shape, finiteness, ``a0 = 1`` and (``stable``) every pole inside the unit circle, or
+    (not ``stable``) no pole beyond ``max_radius``."""
+    arr = np.ascontiguousarray(sos, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 6 or arr.shape[0] < 1:
         raise ControllerError(name, f"expected an (n, 6) sos array, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    code, i, radius = _sos_problem(arr, 1.0 if stable else max_radius)
+    if code == _SOS_NON_FINITE:
         raise ControllerError(name, "contains NaN or inf")
-    if np.any(arr[:, 3] != 1.0):
+    if code == _SOS_A0:
         raise ControllerError(name, "a0 of every section must be 1 (normalised sos)")
-    if stable:
-        _check_poles(name, arr, 1.0, "unstable section")
+    if code == _SOS_RADIUS:
+        what = "unstable section" if stable else "pole outside the unit circle"
+        raise ControllerError(f"{name}[{i}]", f"{what}, pole magnitude {radius:.6g}")
     return arr
 
 
@@ -166,14 +191,13 @@ def validate(desc: ControllerDescription, fs: float) -> None:
     ``c_ff`` and the reset trigger filter act open loop and must be strictly stable.
     Raises :class:`ControllerError` naming the field.
     """
-    if not np.isfinite(desc.fs) or abs(desc.fs - fs) > 1e-9 * fs:
+    if not math.isfinite(desc.fs) or abs(desc.fs - fs) > 1e-9 * fs:
         raise ControllerError("fs", f"description is for {desc.fs} Hz, the axis runs at {fs} Hz")
     for name in ("c_pre", "c_post", "c_par"):
-        arr = _check_sos(name, getattr(desc, name), stable=False)
-        _check_poles(name, arr, 1.0 + 1e-9, "pole outside the unit circle")
+        _check_sos(name, getattr(desc, name), stable=False, max_radius=1.0 + 1e-9)
     _check_sos("c_ff", desc.c_ff, stable=True)
     gains = np.asarray(desc.ff_gains, float)
-    if gains.shape != (5,) or not np.all(np.isfinite(gains)):
+    if gains.shape != (5,) or not all(math.isfinite(g) for g in gains.tolist()):
         raise ControllerError("ff_gains", "expected 5 finite gains a1..a5")
     nl = desc.nonlinear
     if nl is None:

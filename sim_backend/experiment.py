@@ -6,15 +6,19 @@ signal processing that a real drive needs too, so it lives in ``hal.frf``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from sim_backend import kernels
 from sim_backend.controller import ControllerDescription
-from sim_backend.runtime import feedforward, pack
+from sim_backend.noise import gaussian_noise
+from sim_backend.runtime import feedforward_input, pack
 from sim_backend.stage_model import Stage
 from sim_backend.trajectory import TaskSignals
+
+_NO_INJECTION = np.zeros(0)
 
 
 @dataclass(frozen=True)
@@ -24,6 +28,9 @@ class SafetyLimits:
     max_abs_error_m: float = 1e-3
     max_abs_force_n: float = float("inf")
     max_duration_s: float = 60.0
+
+
+_DEFAULT_LIMITS = SafetyLimits()
 
 
 @dataclass
@@ -55,8 +62,9 @@ class MotionResult:
 def _run(
     stage: Stage,
     desc: ControllerDescription,
-    r: np.ndarray,
-    u_ff: np.ndarray,
+    r1: np.ndarray,
+    ff1: np.ndarray,
+    repetitions: int,
     w: np.ndarray,
     seed: int,
     limits: SafetyLimits,
@@ -65,28 +73,27 @@ def _run(
     segments: np.ndarray,
     meta: dict,
 ) -> MotionResult:
+    """``r1`` (m) and the feedforward input ``ff1`` (before ``c_ff``) of one repetition;
+    ``w`` (N) the injected signal over the whole run, or empty."""
     packed = pack(desc, stage.fs)
-    n_total = r.size
-    n_max = int(np.floor(limits.max_duration_s * stage.fs))
+    n_total = r1.size * repetitions
+    n_max = math.floor(limits.max_duration_s * stage.fs)
     n = min(n_total, n_max)
-    ad, bd, c = stage.zoh
+    plant = stage.kernel_plant
     nlp = stage.nonlinear_vector()
     if not nonlinear:
         nlp[[0, 2, 3, 5, 6, 7]] = 0.0  # Coulomb, cable, ripple, cogging, stack-stiffness drift
         nlp[1] = 1.0
-    rng = np.random.default_rng(seed)
     if noise:
-        nz = rng.normal(0.0, nlp[11], n)
+        nz = gaussian_noise(seed, n, nlp[11])
     else:
         nz = np.zeros(n)
         nlp[10] = 0.0  # ideal encoder: no quantisation either
-    x0 = np.zeros(ad.shape[0])
-    x0[0] = x0[2] = r[0]
-    y, e, u = np.empty(n), np.empty(n), np.empty(n)
+    r, u_ff, y, e, u = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     status, ran = kernels.closed_loop(
-        ad, bd, c, x0, r[:n], u_ff[:n], w[:n], nz, nlp, *packed.args(),
-        int(stage.params["axis"]["delay_samples"]), limits.max_abs_error_m,
-        limits.max_abs_force_n, y, e, u,
+        plant.vector, plant.at_rest(float(r1[0])), nlp, r1, ff1, packed.c_ff, w, nz,
+        *packed.args(), int(stage.params["axis"]["delay_samples"]), limits.max_abs_error_m,
+        limits.max_abs_force_n, r, u_ff, y, e, u,
     )  # fmt: skip
     reason = None
     if status == kernels.STATUS_ERROR_LIMIT:
@@ -139,15 +146,15 @@ def run_motion(
         raise ValueError("repetitions: must be >= 1")
     if abs(signals.fs - stage.fs) > 1e-9 * stage.fs:
         raise ValueError(f"signals.fs: {signals.fs} Hz, the axis runs at {stage.fs} Hz")
-    limits = limits or SafetyLimits()
-    ders = np.tile(signals.derivatives(), (1, repetitions))
-    u_ff_all = feedforward(desc, ders)
-    r = ders[0]
-    offsets = (np.arange(repetitions) * signals.n)[:, None, None]
-    segments = (signals.segments[None, :, :] + offsets).reshape(-1, 3)
+    limits = limits or _DEFAULT_LIMITS
+    offsets = np.arange(0, repetitions * signals.n, signals.n)[:, None, None]
+    segments = (signals.segments + offsets).reshape(-1, 3)
     meta = {"repetitions": repetitions}
-    zeros = np.zeros(r.size)
-    return _run(stage, desc, r, u_ff_all, zeros, seed, limits, noise, nonlinear, segments, meta)
+    ff1 = feedforward_input(desc, (signals.r, signals.v, signals.a, signals.j, signals.s))
+    return _run(
+        stage, desc, signals.r, ff1, repetitions, _NO_INJECTION, seed, limits, noise, nonlinear,
+        segments, meta,
+    )  # fmt: skip
 
 
 def run_injection(
@@ -167,9 +174,10 @@ def run_injection(
     w = np.ascontiguousarray(np.asarray(w, dtype=float))
     if w.ndim != 1 or not np.all(np.isfinite(w)):
         raise ValueError("w: expected a finite 1-D excitation (N)")
-    limits = limits or SafetyLimits()
+    limits = limits or _DEFAULT_LIMITS
     r = np.full(w.size, float(position_m))
-    u_ff = np.zeros(w.size)
     no_moves = np.zeros((0, 3), dtype=np.int64)
     meta = {"position_m": position_m}
-    return _run(stage, desc, r, u_ff, w, seed, limits, noise, nonlinear, no_moves, meta)
+    return _run(
+        stage, desc, r, np.zeros(w.size), 1, w, seed, limits, noise, nonlinear, no_moves, meta
+    )

@@ -35,6 +35,7 @@ from scipy.linalg import expm
 
 from sim_backend.controller import ControllerDescription
 from sim_backend.lti import controller_ss
+from sim_backend.modal import KernelPlant, kernel_plant
 from sim_backend.population import spread_parameters
 
 N_STATES = 11
@@ -203,8 +204,18 @@ class Stage:
         return bool(np.max(np.abs(self.closed_loop_poles(desc, position_m))) < 1.0)
 
     # --- what the sample loop needs -----------------------------------------------------------
+    @cached_property
+    def kernel_plant(self) -> KernelPlant:
+        """The ZOH model at x = 0 in the sample loop's coordinates (:mod:`sim_backend.modal`)."""
+        return kernel_plant(*self.zoh)
+
     def nonlinear_vector(self) -> np.ndarray:
-        """Packed nonlinear-force parameters for the compiled kernel (see kernels.plant_forces)."""
+        """Packed nonlinear-force parameters for the compiled loop (indices: kernels._FC ...);
+        a fresh copy the caller may change."""
+        return self._nonlinear_vector.copy()
+
+    @cached_property
+    def _nonlinear_vector(self) -> np.ndarray:
         p = self.params
         return np.array(
             [

@@ -162,7 +162,7 @@ def test_trips_report_reason_and_sample():
 
 
 def test_zoh_has_the_block_structure_the_kernel_relies_on():
-    """kernels.closed_loop skips every entry outside this pattern: they must be exactly zero."""
+    """modal.kernel_plant (the sample loop's plant) skips every entry outside this pattern."""
     rows = {i: [0, 1, 2, 3, 4, 5, 10] for i in range(6)}
     rows.update({6: [6, 7, 10], 7: [6, 7, 10], 8: [8, 9, 10], 9: [8, 9, 10], 10: [10]})
     allowed = np.zeros((11, 11), bool)
