@@ -197,6 +197,46 @@ def test_axis_lost_fails_after_timeout_or_continues_when_back(frf_npz, tmp_path)
         node.stop()
 
 
+def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
+    frf_npz, tmp_path, monkeypatch
+):
+    """A changed pipeline (here: other trip limits under the same experiment ids) must not
+    pin logged results on controllers that never ran: the resume fails, runs nothing on the
+    axis and leaves the log as it was."""
+    from services.jobs import runner
+
+    node = EmbeddedAxis(MACHINE, pace=1.0).start()
+    mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+    try:
+        job_id = mgr.create(_spec("embedded", 500, frf_npz, lost_timeout_s=1.0))
+        until(lambda: mgr.get(job_id)["progress"]["executed"] >= 4, 60, "4 experiments")
+        node.proc.kill()
+        assert mgr.wait(job_id, 30) == "failed"
+        logged = [x.request.experiment_id for x in read_log(mgr.log_path(job_id)).experiments]
+        node.stop()
+        node = EmbeddedAxis(MACHINE, port=node.port, pace=1.0).start()
+        parse = runner.parse_spec
+
+        def changed(spec):
+            s = parse(spec)
+            return s.model_copy(
+                update={"limits": s.limits.model_copy(update={"max_abs_u_n": 250.0})}
+            )
+
+        monkeypatch.setattr(runner, "parse_spec", changed)
+        before = executions(node)
+        mgr.resume(job_id)
+        assert mgr.wait(job_id, 60) == "failed"
+        err = mgr.get(job_id)["error"]
+        assert f"logged experiment {logged[0]} was a different request" in err
+        assert executions(node) == before  # nothing ran at the axis
+        again = [x.request.experiment_id for x in read_log(mgr.log_path(job_id)).experiments]
+        assert again == logged
+    finally:
+        mgr.close()
+        node.stop()
+
+
 def test_pause_queue_and_cancel(frf_npz, tmp_path):
     with EmbeddedAxis(MACHINE, pace=1.0) as node:
         mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
