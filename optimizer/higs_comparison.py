@@ -11,11 +11,17 @@ experiment and measurement noise:
    :class:`~optimizer.families.higs.LeadLagPiFamily`; FBA-HIGS: the same on
    ``HigsFamily(lifting=False)``, whose ``frequency_response`` is the describing function (the
    time-domain runs use the real HIGS);
-3. ESC-HIGS: the cascaded tuner on ``HigsFamily`` (with the lifting filter), feasibility = the
-   circle certificate plus the linear robustness spec on the describing-function loop
-   (:func:`~optimizer.feasibility.checkers.higs_checker`), box from random certified samples;
-   ESC-HIGS-cert: the same with the certificate alone (seed 001: stability, no robustness
-   spec), which shows what the describing-function margin costs;
+3. ESC-HIGS: the cascaded tuner on the HIGS family with the lifting filter and a parallel
+   linear lag (``HigsFamily(parallel_lag=True)``) in loop-shape coordinates
+   (:class:`~optimizer.families.higs.HigsShapeFamily`), box from random certified samples;
+   feasibility = the circle certificate made robust: it must hold for every plant
+   ``P (1 + Delta)``, ``|Delta| <= rho = 1/3`` (``plant_uncertainty``;
+   :class:`~optimizer.feasibility.circle.CircleOptions`), the multiplicative uncertainty that
+   any LTI loop meeting the 6 dB modulus margin of ESC-linear and the FBAs is guaranteed to
+   tolerate (``|S| <= 2`` gives ``|T| <= 3``). ESC-HIGS-cert: the same with the certificate
+   on the measured plant alone (seed 001: stability, no robustness requirement).
+   ``df_robustness`` adds the former requirement, the 6 dB modulus margin on the
+   describing-function loop (an approximation, not a guarantee; it cost ~45 %, see README);
 4. ESC-linear: the headline's ESC PID (:func:`~optimizer.headline.search_family`) tuned on the
    same task, the reference the HIGS controller must beat;
 5. one validation experiment per controller in the ``validation_dwell_s`` window (same seed):
@@ -42,8 +48,16 @@ import numpy as np
 from optimizer import metrics
 from optimizer.baselines.fba import fba_tune
 from optimizer.experiment_client import ExperimentClient
-from optimizer.families.higs import HIGS_LOWER, HigsFamily, LeadLagPiFamily
+from optimizer.families.higs import (
+    HIGS_LOWER,
+    SHAPE_HIGS_LOWER,
+    SHAPE_HIGS_UPPER,
+    HigsFamily,
+    HigsShapeFamily,
+    LeadLagPiFamily,
+)
 from optimizer.feasibility.checkers import Checker, higs_checker
+from optimizer.feasibility.circle import CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.headline import (
@@ -59,6 +73,7 @@ __all__ = [
     "Trace",
     "run_higs_comparison",
     "higs_search_family",
+    "higs_shape_search_family",
     "fba_baselines",
     "CONTROLLERS",
 ]
@@ -69,28 +84,38 @@ CONTROLLERS = ("ESC-HIGS", "ESC-HIGS-cert", "FBA-linear", "FBA-HIGS", "ESC-linea
 #: right at ``e_b`` can jump just below it (seed 001 Fig. 5)
 BOUND_PROBES = (0.95, 0.99, 1.0, 1.01, 1.05)
 
-#: ESC-HIGS's wide box ``[k, f_lead, f_lag, f_h, f_i, f_lift]`` (N/m, Hz): the family default
-#: with ``k``, ``f_h`` and ``f_i`` raised ~3x, as the certified set on wb-ref reaches past it.
+#: wide box ``[k, f_lead, f_lag, f_h, f_i, f_lift]`` (N/m, Hz) of :func:`higs_search_family`:
+#: the family default with ``k``, ``f_h`` and ``f_i`` raised ~3x, as the certified set on wb-ref
+#: reaches past it.
 ESC_HIGS_UPPER = np.array([1e7, 300.0, 3000.0, 400.0, 400.0, 3000.0])
+
+#: ``rho`` of the robust certificate: an LTI loop with ``|S| <= 2`` (the 6 dB modulus margin of
+#: ESC-linear) has ``|T| <= 1 + |S| <= 3``, so it stays stable for every ``|Delta| < 1/3``
+PLANT_UNCERTAINTY = 1.0 / 3.0
 
 
 @dataclass(frozen=True)
 class HigsComparisonConfig:
     """Task, bound, FRF settings (``task``, a headline config: its dwell is the tuning window),
-    repetitions per experiment, budgets of the two ESC runs, and whether the describing-function
-    loop must meet the robustness spec (``df_robustness``)."""
+    repetitions per experiment, budgets of the ESC runs; ESC-HIGS's robustness: the robust
+    certificate's ``plant_uncertainty`` (``rho``) and whether the describing-function loop must
+    also meet the robustness spec (``df_robustness``); its family: ``parallel_lag`` (the linear
+    lag in parallel, :class:`~optimizer.families.higs.HigsFamily`) and the wide box in
+    :class:`~optimizer.families.higs.HigsShapeFamily` coordinates."""
 
     task: HeadlineConfig = field(default_factory=HeadlineConfig)
     repetitions: int = 5
     max_experiments: int = 1500
     max_experiments_per_tau: int = 400
     linear_max_experiments: int = 1500
-    df_robustness: bool = True
+    plant_uncertainty: float = PLANT_UNCERTAINTY
+    df_robustness: bool = False
+    parallel_lag: bool = True
     bound_ratios: tuple[float, float, int] = (0.9, 1.1, 41)
     linear_esc: bool = True
     certificate_only_variant: bool = True
-    wide_lower: tuple[float, ...] = tuple(HIGS_LOWER)
-    wide_upper: tuple[float, ...] = tuple(ESC_HIGS_UPPER)
+    wide_lower: tuple[float, ...] = tuple(SHAPE_HIGS_LOWER)
+    wide_upper: tuple[float, ...] = tuple(SHAPE_HIGS_UPPER)
 
     def __post_init__(self) -> None:
         if self.repetitions < 1:
@@ -178,6 +203,30 @@ def higs_search_family(
     return factory(lo, hi)
 
 
+def higs_shape_search_family(
+    plant: Frd,
+    fs: float,
+    mass_kg: float,
+    checker: Checker,
+    seed: int = 0,
+    parallel_lag: bool = True,
+    wide_lower: np.ndarray = SHAPE_HIGS_LOWER,
+    wide_upper: np.ndarray = SHAPE_HIGS_UPPER,
+) -> HigsShapeFamily:
+    """ESC-HIGS's family: :class:`HigsShapeFamily` (mass line at ``mass_kg``) with the box from
+    random samples of the wide box (its first 6 or 7 entries) that ``checker`` accepts."""
+    n = 7 if parallel_lag else 6
+
+    def factory(a: np.ndarray, b: np.ndarray) -> HigsShapeFamily:
+        return HigsShapeFamily(fs, mass_kg, lower=a, upper=b, parallel_lag=parallel_lag)
+
+    lo, hi = estimate_search_box(
+        factory, np.asarray(wide_lower, float)[:n], np.asarray(wide_upper, float)[:n], plant,
+        seed=seed, checker=checker,
+    )  # fmt: skip
+    return factory(lo, hi)
+
+
 def fba_baselines(
     plant: Frd, fs: float, spec: FeasibilitySpec, seed: int = 0
 ) -> dict[str, tuple[Any, np.ndarray]]:
@@ -205,14 +254,19 @@ def run_higs_comparison(
 
     descs: dict[str, Any] = {name: fam.to_description(th) for name, (fam, th) in fba.items()}
     esc: dict[str, dict[str, Any]] = {}
-    variants = [("ESC-HIGS", cfg.df_robustness)]
-    if cfg.df_robustness and cfg.certificate_only_variant:
+    robust = cfg.df_robustness or cfg.plant_uncertainty > 0
+    variants = [("ESC-HIGS", robust)]
+    if robust and cfg.certificate_only_variant:
         variants.append(("ESC-HIGS-cert", False))
-    for name, robust in variants:
-        checker = higs_checker(t.spec if robust else None)
-        esc_fam = higs_search_family(
-            plant, fs, checker, t.seed, np.array(cfg.wide_lower), np.array(cfg.wide_upper)
+    for name, rob in variants:
+        checker = higs_checker(
+            t.spec if rob and cfg.df_robustness else None,
+            CircleOptions(plant_uncertainty=cfg.plant_uncertainty if rob else 0.0),
         )
+        esc_fam = higs_shape_search_family(
+            plant, fs, mass, checker, t.seed, cfg.parallel_lag,
+            np.array(cfg.wide_lower), np.array(cfg.wide_upper),
+        )  # fmt: skip
         tuner = SettlingTuner(
             client, esc_fam, plant, traj, t.spec,
             _tuner_config(cfg, ff, cfg.max_experiments, f"{job}-{name.lower()}"),
@@ -221,7 +275,9 @@ def run_higs_comparison(
         res = tuner.run()
         if res.theta is not None:
             descs[name] = esc_fam.to_description(res.theta)
-        esc[name] = _esc_summary(res, esc_fam, robust)
+        esc[name] = _esc_summary(
+            res, esc_fam, rob and cfg.df_robustness, cfg.plant_uncertainty if rob else 0.0
+        )
     lin_res = None
     if cfg.linear_esc:
         pid_fam = search_family(plant, fs, mass, t)
@@ -278,22 +334,28 @@ def run_higs_comparison(
         "fba_higs_theta": [float(x) for x in fba["FBA-HIGS"][1]],
         "mass_kg": round(mass, 4), "repetitions": cfg.repetitions, "e_b_m": t.e_b_m,
         "dwell_ms": ms(t.dwell_s), "validation_dwell_ms": ms(t.validation_dwell_s),
-        "df_robustness": cfg.df_robustness, "wall_s": round(time.perf_counter() - t0, 1),
+        "df_robustness": cfg.df_robustness, "plant_uncertainty": cfg.plant_uncertainty,
+        "parallel_lag": cfg.parallel_lag, "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     return row, traces
 
 
-def _esc_summary(res: Any, family: HigsFamily, df_robustness: bool) -> dict[str, Any]:
-    """Counts of one ESC-HIGS run: experiments, certificate verdicts, stop, best theta."""
+def _esc_summary(
+    res: Any, family: HigsShapeFamily, df_robustness: bool, plant_uncertainty: float
+) -> dict[str, Any]:
+    """Counts of one ESC-HIGS run: experiments, certificate verdicts, stop, best theta (in the
+    family's coordinates and as :class:`HigsFamily` ``theta``)."""
     ts = res.settling_time_s
     return {
-        "df_robustness": df_robustness,
+        "df_robustness": df_robustness, "plant_uncertainty": round(plant_uncertainty, 4),
         "experiments": res.experiments, "candidates_checked": res.feasibility_checks,
         "certificate": dict(res.status_counts), "infeasible": res.infeasible,
         "trips": res.trips, "tau_samples": res.tau_samples, "stop": res.stop_reason,
         "tuning_window_ms": round(1e3 * ts, 3) if math.isfinite(ts) else None,
         "wall_s": round(res.wall_s, 1),
         "theta": None if res.theta is None else [float(x) for x in res.theta],
+        "raw_theta": None if res.theta is None
+        else [float(x) for x in family.raw_theta(res.theta)[0]],
         "box_lower": [float(x) for x in family.lower],
         "box_upper": [float(x) for x in family.upper],
     }  # fmt: skip
@@ -391,8 +453,19 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--repetitions", type=int, default=HigsComparisonConfig.repetitions)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-df-robustness", action="store_true",
-                    help="ESC-HIGS: stability certificate only (seed 001)")  # fmt: skip
+    ap.add_argument(
+        "--plant-uncertainty",
+        type=float,
+        default=PLANT_UNCERTAINTY,
+        help="ESC-HIGS: rho of the robust certificate (0 = certificate only)",
+    )
+    ap.add_argument(
+        "--df-robustness",
+        action="store_true",
+        help="ESC-HIGS: also the 6 dB margin on the describing-function loop",
+    )
+    ap.add_argument("--no-parallel-lag", action="store_true",
+                    help="ESC-HIGS: seed 001's structure, no parallel lag")  # fmt: skip
     ap.add_argument("--no-linear-esc", action="store_true", help="skip the ESC-linear reference")
     ap.add_argument("--no-cert-variant", action="store_true",
                     help="skip the certificate-only ESC-HIGS run (ESC-HIGS-cert)")  # fmt: skip
@@ -403,7 +476,9 @@ def main(argv: list[str] | None = None) -> None:
         max_experiments=args.max_experiments,
         max_experiments_per_tau=args.per_tau,
         linear_max_experiments=args.linear_max_experiments,
-        df_robustness=not args.no_df_robustness,
+        plant_uncertainty=args.plant_uncertainty,
+        df_robustness=args.df_robustness,
+        parallel_lag=not args.no_parallel_lag,
         linear_esc=not args.no_linear_esc,
         certificate_only_variant=not args.no_cert_variant,
     )

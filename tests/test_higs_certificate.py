@@ -11,11 +11,12 @@ from scipy.signal import sosfreqz
 from hal.backends.sim import to_description
 from optimizer.describing.higs_df import higs_df
 from optimizer.families.base import ControllerError
-from optimizer.families.higs import HigsFamily, HigsParts, LeadLagPiFamily
+from optimizer.families.higs import HigsFamily, HigsParts, HigsShapeFamily, LeadLagPiFamily
 from optimizer.feasibility.circle import (
     CERTIFIED,
     REJECTED,
     UNCERTIFIED,
+    CircleOptions,
     certify_family,
     higs_certificate,
 )
@@ -24,28 +25,32 @@ from optimizer.feasibility.higs_validation import (
     sample_until_certified,
     validate_certificate,
 )
+from optimizer.feasibility.nyquist import Reason
 from optimizer.frf_data import Frd
 from sim_backend.controller import validate
-from sim_backend.experiment import run_injection, run_motion
+from sim_backend.experiment import SafetyLimits, run_injection, run_motion
 from sim_backend.stage_model import load_stage
 from sim_backend.trajectory import Move, Task, build_task
 
 FS = 10_000.0
 THETA = np.array([3e5, 40.0, 600.0, 30.0, 40.0, 300.0])
+THETA_P = np.append(THETA, 20.0)  # with the parallel lag f_p = 20 Hz
 GRID = np.geomspace(0.5, 4900.0, 1500)
 
 
 # ---------------------------------------------------------------------------- family
 
 
-def test_family_parts_match_sosfreqz_of_the_description() -> None:
-    fam = HigsFamily(FS)
+@pytest.mark.parametrize("parallel_lag", [False, True])
+def test_family_parts_match_sosfreqz_of_the_description(parallel_lag: bool) -> None:
+    fam = HigsFamily(FS, parallel_lag=parallel_lag)
+    th = THETA_P if parallel_lag else THETA
     f = np.geomspace(1.0, 4000.0, 50)
-    parts = fam.linear_parts(THETA, f)
-    msg = fam.to_description(THETA)
+    parts = fam.linear_parts(th, f)
+    msg = fam.to_description(th)
     assert msg.nonlinear.kind == "higs"
     assert msg.nonlinear.params.k_h == 1.0
-    assert msg.nonlinear.params.omega_h_rad_s == pytest.approx(2 * np.pi * THETA[3])
+    assert msg.nonlinear.params.omega_h_rad_s == pytest.approx(2 * np.pi * th[3])
     for name in ("pre", "post", "par"):
         _, h = sosfreqz(getattr(msg, f"c_{name}"), worN=f, fs=FS)
         np.testing.assert_allclose(getattr(parts, name)[0], h, rtol=1e-10)
@@ -62,6 +67,35 @@ def test_family_continuous_shape_at_low_frequency() -> None:
     np.testing.assert_allclose(p.pre[0], 1.0, rtol=1e-2)
     np.testing.assert_allclose(p.par[0], THETA[0], rtol=1e-2)
     np.testing.assert_allclose(p.post[0], THETA[0] * 2 * np.pi * THETA[4] / (1j * w), rtol=1e-2)
+
+
+def test_parallel_lag_is_an_integrator_above_its_leak_and_finite_at_dc() -> None:
+    # C_par = C_ll (s + eps + w_p) / (s + eps), eps = 2 pi 0.5 Hz: ~ k (1 + w_p/s) between eps
+    # and the lead, k (1 + w_p/eps) at DC; C_pre, C_post as without it
+    fam, base = HigsFamily(FS, parallel_lag=True), HigsFamily(FS)
+    f = np.array([0.001, 5.0])
+    p, q = fam.linear_parts(THETA_P, f), base.linear_parts(THETA, f)
+    np.testing.assert_allclose(p.pre, q.pre, rtol=1e-12)
+    np.testing.assert_allclose(p.post, q.post, rtol=1e-12)
+    w, wp, eps = 2 * np.pi * f[1], 2 * np.pi * 20.0, 2 * np.pi * 0.5
+    np.testing.assert_allclose(p.par[0, 0], THETA[0] * (1 + wp / eps), rtol=1e-2)
+    np.testing.assert_allclose(p.par[0, 1], q.par[0, 1] * (1 + wp / (1j * w + eps)), rtol=1e-3)
+
+
+def test_shape_family_is_the_raw_family_on_the_mass_line() -> None:
+    m = 1.5
+    fam = HigsShapeFamily(FS, m)
+    th = np.array([200.0, 0.3, 7.0, 0.9, 0.1, 0.2, 0.4])
+    raw = fam.raw_theta(th)[0]
+    np.testing.assert_allclose(raw[1:], th[1:] * 200.0)
+    wc = 2 * np.pi * 200.0
+    c_ll = raw[0] * (1 + 1j * wc / (2 * np.pi * raw[1])) / (1 + 1j * wc / (2 * np.pi * raw[2]))
+    assert abs(c_ll) == pytest.approx(m * wc**2, rel=1e-12)
+    a = fam.to_description(th)
+    b = HigsFamily(FS, parallel_lag=True, upper=raw * 2).to_description(raw)
+    for name in ("c_pre", "c_post", "c_par"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.nonlinear.params == b.nonlinear.params
 
 
 def test_describing_response_is_parts_times_higs_df() -> None:
@@ -158,6 +192,76 @@ def test_circle_on_first_order_lag_with_known_answer() -> None:
     assert not any(r.startswith("circle: 1/k_h") for r in cert.reasons[0])
 
 
+def test_robust_circle_on_lag_known_answer() -> None:
+    # P = 1, C_par = 0: T_par = 0, so the robust value is 1 + Re G - rho |G|;
+    # G = a / (1 + j w tau) with a = 3: minimum 1 at high frequency; with a = -0.5 the minimum
+    # sits at DC: 1 - 0.5 - rho 0.5
+    f = np.geomspace(0.1, 1000.0, 4000)
+    tau = 1.0 / (2 * np.pi * 10.0)
+    for a, rho, want in ((-0.5, 0.0, 0.5), (-0.5, 0.5, 0.25), (-0.5, 0.9, 0.05)):
+        plant, parts = _lag_case(a, tau, f)
+        opt = CircleOptions(plant_uncertainty=rho)
+        cert = higs_certificate(plant, parts, FS, plant_integrators=0, post_integrators=0,
+                                options=opt)  # fmt: skip
+        assert cert.circle_min[0] == pytest.approx(want, abs=2e-3)
+    with pytest.raises(ValueError, match="plant_uncertainty"):
+        CircleOptions(plant_uncertainty=1.0)
+
+
+@pytest.mark.parametrize("parallel_lag", [False, True])
+def test_robust_certificate_certifies_every_plant_in_the_disk(parallel_lag: bool) -> None:
+    # certified with rho on P  =>  certified (rho = 0) on P (1 + Delta) for |Delta| <= rho:
+    # constant Delta on the disk's rim, and one that turns with frequency
+    st = load_stage("wb-ref")
+    f = np.geomspace(1.0, 4900.0, 1200)
+    plant = Frd(f, st.true_frf(f))
+    fam = HigsFamily(FS, parallel_lag=parallel_lag)
+    rho = 1.0 / 3.0
+    th = sample_until_certified(fam, plant, 40, seed=5, batch=400,
+                                options=CircleOptions(plant_uncertainty=rho))  # fmt: skip
+    robust = certify_family(fam, th, plant, CircleOptions(plant_uncertainty=rho)).certified
+    assert robust.sum() == 40
+    nominal = certify_family(fam, th, plant).certified
+    assert np.all(nominal[robust])
+    assert np.sum(nominal & ~robust) > 0  # the robust certificate is stricter
+    deltas = [rho * np.exp(1j * phi) for phi in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    s = 1j * f / 300.0
+    deltas.append(rho * (1 - s) / (1 + s))  # stable all-pass: the phase turns with frequency
+    for d in deltas:
+        pert = Frd(f, plant.response * (1 + 0.999 * d * np.ones_like(f)))
+        c = certify_family(fam, th[robust], pert)
+        # the sufficient conditions hold on every such plant (the 'necessary' LTI-mode loops
+        # are not part of the guarantee: they only label candidates known to fail)
+        assert np.all(c.circle_min > 0), c.circle_min
+        # P~ C_par: small gain on rho |T_par| < 1; the Nyquist test may find the perturbed
+        # curve too close to -1 to decide on this grid, never unstable
+        assert not np.any(c.parallel_loop.reason == Reason.UNSTABLE)
+        assert np.mean(c.parallel_loop.stable) > 0.9
+
+
+def test_low_end_extrapolation_accepts_the_lag_and_keeps_the_old_rule_otherwise() -> None:
+    # without the parallel lag G -> K/(j w) at f_1 and the new low-end rule agrees with the
+    # -90 deg asymptote rule; with it, G at f_1 = 10 Hz has a phase far from -90 deg (the lag
+    # path dominates), which the old rule would refuse, but the extrapolated bound is > 0
+    st = load_stage("wb-ref")
+    f = np.geomspace(10.0, 4000.0, 400)
+    plant = Frd(f, st.true_frf(f))
+    base = HigsFamily(FS)
+    th = base.from_unit(np.random.default_rng(4).random((300, 6)))
+    p = base.linear_parts(th, f)
+    old = higs_certificate(plant, p, FS)
+    new = higs_certificate(plant, p, FS, sections=base.higs_sections(th))
+    assert np.sum(old.certified) > 5
+    np.testing.assert_array_equal(old.certified, new.certified)
+    fam = HigsFamily(FS, parallel_lag=True)
+    th_p = np.array([[8.7e5, 71.0, 1400.0, 100.0, 22.4, 46.6, 92.8]])
+    cert = certify_family(fam, th_p, plant)
+    pp = fam.linear_parts(th_p, f)
+    g0 = pp.pre[0, 0] * plant.response[0] * pp.post[0, 0] / (1 + plant.response[0] * pp.par[0, 0])
+    assert abs(np.degrees(np.angle(g0)) + 90.0) > 45.0
+    assert cert.certified[0], cert.reasons[0]
+
+
 def test_circle_value_equals_direct_formula_on_stage() -> None:
     st = load_stage("wb-ref")
     plant = Frd(GRID, st.true_frf(GRID))
@@ -176,21 +280,32 @@ def test_circle_value_equals_direct_formula_on_stage() -> None:
 # ---------------------------------------------------------------------------- validation
 
 
-def _truth(stage) -> callable:
+LIMITS = SafetyLimits(max_abs_error_m=1e-2)
+
+
+def _truth(stage, window_s: float = 1.5, floor_m: float = 1e-10) -> callable:
     """Stable iff the error dies out after a move and after a 1 N force step (linear plant)."""
-    # 1.5 s windows: the slowest certified loops (integrator near 3 Hz) need > 0.5 s to decay
-    sig = build_task(Task((Move(1e-3, 0.010, 1.5),)), stage.fs)
-    n = 15000
+    # 1.5 s windows: the slowest certified loops (integrator near 3 Hz) need > 0.5 s to decay.
+    # With the parallel lag the HIGS integrator's DC gain is omega_i / (1 + omega_p / eps): the
+    # last nanometres creep off with time constants up to ~10 s (measured: monotone decay over
+    # 30 s from ~2e-9 m for k = 1.3e4 N/m, f_i = 2.1 Hz, f_p = 60 Hz), so those loops get 30 s
+    # windows and a 2 nm rest floor (below the 5 nm
+    # encoder quantisation); divergence and limit cycles still fail.
+    sig = build_task(Task((Move(1e-3, 0.010, window_s),)), stage.fs)
+    n = int(window_s * stage.fs)
     w = np.zeros(n)
     w[100:] = 1.0
 
     def truth(msg) -> bool:
         desc = to_description(msg)
-        r = run_motion(stage, desc, sig, noise=False, nonlinear=False)
-        if not r.ok or not decays(r.e, int(r.segments[0, 1]), int(r.segments[0, 2])):
+        # |e| trip at 1 cm, not the 1 mm default: a soft stable loop (k ~ 2e4 N/m) lags the
+        # 1 mm move by more than 1 mm and would count as unstable (seen once in 500)
+        r = run_motion(stage, desc, sig, noise=False, nonlinear=False, limits=LIMITS)
+        end = int(r.segments[0, 1]), int(r.segments[0, 2])
+        if not r.ok or not decays(r.e, *end, floor_m=floor_m):
             return False
         d = run_injection(stage, desc, w, noise=False, nonlinear=False)
-        return d.ok and decays(d.e, 100, n)
+        return d.ok and decays(d.e, 100, n, floor_m=floor_m)
 
     return truth
 
@@ -209,13 +324,21 @@ def test_decays_tells_decay_from_limit_cycle_and_divergence() -> None:
 N_CERTIFIED = int(os.environ.get("HIGS_VALIDATION_N", "60"))
 
 
-@pytest.mark.parametrize("machine", ["wb-001", "wb-002"])
-def test_no_certified_candidate_is_unstable_in_simulation(machine: str) -> None:
+@pytest.mark.parametrize(
+    ("machine", "parallel_lag"), [("wb-001", False), ("wb-002", False), ("wb-001", True),
+                                  ("wb-002", True)],
+)  # fmt: skip
+def test_no_certified_candidate_is_unstable_in_simulation(machine: str, parallel_lag: bool) -> None:
     st = load_stage(machine)
+    # the claim is for the linear plant: no 300 N saturation either (with it, 1 of 500 certified
+    # parallel-lag candidates per machine winds up into a limit cycle after the 1 mm move; the
+    # certificate does not cover saturation, see README)
+    st.params["axis"]["force_limit_n"] = 1e9
     plant = Frd(GRID, st.true_frf(GRID))
-    fam = HigsFamily(st.fs)
+    fam = HigsFamily(st.fs, parallel_lag=parallel_lag)
     theta = sample_until_certified(fam, plant, N_CERTIFIED, seed=11, batch=100)
-    val = validate_certificate(fam, plant, theta, _truth(st), label=machine)
+    truth = _truth(st, 30.0, 2e-9) if parallel_lag else _truth(st)
+    val = validate_certificate(fam, plant, theta, truth, label=f"{machine} {parallel_lag}")
     s = val.summary()
     print(s)
     assert s["certified"] == N_CERTIFIED

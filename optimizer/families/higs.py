@@ -35,6 +35,20 @@ widened ~2x: ``k`` 1e4..5e6 N/m, ``f_lead`` 5..150 Hz, ``f_lag`` 100..1500 Hz, `
 log-scaled and make filters degenerate). ``W`` defaults to ``0.4 fs`` (the seed's value is
 illegible in our copy: "sufficiently large so as not to affect the low-pass behaviour of F").
 
+Parallel lag (``HigsFamily(parallel_lag=True)``, ESC-HIGS of the comparison): ``C_par = C_ll
+(s + eps + omega_p) / (s + eps)``, a seventh parameter ``f_p`` (default box 1..200 Hz) and the
+fixed ``eps = 2 pi leak_hz`` (0.5 Hz). Why: the 25 Hz base-frame mode needs integral action at
+low frequency, and the HIGS-based integrator can provide little of it under the circle
+certificate (its gain ``omega_i`` must stay small for ``1/k_h + Re G > 0``); linear integral
+action in parallel is part of the linear loop, so the circle criterion still applies unchanged to
+``G`` (HIGS output to HIGS input) with ``P C_par`` in its closed loop. A lag instead of a pure
+integrator: a second integrator next to the one in ``C_post`` would cancel it in ``G`` and
+leave an unobservable marginally stable mode in the controller, and the critical-case argument
+of the certificate (``G -> K/(j w)``, ``K = omega_i / (1 + omega_p/eps) > 0``) would no longer
+hold. Below ``eps`` the HIGS-based integrator alone removes static errors (slowly: with a large
+``f_p / leak_hz`` the last nanometres creep off with a time constant ``~ 1/K``).
+:class:`HigsShapeFamily` is the same family in loop-shape coordinates (its docstring says why).
+
 All filters are Tustin-discretised without prewarping; :meth:`HigsFamily.linear_parts` returns the
 responses of exactly the sections :meth:`HigsFamily.to_description` emits.
 """
@@ -56,6 +70,11 @@ PREFILTER_RATIO = float(np.sqrt(1.0 + 16.0 / np.pi**2))
 HIGS_NAMES = ("k", "f_lead", "f_lag", "f_h", "f_i", "f_lift")
 HIGS_LOWER = np.array([1e4, 5.0, 100.0, 2.0, 2.0, 20.0])
 HIGS_UPPER = np.array([5e6, 150.0, 1500.0, 100.0, 100.0, 2500.0])
+#: the parallel lag of ``HigsFamily(parallel_lag=True)``: name and default bounds (Hz)
+PAR_NAME, PAR_LOWER, PAR_UPPER = "f_p", 1.0, 200.0
+#: default corner (Hz) of the parallel lag's pole: far below the FRF grid (10 Hz) and the
+#: base-frame mode (25 Hz), its time constant (0.32 s) longer than the 200 ms window
+PAR_LEAK_HZ = 0.5
 LINEAR_NAMES = ("k", "f_lead", "f_lag", "f_i")
 _LINEAR_COLS = [0, 1, 2, 4]
 
@@ -147,12 +166,22 @@ class HigsFamily(ControllerFamily):
         upper: np.ndarray | None = None,
         lift_zero_hz: float | None = None,
         k_h: float = 1.0,
+        parallel_lag: bool = False,
+        leak_hz: float = PAR_LEAK_HZ,
     ) -> None:
         super().__init__(fs)
         self.lifting = bool(lifting)
+        self.parallel_lag = bool(parallel_lag)
         n = 6 if self.lifting else 5
-        self.names = HIGS_NAMES[:n]
-        self._set_box(HIGS_LOWER[:n], HIGS_UPPER[:n], lower, upper)
+        names, lo, hi = HIGS_NAMES[:n], HIGS_LOWER[:n], HIGS_UPPER[:n]
+        if self.parallel_lag:
+            names = (*names, PAR_NAME)
+            lo, hi = np.append(lo, PAR_LOWER), np.append(hi, PAR_UPPER)
+        self.names = names
+        self._set_box(lo, hi, lower, upper)
+        if not (np.isfinite(leak_hz) and 0 < leak_hz < self.fs / 2.0):
+            raise ControllerError("leak_hz", f"must be in (0, fs/2 = {self.fs / 2}) Hz")
+        self.leak_hz = float(leak_hz)
         w_hz = 0.4 * self.fs if lift_zero_hz is None else float(lift_zero_hz)
         if not (np.isfinite(w_hz) and 0 < w_hz < self.fs / 2.0):
             raise ControllerError("lift_zero_hz", f"must be in (0, fs/2 = {self.fs / 2}) Hz")
@@ -194,7 +223,16 @@ class HigsFamily(ControllerFamily):
             pre.append(tustin_sos(g[:, None] * zeros, poles, self.fs))
             post.append(tustin_sos(poles / g[:, None], zeros, self.fs))
         post.append(_integrating_lead_lag(k, w_lead, w_lag, w_i, self.fs))
-        par = _lead_lag(k, w_lead, w_lag, self.fs)[:, None, :]
+        par = [_lead_lag(k, w_lead, w_lag, self.fs)]
+        if self.parallel_lag:
+            # (s + eps + w_p) / (s + eps): ~ 1 + w_p/s above eps, DC gain 1 + w_p/eps
+            w_p, eps = two_pi * t[:, -1], two_pi * self.leak_hz * one
+            par.append(
+                tustin_first_order(
+                    np.stack([one, eps + w_p], -1), np.stack([one, eps], -1), self.fs
+                )
+            )
+        par = np.stack(par, axis=1)
         return HigsSections(
             pre=np.stack(pre, axis=1),
             post=np.stack(post, axis=1),
@@ -286,3 +324,85 @@ class LeadLagPiFamily(ControllerFamily):
         num = np.stack([k / w_lead, k * (1.0 + w_i / w_lead), k * w_i], axis=-1)
         den = np.stack([1.0 / w_lag, np.ones_like(k), zero], axis=-1)
         return tustin_sos(num, den, self.fs)[:, None, :]
+
+
+#: :class:`HigsShapeFamily` coordinates: crossover ``fc`` (Hz) on the mass line and every other
+#: frequency as a ratio to it (``f_x = r_x fc``); the last one only with the parallel lag
+SHAPE_HIGS_NAMES = ("fc", "r_lead", "r_lag", "r_h", "r_i", "r_lift", "r_p")
+SHAPE_HIGS_LOWER = np.array([50.0, 0.05, 1.0, 0.02, 0.01, 0.1, 0.005])
+SHAPE_HIGS_UPPER = np.array([400.0, 2.0, 10.0, 2.0, 1.0, 8.0, 1.0])
+
+
+class HigsShapeFamily(ControllerFamily):
+    """:class:`HigsFamily` (with the lifting filter) in loop-shape coordinates, for the tuner.
+
+    ``theta = [fc, r_lead, r_lag, r_h, r_i, r_lift(, r_p)]``: ``f_lead = r_lead fc`` and so on
+    for ``f_lag``, ``f_h``, ``f_i``, ``f_lift`` (and ``f_p`` with ``parallel_lag``), and the gain
+    ``k`` set so that the lead-lag crosses the rigid-body mass line at ``fc``:
+    ``|C_ll(j w_c)| = m w_c^2`` (``m`` = ``mass_kg`` from the FRF). Why: in the raw
+    ``[k, f_lead, ...]`` box the gain and every corner grow together with the bandwidth, so the
+    certified set is a thin curved sheet and DIRECT spends its budget on the empty corners of the
+    box (the same reason as :class:`~optimizer.baselines.loop_shaping.LoopShapePidFamily` for
+    the ESC-linear PID). The controller set is the same: :meth:`raw_theta` maps one-to-one onto
+    :class:`HigsFamily`'s ``theta``, whose sections, certificate and description are used as is.
+    """
+
+    integrators = 1
+
+    def __init__(
+        self,
+        fs: float,
+        mass_kg: float,
+        lower: np.ndarray | None = None,
+        upper: np.ndarray | None = None,
+        parallel_lag: bool = True,
+        lift_zero_hz: float | None = None,
+        k_h: float = 1.0,
+        leak_hz: float = PAR_LEAK_HZ,
+    ) -> None:
+        super().__init__(fs)
+        if not (np.isfinite(mass_kg) and mass_kg > 0):
+            raise ControllerError("mass_kg", f"must be finite and > 0 kg, got {mass_kg}")
+        self.mass_kg = float(mass_kg)
+        self.parallel_lag = bool(parallel_lag)
+        n = 7 if self.parallel_lag else 6
+        self.names = SHAPE_HIGS_NAMES[:n]
+        self._set_box(SHAPE_HIGS_LOWER[:n], SHAPE_HIGS_UPPER[:n], lower, upper)
+        # the raw family only checks what the sections need (below Nyquist, below W)
+        self.raw = HigsFamily(
+            fs, lower=np.full(n, 1e-12), upper=np.full(n, 1e12), lift_zero_hz=lift_zero_hz,
+            k_h=k_h, parallel_lag=parallel_lag, leak_hz=leak_hz,
+        )  # fmt: skip
+        self.k_h, self.lift_zero_hz, self.leak_hz = k_h, self.raw.lift_zero_hz, leak_hz
+        self.lifting = True
+
+    def raw_theta(self, theta: np.ndarray) -> np.ndarray:
+        """:class:`HigsFamily` ``theta = [k (N/m), f_lead, ... (Hz)]`` ``(n, d)`` of ``theta``."""
+        t = self.validate_theta(theta)
+        fc = t[:, 0]
+        f = t[:, 1:] * fc[:, None]
+        s = 2j * np.pi * fc
+        shape = np.abs((1.0 + s / (2 * np.pi * f[:, 0])) / (1.0 + s / (2 * np.pi * f[:, 1])))
+        k = self.mass_kg * np.abs(s) ** 2 / shape
+        return np.column_stack([k, f])
+
+    def higs_sections(self, theta: np.ndarray) -> HigsSections:
+        return self.raw.higs_sections(self.raw_theta(theta))
+
+    def sections(self, theta: np.ndarray) -> np.ndarray:
+        return self.raw.sections(theta)
+
+    def linear_parts(self, theta: np.ndarray, f_hz: np.ndarray) -> HigsParts:
+        return self.raw.linear_parts(self.raw_theta(theta), f_hz)
+
+    def describing_response(self, theta: np.ndarray, f_hz: np.ndarray) -> np.ndarray:
+        return self.raw.describing_response(self.raw_theta(theta), f_hz)
+
+    def frequency_response(self, theta: np.ndarray, f_hz: np.ndarray) -> np.ndarray:
+        return self.describing_response(theta, f_hz)
+
+    def to_description(self, theta: np.ndarray, fs: float | None = None) -> ControllerMsg:
+        t = np.asarray(theta, dtype=float)
+        if t.ndim != 1:
+            raise ControllerError("theta", f"expected one parameter vector (d,), got {t.shape}")
+        return self.raw.to_description(self.raw_theta(t)[0], fs)

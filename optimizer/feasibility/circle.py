@@ -28,6 +28,24 @@ arc at infinity through the right half plane, so it never encircles the forbidde
    (second differences, as for Nyquist) plus ``variance_sigmas`` standard deviations of ``G``
    propagated from the plant FRF variance; and no grid segment too wide where ``|G|`` matters.
 
+With the sections given, the low end (2.) is instead an extrapolation below ``f_1``
+(:func:`_low_end`): ``G = R T_par`` with ``R = C_pre C_post / C_par`` known exactly and the
+plant the double integrator the Nyquist tests assume, so ``1/k_h + Re G >= 1/k_h + Re R - |R|
+|S_par|`` with a bound on ``|S_par|``. Why: a linear lag in ``C_par``
+(``HigsFamily(parallel_lag=True)``) makes ``G ~ omega_i / (j w + omega_p)`` at 10 Hz, far from
+the -90 deg the phase rule wants, although ``Re G > 0`` there; on the seed-001 family both rules
+give the same verdicts (tested).
+
+Robust variant (``CircleOptions.plant_uncertainty = rho > 0``): certify every plant
+``P~ = P (1 + Delta)`` with ``Delta`` stable, ``|Delta(j w)| <= rho``, not only the measured one.
+``G~ / G = (1 + Delta) / (1 + T_par Delta)``, so ``|G~ - G| <= rho |S_par| |G| / (1 - rho
+|T_par|)``; the circle test subtracts that, the high-end test adds it, and the linear part must
+satisfy ``rho |T_par| < 1`` (small gain: ``P~ C_par`` stable for all such ``Delta``). At DC
+``T_par -> 1`` and ``G~ -> G``, so the critical-case argument is unchanged. Why this and not a
+margin on the describing-function loop: it is a guarantee (for the plants in the disk), the DF
+is an approximation; and ``rho = 1/3`` is exactly what every LTI loop meeting the 6 dB modulus
+margin tolerates (``|S| <= 2`` gives ``|T| <= 3``), the robustness the linear competitors have.
+
 Necessary conditions (their failure means the controller is known to be unstable, 'rejected'):
 the LTI loops with the HIGS replaced by ``k_h`` (gain mode) and by the runtime's integrator
 ``omega_h Ts / (1 - z^-1)`` (integrator mode) must both pass the Nyquist test. A candidate that
@@ -57,8 +75,11 @@ CERTIFIED, UNCERTIFIED, REJECTED = "certified", "uncertified", "rejected"
 class CircleOptions:
     """margin: required ``1/k_h + Re G`` (dimensionless, same unit as ``G``) beyond the
     uncertainty; uncertainty_factor / variance_sigmas / spacing: as :class:`NyquistOptions`;
-    asymptote_tol_deg: allowed deviation of ``arg G(f_1)`` from -90 deg; nyquist: options of the
-    Nyquist tests of the linear loops."""
+    asymptote_tol_deg: allowed deviation of ``arg G(f_1)`` from -90 deg (the low-end rule when
+    the sections are not given); plant_uncertainty: ``rho``, certify every plant
+    ``P (1 + Delta)`` with ``|Delta(j w)| <= rho`` (module docstring, "robust variant"; 0 = the
+    measured plant only); low_decades: how far below ``f_1`` the low-end extrapolation reaches
+    (decades); nyquist: options of the Nyquist tests of the linear loops."""
 
     margin: float = 0.0
     uncertainty_factor: float = 2.0
@@ -67,6 +88,8 @@ class CircleOptions:
     max_relative_step: float = 0.05
     max_step_hz: float = 2.0
     resolution_level: float = 0.01
+    plant_uncertainty: float = 0.0
+    low_decades: float = 3.0
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
 
     def __post_init__(self) -> None:
@@ -74,6 +97,10 @@ class CircleOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: must be finite and >= 0, got {v}")
+        if not (0 <= self.plant_uncertainty < 1):
+            raise ValueError(f"plant_uncertainty: must be in [0, 1), got {self.plant_uncertainty}")
+        if not (np.isfinite(self.low_decades) and self.low_decades > 0):
+            raise ValueError(f"low_decades: must be finite and > 0, got {self.low_decades}")
         if not (0 < self.asymptote_tol_deg < 90):
             raise ValueError(f"asymptote_tol_deg: must be in (0, 90), got {self.asymptote_tol_deg}")
 
@@ -198,10 +225,20 @@ def higs_certificate(
     if var is not None:
         sig = np.abs(loops["dG_dP"]) * np.sqrt(np.broadcast_to(var, g.shape))
         unc_v = unc_v + opt.variance_sigmas * sig
-    value = k_inv + np.real(g) - unc_v
+    rho = opt.plant_uncertainty
+    s_par = 1.0 / (1.0 + loops["L_par"])
+    t_abs = np.abs(1.0 - s_par)
+    # robust variant: |G~ - G| <= rho |S_par| |G| / (1 - rho |T_par|) for every |Delta| <= rho
+    par_robust = rho * np.max(t_abs, axis=1) < 1.0
+    with np.errstate(divide="ignore"):
+        spread = np.where(rho * t_abs < 1.0, rho * np.abs(s_par) / (1.0 - rho * t_abs), np.inf)
+    value = k_inv + np.real(g) - unc_v - spread * np.abs(g)
     worst = np.argmin(value, axis=1)
     circle_min = value[np.arange(n), worst]
     low_phase = np.degrees(np.angle(g[:, 0]))
+    low_min = None
+    if sections is not None:
+        low_min = _low_end(plant, sections, fs, k_inv, rho, opt.low_decades)
     wide = np.diff(f) > np.maximum(opt.max_relative_step * f[:-1], opt.max_step_hz)
     mag = np.abs(g)
     audible = np.maximum(mag[:, 1:], mag[:, :-1]) >= opt.resolution_level * k_inv
@@ -225,14 +262,24 @@ def higs_certificate(
             r.append("linear part: C_pre or C_post has a pole outside the unit circle")
         if not par.stable[i]:
             r.append(f"linear part: loop P*C_par {par.describe(i)}")
-        if abs(low_phase[i] + 90.0) > opt.asymptote_tol_deg:
+        if not par_robust[i]:
+            r.append(
+                f"robust: rho |T_par| = {rho * np.max(t_abs[i]):.3g} >= 1 (loop P*C_par not "
+                f"stable for every plant within rho = {rho:g})"
+            )
+        if low_min is None and abs(low_phase[i] + 90.0) > opt.asymptote_tol_deg:
             r.append(
                 f"circle: G at {f[0]:g} Hz has phase {low_phase[i]:.0f} deg, "
                 "not on the K/(jw), K > 0 asymptote"
             )
-        if mag[i, -1] >= k_inv:
+        if low_min is not None and not low_min[i] > opt.margin:
+            r.append(
+                f"circle: below {f[0]:g} Hz (extrapolated) 1/k_h + Re G >= {low_min[i]:.3g} only"
+            )
+        if mag[i, -1] * (1.0 + spread[i, -1]) >= k_inv:
             r.append(
                 f"circle: |G| = {mag[i, -1]:.3g} >= 1/k_h at the top of the grid ({f[-1]:g} Hz)"
+                + (f" (with rho = {rho:g})" if rho > 0 else "")
             )
         if coarse[i]:
             r.append("circle: grid spacing too coarse where |G| matters")
@@ -255,6 +302,33 @@ def higs_certificate(
         integrator_loop=integ,
         parallel_loop=par,
     )
+
+
+def _low_end(
+    plant: Frd, sections: HigsSections, fs: float, k_inv: float, rho: float, decades: float
+) -> np.ndarray:
+    """Lower bound ``(n,)`` of ``1/k_h + Re G`` below the lowest measured frequency ``f_1``.
+
+    Exact split ``G = R T_par`` with ``R = C_pre C_post / C_par`` (known controller sections)
+    and ``T_par = 1 - S_par``: ``1/k_h + Re G >= 1/k_h + Re R - |R| |S_par|``. Below ``f_1`` the
+    plant is taken as the double integrator the Nyquist tests assume, ``|P(f)| >= |P(f_1)|
+    (f_1/f)^2`` (the frame term of the relative encoder measurement only lowers ``|P| f^2``
+    with frequency), so ``|S_par| <= 1 / (|C_par| |P(f_1)| (f_1/f)^2 - 1)``; for the plants
+    within ``rho``, ``|S~| <= |S| / (1 - rho (1 + |S|))``. Evaluated on ``decades`` decades
+    below ``f_1``; further down ``R -> K/(j w)`` (the integrator of ``C_post``), ``|R S| -> 0``.
+    """
+    f1 = plant.frequencies_hz[0]
+    f = f1 * np.logspace(-decades, 0.0, int(20 * decades) + 1)[:-1]
+    pre = sos_frequency_response(sections.pre, f, fs)
+    post = sos_frequency_response(sections.post, f, fs)
+    par = sos_frequency_response(sections.par, f, fs)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = pre * post / par
+        l_min = np.abs(par) * abs(plant.response[0]) * (f1 / f) ** 2
+        s = np.where(l_min > 1.0, 1.0 / (l_min - 1.0), np.inf)
+        s = np.where(rho * (1.0 + s) < 1.0, s / (1.0 - rho * (1.0 + s)), np.inf)
+        val = k_inv + np.real(r) - np.abs(r) * s
+    return np.min(np.where(np.isfinite(val), val, -np.inf), axis=1)
 
 
 def certify_family(

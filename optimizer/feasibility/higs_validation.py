@@ -33,7 +33,13 @@ import numpy as np
 
 from hal.messages import ControllerMsg
 from optimizer.families.higs import HigsFamily
-from optimizer.feasibility.circle import CERTIFIED, REJECTED, UNCERTIFIED, certify_family
+from optimizer.feasibility.circle import (
+    CERTIFIED,
+    REJECTED,
+    UNCERTIFIED,
+    CircleOptions,
+    certify_family,
+)
 from optimizer.frf_data import Frd
 
 
@@ -96,9 +102,11 @@ def validate_certificate(
     theta: np.ndarray,
     truth: Callable[[ControllerMsg], bool],
     label: str = "",
+    options: CircleOptions | None = None,
 ) -> CertificateValidation:
-    """Certify ``theta (n, d)`` on ``plant`` and judge each candidate with ``truth``."""
-    cert = certify_family(family, theta, plant)
+    """Certify ``theta (n, d)`` on ``plant`` (certificate ``options``) and judge each candidate
+    with ``truth``."""
+    cert = certify_family(family, theta, plant, options)
     t = family.validate_theta(theta)
     sim = np.array([bool(truth(family.to_description(row))) for row in t])
     return CertificateValidation(label=label, status=cert.status, sim_stable=sim)
@@ -111,15 +119,17 @@ def sample_until_certified(
     seed: int = 0,
     batch: int = 1000,
     max_batches: int = 50,
+    options: CircleOptions | None = None,
 ) -> np.ndarray:
     """Uniform random candidates in the family's (log) box, in batches, until ``n_certified``
-    of them are certified; returns all sampled ``theta (n, d)`` (certified and not)."""
+    of them are certified (certificate ``options``); returns all sampled ``theta (n, d)``
+    (certified and not)."""
     rng = np.random.default_rng(seed)
     out: list[np.ndarray] = []
     got = 0
     for _ in range(max_batches):
         th = family.from_unit(rng.random((batch, family.dim)))
-        cum = got + np.cumsum(certify_family(family, th, plant).certified)
+        cum = got + np.cumsum(certify_family(family, th, plant, options).certified)
         if cum[-1] >= n_certified:
             out.append(th[: int(np.argmax(cum >= n_certified)) + 1])
             return np.concatenate(out)
@@ -139,6 +149,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--dwell", type=float, default=1.5, help="dwell after the move (s)")
     ap.add_argument("--max-force", type=float, default=1e5, help="trip limit on |u| (N)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--parallel-lag", action="store_true", help="the family with the parallel lag")
     args = ap.parse_args(argv)
     traj = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=args.dwell)])
     f = np.geomspace(0.5, 4900.0, 1500)
@@ -148,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
         axis = SimAxis(machine)
         axis.configure()
         axis.activate()
-        fam = HigsFamily(axis.info().fs_hz)
+        fam = HigsFamily(axis.info().fs_hz, parallel_lag=args.parallel_lag)
         plant = Frd(f, axis.stage.true_frf(f))
         counter = iter(range(10**9))
 
