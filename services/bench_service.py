@@ -11,11 +11,15 @@ baseline, ESC, validation):
   (:attr:`services.mcap_log.JobLog.write_s`), node in real time (pace 1) as a machine is:
   goal < 0.1. y0: the same for the flat-out job of x, where nothing hides the encoding cost;
 - z: peak resident set size (MB, ``ru_maxrss``) of the process running a 5000-experiment job in
-  a 15 ms window: goal < 1024 MB (traces live in the log, not in memory).
+  a 15 ms window: goal < 1024 MB (traces live in the log, not in memory);
+- ``peak_rss_mb_resume_5000_experiments``: the same for the process that resumes such a job
+  from its log after the first one died (``os._exit``, as kill -9) with 5000 experiments
+  logged: the resumed job replays them from memory, so this one holds their traces.
 
 ``python -m services.bench_service --child N DWELL_S|default PACE`` is one such process: it runs
 one job and prints ``{"experiments", "tuning_experiments", "wall_s", "logging_s",
-"peak_rss_mb"}`` as one JSON line.
+"peak_rss_mb"}`` as one JSON line. ``--die-after N KILL_AT DWELL_S RUNS_DIR`` and
+``--resume RUNS_DIR`` are the two processes of the resume figure.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["measure", "run_job_once"]
+__all__ = ["measure", "run_job_once", "die_after", "resume_once"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,16 +64,7 @@ def run_job_once(
 
     runner.JobLog = _CountedLog  # this process runs only the bench job
 
-    task = {} if dwell_s is None else {"dwell_s": dwell_s, "validation_dwell_s": 2 * dwell_s}
-    spec = {
-        "name": "bench",
-        "axis": {"machine": machine},
-        "task": task,
-        "baselines": ["ls"],
-        "budget": {"max_experiments": max_experiments, "max_experiments_per_tau": 1_000_000},
-        # bisect to the last sample so a large budget is really spent
-        "tau": {"tol": 1},
-    }
+    spec = _bench_spec(max_experiments, dwell_s, machine)
     with tempfile.TemporaryDirectory() as runs, EmbeddedAxis(machine, pace=pace) as node:
         mgr = JobManager(runs, HalConnector(endpoint=node.endpoint))
         try:
@@ -91,17 +86,90 @@ def run_job_once(
     }
 
 
-def _child(max_experiments: int, dwell_s: float | None, pace: float = 0.0) -> dict:
-    """Run :func:`run_job_once` in a fresh interpreter: its peak RSS is the job's alone."""
+def _bench_spec(max_experiments: int, dwell_s: float | None, machine: str) -> dict:
+    task = {} if dwell_s is None else {"dwell_s": dwell_s, "validation_dwell_s": 2 * dwell_s}
+    return {
+        "name": "bench",
+        "axis": {"machine": machine},
+        "task": task,
+        "baselines": ["ls"],
+        "budget": {"max_experiments": max_experiments, "max_experiments_per_tau": 1_000_000},
+        # bisect to the last sample so a large budget is really spent
+        "tau": {"tol": 1},
+    }
+
+
+def die_after(
+    max_experiments: int, kill_at: int, dwell_s: float, runs_dir: str, machine: str = "wb-ref"
+) -> None:
+    """Run a job in ``runs_dir`` and end this process without any clean-up (``os._exit``, as a
+    kill -9) once ``kill_at`` experiments ran; the log stays as the crash left it."""
+    from services.embedded import EmbeddedAxis
+    from services.jobs.runner import HalConnector, JobManager
+
+    with EmbeddedAxis(machine) as node:
+        mgr = JobManager(runs_dir, HalConnector(endpoint=node.endpoint))
+        job_id = mgr.create(_bench_spec(max_experiments, dwell_s, machine))
+        while mgr.get(job_id)["progress"]["executed"] < kill_at:
+            if mgr.get(job_id)["state"] in ("done", "failed", "cancelled"):
+                raise RuntimeError(f"bench: the job ended before {kill_at} experiments")
+            time.sleep(0.05)
+        node.stop()  # the node is a subprocess: do not leave it behind
+        os._exit(17)
+
+
+def resume_once(runs_dir: str, machine: str = "wb-ref") -> dict:
+    """Resume the one job logged in ``runs_dir`` to the end; counts, wall time, peak RSS."""
+    from services.embedded import EmbeddedAxis
+    from services.jobs.runner import HalConnector, JobManager
+
+    (log,) = Path(runs_dir).glob("*/job.mcap")
+    with EmbeddedAxis(machine) as node:
+        mgr = JobManager(runs_dir, HalConnector(endpoint=node.endpoint))
+        try:
+            t0 = time.perf_counter()
+            job_id = mgr.resume_from_log(log)
+            state = mgr.wait(job_id)
+            wall = time.perf_counter() - t0
+            rec = mgr.get(job_id)
+            if state != "done":
+                raise RuntimeError(f"bench resume {state}: {rec['error']}")
+        finally:
+            mgr.close()
+    p = rec["progress"]
+    return {
+        "replayed": int(p["replayed"]),
+        "executed": int(p["executed"]),
+        "wall_s": wall,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _run_child(*args: str, expect_exit: int = 0) -> str:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
-    dwell = "default" if dwell_s is None else repr(dwell_s)
-    cmd = [sys.executable, "-m", "services.bench_service", "--child", str(max_experiments), dwell,
-           repr(pace)]  # fmt: skip
+    cmd = [sys.executable, "-m", "services.bench_service", *args]
     proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
+    if proc.returncode != expect_exit:
         raise RuntimeError(f"bench child failed ({proc.returncode}): {proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return proc.stdout
+
+
+def _child(max_experiments: int, dwell_s: float | None, pace: float = 0.0) -> dict:
+    """Run :func:`run_job_once` in a fresh interpreter: its peak RSS is the job's alone."""
+    dwell = "default" if dwell_s is None else repr(dwell_s)
+    out = _run_child("--child", str(max_experiments), dwell, repr(pace))
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _resume_child(logged: int, dwell_s: float) -> dict:
+    """Peak RSS of resuming a job that died with ``logged`` experiments in its log."""
+    with tempfile.TemporaryDirectory() as runs:
+        _run_child(
+            "--die-after", str(logged + 500), str(logged), repr(dwell_s), runs, expect_exit=17
+        )
+        out = _run_child("--resume", runs)
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def measure(
@@ -118,11 +186,16 @@ def measure(
         raise RuntimeError(
             f"bench: the RSS job stopped after {big['tuning_experiments']} experiments"
         )
+    resumed = _resume_child(rss_experiments, rss_dwell_s)
+    if resumed["replayed"] < rss_experiments:
+        raise RuntimeError(f"bench: the resumed job replayed only {resumed['replayed']}")
     return {
         "experiments_per_s_end_to_end": speed["experiments"] / speed["wall_s"],
         "logging_share": paced["logging_s"] / paced["wall_s"],
         "logging_share_unpaced": speed["logging_s"] / speed["wall_s"],
         "peak_rss_mb_5000_experiments": big["peak_rss_mb"],
+        "peak_rss_mb_resume_5000_experiments": resumed["peak_rss_mb"],
+        "resume_replay_wall_s": resumed["wall_s"],
     }
 
 
@@ -130,5 +203,9 @@ if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "--child":
         dwell = None if sys.argv[3] == "default" else float(sys.argv[3])
         print(json.dumps(run_job_once(int(sys.argv[2]), dwell, float(sys.argv[4]))))
+    elif len(sys.argv) == 6 and sys.argv[1] == "--die-after":
+        die_after(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
+    elif len(sys.argv) == 3 and sys.argv[1] == "--resume":
+        print(json.dumps(resume_once(sys.argv[2])))
     else:
         print(json.dumps(measure()))
