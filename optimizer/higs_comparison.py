@@ -50,6 +50,8 @@ from optimizer.baselines.fba import fba_tune
 from optimizer.experiment_client import ExperimentClient
 from optimizer.families.higs import (
     HIGS_LOWER,
+    PAR_LOWER,
+    PAR_UPPER,
     SHAPE_HIGS_LOWER,
     SHAPE_HIGS_UPPER,
     HigsFamily,
@@ -73,7 +75,7 @@ __all__ = [
     "Trace",
     "run_higs_comparison",
     "higs_search_family",
-    "higs_shape_search_family",
+    "higs_family",
     "fba_baselines",
     "CONTROLLERS",
 ]
@@ -181,49 +183,56 @@ def _tuner_config(cfg: HigsComparisonConfig, ff: np.ndarray, budget: int, job: s
     )  # fmt: skip
 
 
-def higs_search_family(
-    plant: Frd,
+def higs_family(
     fs: float,
-    checker: Checker,
-    seed: int = 0,
-    wide_lower: np.ndarray = HIGS_LOWER,
-    wide_upper: np.ndarray = ESC_HIGS_UPPER,
-) -> HigsFamily:
-    """ESC-HIGS's family: the box from random samples of the wide box that ``checker`` (e.g.
-    :func:`~optimizer.feasibility.checkers.higs_checker`) accepts (:func:`estimate_search_box`);
-    fs in Hz."""
-
-    def factory(a: np.ndarray, b: np.ndarray) -> HigsFamily:
-        return HigsFamily(fs, lower=a, upper=b)
-
-    lo, hi = estimate_search_box(
-        factory, np.asarray(wide_lower, float), np.asarray(wide_upper, float), plant,
-        seed=seed, checker=checker,
-    )  # fmt: skip
-    return factory(lo, hi)
+    mass_kg: float,
+    search: str = "shape",
+    parallel_lag: bool = True,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+) -> HigsFamily | HigsShapeFamily:
+    """ESC-HIGS's family in ``search`` coordinates: ``"shape"`` (:class:`HigsShapeFamily`, the
+    crossover on the mass line at ``mass_kg``) or ``"raw"`` (:class:`HigsFamily`, seed 001
+    Table 1); ``lower``/``upper`` its box (default: the family's); fs in Hz."""
+    if search == "shape":
+        return HigsShapeFamily(fs, mass_kg, lower=lower, upper=upper, parallel_lag=parallel_lag)
+    if search == "raw":
+        return HigsFamily(fs, lower=lower, upper=upper, parallel_lag=parallel_lag)
+    raise ValueError(f"search: expected 'shape' or 'raw', got {search!r}")
 
 
-def higs_shape_search_family(
+def _wide_box(search: str, parallel_lag: bool) -> tuple[np.ndarray, np.ndarray]:
+    if search == "shape":
+        n = 7 if parallel_lag else 6
+        return SHAPE_HIGS_LOWER[:n], SHAPE_HIGS_UPPER[:n]
+    if parallel_lag:
+        return np.append(HIGS_LOWER, PAR_LOWER), np.append(ESC_HIGS_UPPER, PAR_UPPER)
+    return HIGS_LOWER, ESC_HIGS_UPPER
+
+
+def higs_search_family(
     plant: Frd,
     fs: float,
     mass_kg: float,
     checker: Checker,
     seed: int = 0,
+    search: str = "shape",
     parallel_lag: bool = True,
-    wide_lower: np.ndarray = SHAPE_HIGS_LOWER,
-    wide_upper: np.ndarray = SHAPE_HIGS_UPPER,
-) -> HigsShapeFamily:
-    """ESC-HIGS's family: :class:`HigsShapeFamily` (mass line at ``mass_kg``) with the box from
-    random samples of the wide box (its first 6 or 7 entries) that ``checker`` accepts."""
-    n = 7 if parallel_lag else 6
+    wide_lower: np.ndarray | None = None,
+    wide_upper: np.ndarray | None = None,
+) -> HigsFamily | HigsShapeFamily:
+    """:func:`higs_family` with the box from random samples of the wide box (default: the
+    family's, ``k``, ``f_h``, ``f_i`` raised for raw coordinates) that ``checker`` (e.g.
+    :func:`~optimizer.feasibility.checkers.higs_checker`) accepts (:func:`estimate_search_box`);
+    fs in Hz, mass in kg."""
+    lo_w, hi_w = _wide_box(search, parallel_lag)
+    lo_w = lo_w if wide_lower is None else np.asarray(wide_lower, float)[: lo_w.size]
+    hi_w = hi_w if wide_upper is None else np.asarray(wide_upper, float)[: hi_w.size]
 
-    def factory(a: np.ndarray, b: np.ndarray) -> HigsShapeFamily:
-        return HigsShapeFamily(fs, mass_kg, lower=a, upper=b, parallel_lag=parallel_lag)
+    def factory(a: np.ndarray, b: np.ndarray) -> HigsFamily | HigsShapeFamily:
+        return higs_family(fs, mass_kg, search, parallel_lag, a, b)
 
-    lo, hi = estimate_search_box(
-        factory, np.asarray(wide_lower, float)[:n], np.asarray(wide_upper, float)[:n], plant,
-        seed=seed, checker=checker,
-    )  # fmt: skip
+    lo, hi = estimate_search_box(factory, lo_w, hi_w, plant, seed=seed, checker=checker)
     return factory(lo, hi)
 
 
@@ -263,8 +272,8 @@ def run_higs_comparison(
             t.spec if rob and cfg.df_robustness else None,
             CircleOptions(plant_uncertainty=cfg.plant_uncertainty if rob else 0.0),
         )
-        esc_fam = higs_shape_search_family(
-            plant, fs, mass, checker, t.seed, cfg.parallel_lag,
+        esc_fam = higs_search_family(
+            plant, fs, mass, checker, t.seed, "shape", cfg.parallel_lag,
             np.array(cfg.wide_lower), np.array(cfg.wide_upper),
         )  # fmt: skip
         tuner = SettlingTuner(

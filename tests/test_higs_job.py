@@ -7,9 +7,10 @@ import pytest
 
 from optimizer.families.higs import HigsFamily
 from optimizer.feasibility.checkers import higs_checker
-from optimizer.feasibility.circle import CERTIFIED, REJECTED, UNCERTIFIED
+from optimizer.feasibility.circle import CERTIFIED, REJECTED, UNCERTIFIED, CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
+from optimizer.higs_comparison import higs_family
 from services.embedded import EmbeddedAxis
 from services.jobs.runner import HalConnector, JobManager
 from services.jobs.spec import SpecError, parse_spec
@@ -20,37 +21,82 @@ MACHINE = "wb-ref"
 # [k, f_lead, f_lag, f_h, f_i, f_lift] around the certified set on wb-ref (skips the box estimate)
 LOWER = [1e4, 5.0, 100.0, 2.5, 2.0, 20.0]
 UPPER = [4.4e6, 300.0, 3000.0, 400.0, 155.0, 3000.0]
+#: seed 001 as published: Table 1 coordinates, no parallel lag, the plain circle criterion on
+#: the measured FRF plus the describing-function modulus margin
+SEED_001 = {"search": "raw", "parallel_lag": False, "plant_uncertainty": 0.0,
+            "df_robustness": True}  # fmt: skip
 N = 8
 
 
 def _spec(**controller) -> dict:
     return {
         "axis": {"machine": MACHINE, "endpoint": "embedded"},
-        "controller": {"family": "higs", "lower": LOWER, "upper": UPPER, **controller},
+        "controller": {"family": "higs", **controller},
         "task": {"dwell_s": 0.03, "validation_dwell_s": 0.05},
         "budget": {"max_experiments": N, "max_experiments_per_tau": N},
     }
 
 
+def _run(tmp_path, spec: dict) -> tuple[dict, object]:
+    with EmbeddedAxis(MACHINE) as node:
+        mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+        try:
+            job_id = mgr.create(spec)
+            assert mgr.wait(job_id, 180) == "done", mgr.get(job_id)["error"]
+            return mgr.get(job_id), mgr.log_path(job_id)
+        finally:
+            mgr.close()
+
+
 def test_higs_spec_defaults_and_errors() -> None:
     spec = parse_spec({"controller": {"family": "higs"}})
     assert spec.baselines == ["fba"]  # LS tunes a PID: not a default of the higs family
+    c = spec.controller
+    assert (c.search, c.parallel_lag, c.df_robustness) == ("shape", True, False)
+    assert c.plant_uncertainty == pytest.approx(1 / 3) and c.n_parameters == 7
     with pytest.raises(SpecError, match="controller.lower"):
         parse_spec({"controller": {"family": "higs", "lower": [1.0] * 4, "upper": [2.0] * 4}})
+    with pytest.raises(SpecError, match="controller.lower.*has 7 parameters"):
+        parse_spec({"controller": {"family": "higs", "lower": LOWER, "upper": UPPER}})
+    with pytest.raises(SpecError, match="controller.search"):
+        parse_spec({"controller": {"family": "higs", "search": "pid"}})
+    with pytest.raises(SpecError, match="controller.plant_uncertainty"):
+        parse_spec({"controller": {"family": "higs", "plant_uncertainty": 1.0}})
     with pytest.raises(SpecError, match="baselines"):
         parse_spec({"controller": {"family": "higs"}, "baselines": ["ls"]})
 
 
+def test_default_higs_job_runs_only_robustly_certified_lag_candidates(tmp_path) -> None:
+    """The default: loop-shape coordinates, parallel lag, the robust certificate (rho = 1/3),
+    box estimated on the measured FRF; the logged verdicts are that certificate recomputed."""
+    rec, log_path = _run(tmp_path, _spec())
+    result = rec["result"]
+    log = read_log(log_path)
+    frf = log.frf.result
+    plant = Frd(frf.frequencies_hz, frf.response, frf.variance if frf.variance.size else None)
+    box = result["box"]
+    fam = higs_family(result["fs_hz"], result["mass_kg"], "shape", True,
+                      np.array(box["lower"]), np.array(box["upper"]))  # fmt: skip
+    assert len(fam.names) == 7
+    tuning = [r for r in log.feasibility if "baseline" not in (r.details or {})]
+    theta = np.array([r.theta for r in tuning])
+    again = higs_checker(None, CircleOptions(plant_uncertainty=1 / 3))(plant, fam, theta)
+    accepted = np.array([r.accepted for r in tuning])
+    np.testing.assert_array_equal(again.feasible, accepted)
+    # robust is stricter than the plain certificate: every accepted one is also plainly certified
+    plain = higs_checker()(plant, fam, theta[accepted])
+    assert np.all(plain.feasible)
+    esc = [x for x in log.experiments if x.request.experiment_id.startswith(f"{rec['id']}-esc-")]
+    assert len(esc) == N and result["controllers"]["ESC-HIGS"]["experiments"] == N
+    ok = {r.theta.tobytes() for r in tuning if r.accepted}
+    assert all(np.asarray(x.theta, float).tobytes() in ok for x in esc)
+    # FBA-HIGS reaches the axis only through the same certificate
+    (base,) = [r for r in log.feasibility if (r.details or {}).get("baseline") == "FBA-HIGS"]
+    assert (result["controllers"]["FBA-HIGS"]["status"] == "not run") == (not base.accepted)
+
+
 def test_higs_job_over_the_hal_logs_every_certificate_verdict(tmp_path) -> None:
-    with EmbeddedAxis(MACHINE) as node:
-        mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
-        try:
-            job_id = mgr.create(_spec())
-            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-            rec = mgr.get(job_id)
-            log_path = mgr.log_path(job_id)
-        finally:
-            mgr.close()
+    rec, log_path = _run(tmp_path, _spec(lower=LOWER, upper=UPPER, **SEED_001))
     result = rec["result"]
     assert set(result["controllers"]) == {"ESC-HIGS", "FBA-linear", "FBA-HIGS"}
     assert result["controllers"]["ESC-HIGS"]["experiments"] == N
@@ -88,7 +134,7 @@ def test_higs_job_over_the_hal_logs_every_certificate_verdict(tmp_path) -> None:
     np.testing.assert_array_equal(again.status, status)
     # every tuning experiment ran a candidate the log shows accepted
     ok = {r.theta.tobytes() for r in log.feasibility if r.accepted}
-    esc = [x for x in log.experiments if x.request.experiment_id.startswith(f"{job_id}-esc-")]
+    esc = [x for x in log.experiments if x.request.experiment_id.startswith(f"{rec['id']}-esc-")]
     assert len(esc) == N
     assert all(np.asarray(x.theta, float).tobytes() in ok for x in esc)
     assert all(x.request.controller.nonlinear.kind == "higs" for x in esc)

@@ -8,12 +8,13 @@ checks) → baselines (FBA, LS: FRF only, one validation experiment each) → ca
 controller → result.
 
 ``controller.family = "higs"`` (seed 001): the searched family is
-:class:`~optimizer.families.higs.HigsFamily`, the tuner's feasibility check the FRF circle
-certificate (:func:`~optimizer.feasibility.checkers.higs_checker`; every candidate's verdict —
-certified / uncertified / rejected, and why — goes to the feasibility channel, ``details =
-{"certificate": status}``), the baselines are FBA-linear and FBA-HIGS
-(:func:`~optimizer.higs_comparison.fba_baselines`), and the controllers are named ``ESC-HIGS``,
-``FBA-linear``, ``FBA-HIGS``.
+:func:`~optimizer.higs_comparison.higs_family` (by default with the parallel lag, in loop-shape
+coordinates), the tuner's feasibility check the robust FRF circle certificate
+(:func:`~optimizer.feasibility.checkers.higs_checker` with the spec's ``plant_uncertainty``;
+every candidate's verdict — certified / uncertified / rejected, and why — goes to the
+feasibility channel, ``details = {"certificate": status}``), the baselines are FBA-linear and
+FBA-HIGS (:func:`~optimizer.higs_comparison.fba_baselines`; FBA-HIGS runs only if it passes the
+same certificate), and the controllers are named ``ESC-HIGS``, ``FBA-linear``, ``FBA-HIGS``.
 
 Public API (used by ``settle run``, ``settle demo`` and the REST service)::
 
@@ -88,9 +89,9 @@ from optimizer import metrics
 from optimizer.baselines.fba import fba_tune
 from optimizer.baselines.loop_shaping import LoopShapePidFamily, loop_shaping_tune
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
-from optimizer.families.higs import HigsFamily
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.checkers import Checker, higs_checker
+from optimizer.feasibility.circle import CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.headline import (
@@ -102,7 +103,7 @@ from optimizer.headline import (
     identification_request,
     pid_of,
 )
-from optimizer.higs_comparison import fba_baselines, higs_search_family
+from optimizer.higs_comparison import fba_baselines, higs_family, higs_search_family
 from optimizer.settling_tuner import (
     SettlingTuner,
     TunerCallbacks,
@@ -631,6 +632,7 @@ class _Execution:
         self.log = log
         self.cache = cache
         self.family: _ThetaRecorder  # set in run()
+        self.certificate: Checker = higs_checker()  # run() sets the job's (HIGS jobs)
         self._last_progress = 0.0
         self._t0 = time.perf_counter()
 
@@ -856,11 +858,12 @@ class _Execution:
         self, name: str, theta: np.ndarray, ff: np.ndarray, family: Any, plant: Frd
     ) -> dict[str, Any]:
         """:meth:`_validate` for a baseline tuned on an approximation (FBA-HIGS on its describing
-        function): a nonlinear controller reaches the axis only with the circle certificate on
-        the measured FRF; without it the baseline is reported as not run, and why."""
+        function): a nonlinear controller reaches the axis only with the job's circle
+        certificate on the measured FRF (the one every ESC-HIGS candidate passes); without it
+        the baseline is reported as not run, and why."""
         if not hasattr(family, "higs_sections"):  # a linear family: its FRF check was exact
             return self._validate(name, theta, ff, family)
-        verdict = higs_checker()(plant, family, np.asarray(theta, float)[None, :])
+        verdict = self.certificate(plant, family, np.asarray(theta, float)[None, :])
         status = None if verdict.status is None else str(verdict.status[0])
         self.log.write_feasibility(
             theta, bool(verdict.feasible[0]), verdict.reasons[0], theta_names=list(family.names),
@@ -925,15 +928,22 @@ class _Execution:
         ff = np.array([0.0, 0.0, mass, 0.0, 0.0])
         fspec = self.feasibility_spec()
         self._phase("box")
-        higs = spec.controller.family == "higs"
+        c = spec.controller
+        higs = c.family == "higs"
         checker: Checker | None = None
         if higs:
-            checker = higs_checker(fspec if spec.controller.df_robustness else None)
-        if higs and spec.controller.lower is not None and spec.controller.upper is not None:
-            lo, hi = np.array(spec.controller.lower), np.array(spec.controller.upper)
-            family = HigsFamily(fs, lower=lo, upper=hi)
+            checker = higs_checker(
+                fspec if c.df_robustness else None,
+                CircleOptions(plant_uncertainty=c.plant_uncertainty),
+            )
+            self.certificate = checker
+        if higs and c.lower is not None and c.upper is not None:
+            lo, hi = np.array(c.lower), np.array(c.upper)
+            family = higs_family(fs, mass, c.search, c.parallel_lag, lo, hi)
         elif higs:
-            family = higs_search_family(plant, fs, checker, seed=spec.seed)
+            family = higs_search_family(
+                plant, fs, mass, checker, spec.seed, c.search, c.parallel_lag
+            )
             lo, hi = family.lower, family.upper
         elif spec.controller.lower is not None and spec.controller.upper is not None:
             lo, hi = np.array(spec.controller.lower), np.array(spec.controller.upper)

@@ -82,34 +82,53 @@ class ControllerSpec(_Strict):
     ``family = "pid"``: PID + low-pass; ``search = "shape"`` (default) searches ``[crossover Hz,
     integrator-zero ratio, derivative-zero ratio, low-pass ratio]`` anchored on the mass line,
     ``"pid"`` searches ``[kp, ki, kd, f]`` in N/m, N/(m s), N s/m, Hz.
-    ``family = "higs"``: the lead-lag with a HIGS-based integrator of seed 001,
-    ``[k (N/m), f_lead, f_lag, f_h, f_i, f_lift]`` (Hz); candidates run only when the FRF circle
-    certificate proves them stable, and (``df_robustness``) their describing-function loop meets
-    the modulus margin; ``search`` does not apply.
+
+    ``family = "higs"``: the lead-lag with a HIGS-based integrator of seed 001 and (default
+    ``parallel_lag``) a linear lag in parallel for the base-frame mode
+    (:class:`~optimizer.families.higs.HigsFamily`). ``search = "shape"`` (default) searches
+    ``[crossover Hz, r_lead, r_lag, r_h, r_i, r_lift(, r_p)]``, every corner a ratio to the
+    crossover on the mass line; ``"raw"`` the seed's Table 1 coordinates ``[k (N/m), f_lead,
+    f_lag, f_h, f_i, f_lift(, f_p)]`` (Hz). A candidate runs only when the FRF circle
+    certificate proves it stable for every plant ``P (1 + Delta)``, ``|Delta| <=
+    plant_uncertainty`` (1/3: what the 6 dB modulus margin of the linear loops tolerates; 0
+    certifies the measured plant only), and (``df_robustness``) its describing-function loop
+    also meets the modulus margin. ``parallel_lag = false``, ``search = "raw"``,
+    ``plant_uncertainty = 0`` is seed 001's controller and certificate as published.
+
     ``lower``/``upper`` are in the searched coordinates. Without them the box is estimated from
     random feasibility checks on the FRF."""
 
     family: Literal["pid", "higs"] = "pid"
-    search: Literal["shape", "pid"] = "shape"
+    search: Literal["shape", "pid", "raw"] = "shape"
     lower: list[float] | None = None
     upper: list[float] | None = None
-    df_robustness: bool = True
+    parallel_lag: bool = True
+    plant_uncertainty: float = Field(default=1.0 / 3.0, ge=0.0, lt=1.0)
+    df_robustness: bool = False
+
+    @property
+    def n_parameters(self) -> int:
+        if self.family == "pid":
+            return 4
+        return 7 if self.parallel_lag else 6
 
     @model_validator(mode="after")
     def _box(self) -> ControllerSpec:
+        allowed = {"pid": ("shape", "pid"), "higs": ("shape", "raw")}[self.family]
+        if self.search not in allowed:
+            raise ValueError(
+                f"search: the {self.family} family searches {' or '.join(map(repr, allowed))}"
+            )
         if (self.lower is None) != (self.upper is None):
             raise ValueError("lower/upper: give both bounds or neither")
         if self.lower is not None and self.upper is not None:
-            n, names = (
-                (6, "[k, f_lead, f_lag, f_h, f_i, f_lift]")
-                if self.family == "higs"
-                else (4, "[kp, ki, kd, f]")
-            )
+            n = self.n_parameters
+            lag = ", parallel lag" if self.family == "higs" and self.parallel_lag else ""
             for side, bounds in (("lower", self.lower), ("upper", self.upper)):
                 if len(bounds) != n:
                     raise ValueError(
-                        f"{side}: the {self.family} family has {n} parameters {names}, "
-                        f"got {len(bounds)}"
+                        f"{side}: the {self.family} family ({self.search} coordinates{lag}) "
+                        f"has {n} parameters, got {len(bounds)}"
                     )
             for lo, hi in zip(self.lower, self.upper, strict=True):
                 if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
