@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 __all__ = ["measure", "run_job_once", "die_after", "resume_once"]
 
@@ -66,17 +67,7 @@ def run_job_once(
 
     spec = _bench_spec(max_experiments, dwell_s, machine)
     with tempfile.TemporaryDirectory() as runs, EmbeddedAxis(machine, pace=pace) as node:
-        mgr = JobManager(runs, HalConnector(endpoint=node.endpoint))
-        try:
-            t0 = time.perf_counter()
-            job_id = mgr.create(spec)
-            state = mgr.wait(job_id)
-            wall = time.perf_counter() - t0
-            rec = mgr.get(job_id)
-            if state != "done":
-                raise RuntimeError(f"bench job {state}: {rec['error']}")
-        finally:
-            mgr.close()
+        rec, wall = _until_done(JobManager(runs, HalConnector(endpoint=node.endpoint)), spec)
     return {
         "experiments": int(rec["progress"]["executed"]),
         "tuning_experiments": int(rec["result"]["tuner"]["experiments"]),
@@ -84,6 +75,22 @@ def run_job_once(
         "logging_s": sum(log.write_s for log in logs),
         "peak_rss_mb": _peak_rss_mb(),
     }
+
+
+def _until_done(mgr: Any, job: dict | Path) -> tuple[dict, float]:
+    """Start ``job`` (a spec, or a log to resume) on ``mgr``, wait for it; (record, wall s).
+    Closes ``mgr``; raises if the job did not finish."""
+    try:
+        t0 = time.perf_counter()
+        job_id = mgr.resume_from_log(job) if isinstance(job, Path) else mgr.create(job)
+        state = mgr.wait(job_id)
+        wall = time.perf_counter() - t0
+        rec = mgr.get(job_id)
+        if state != "done":
+            raise RuntimeError(f"bench job {state}: {rec['error']}")
+    finally:
+        mgr.close()
+    return rec, wall
 
 
 def _bench_spec(max_experiments: int, dwell_s: float | None, machine: str) -> dict:
@@ -125,17 +132,7 @@ def resume_once(runs_dir: str, machine: str = "wb-ref") -> dict:
 
     (log,) = Path(runs_dir).glob("*/job.mcap")
     with EmbeddedAxis(machine) as node:
-        mgr = JobManager(runs_dir, HalConnector(endpoint=node.endpoint))
-        try:
-            t0 = time.perf_counter()
-            job_id = mgr.resume_from_log(log)
-            state = mgr.wait(job_id)
-            wall = time.perf_counter() - t0
-            rec = mgr.get(job_id)
-            if state != "done":
-                raise RuntimeError(f"bench resume {state}: {rec['error']}")
-        finally:
-            mgr.close()
+        rec, wall = _until_done(JobManager(runs_dir, HalConnector(endpoint=node.endpoint)), log)
     p = rec["progress"]
     return {
         "replayed": int(p["replayed"]),

@@ -3,20 +3,12 @@ coordinates, with numpy's sin/tanh: the modal plant, the inlined functions and t
 operations together must reproduce it, nonlinear forces and saturation included."""
 
 import numpy as np
+from scipy.signal import sosfilt
 
 from sim_backend.experiment import run_motion
 from sim_backend.reference_controllers import pid_lowpass
 from sim_backend.stage_model import load_stage
 from sim_backend.trajectory import build_task, forward_back
-
-
-def _sos_step(sos: np.ndarray, z: np.ndarray, x: float) -> float:
-    for i in range(sos.shape[0]):
-        y = sos[i, 0] * x + z[i, 0]
-        z[i, 0] = sos[i, 1] * x - sos[i, 4] * y + z[i, 1]
-        z[i, 1] = sos[i, 2] * x - sos[i, 5] * y
-        x = y
-    return x
 
 
 def _reference(stage, desc, r: np.ndarray, u_ff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -31,7 +23,8 @@ def _reference(stage, desc, r: np.ndarray, u_ff: np.ndarray) -> tuple[np.ndarray
     y_out, u_out = np.empty(r.size), np.empty(r.size)
     for k in range(r.size):
         y = c @ x
-        u = _sos_step(desc.c_pre, z, r[k] - y) + u_ff[k]
+        v, z = sosfilt(desc.c_pre, [r[k] - y], zi=z)  # scipy's biquads, one sample at a time
+        u = float(v[0]) + u_ff[k]
         ua = float(np.clip(u_prev, -fmax, fmax))
         u_prev = u
         xrel, vrel = x[0] - x[4], x[1] - x[5]
