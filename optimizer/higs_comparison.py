@@ -58,6 +58,7 @@ from optimizer.families.higs import (
     HigsShapeFamily,
     LeadLagPiFamily,
 )
+from optimizer.families.higs_tuning import HIGS_TUNING_BOUND_RATIO
 from optimizer.feasibility.checkers import Checker, higs_checker
 from optimizer.feasibility.circle import CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
@@ -116,12 +117,17 @@ class HigsComparisonConfig:
     bound_ratios: tuple[float, float, int] = (0.9, 1.1, 41)
     linear_esc: bool = True
     certificate_only_variant: bool = True
+    higs_tuning_bound_ratio: float = HIGS_TUNING_BOUND_RATIO
     wide_lower: tuple[float, ...] = tuple(SHAPE_HIGS_LOWER)
     wide_upper: tuple[float, ...] = tuple(SHAPE_HIGS_UPPER)
 
     def __post_init__(self) -> None:
         if self.repetitions < 1:
             raise ValueError(f"repetitions: must be >= 1, got {self.repetitions}")
+        if not (0 < self.higs_tuning_bound_ratio <= 1):
+            raise ValueError(
+                f"higs_tuning_bound_ratio: must be in (0, 1], got {self.higs_tuning_bound_ratio}"
+            )
         lo, hi, n = self.bound_ratios
         if not (0 < lo < hi and n >= 2):
             raise ValueError(f"bound_ratios: need 0 < lo < hi and n >= 2, got {self.bound_ratios}")
@@ -174,10 +180,12 @@ def validate(
     return Trace(np.asarray(res.e), seg, res.fs_hz, ts, "ok")
 
 
-def _tuner_config(cfg: HigsComparisonConfig, ff: np.ndarray, budget: int, job: str) -> TunerConfig:
+def _tuner_config(
+    cfg: HigsComparisonConfig, ff: np.ndarray, budget: int, job: str, bound_ratio: float = 1.0
+) -> TunerConfig:
     t = cfg.task
     return TunerConfig(
-        e_b_m=t.e_b_m, tau_lo=t.tau_lo, tau_hi=t.tau_hi, max_experiments=budget,
+        e_b_m=t.e_b_m * bound_ratio, tau_lo=t.tau_lo, tau_hi=t.tau_hi, max_experiments=budget,
         max_experiments_per_tau=cfg.max_experiments_per_tau, max_wall_s=t.max_wall_s,
         ff_gains=tuple(ff), repetitions=cfg.repetitions, seed=t.seed, job_id=job,
     )  # fmt: skip
@@ -278,7 +286,10 @@ def run_higs_comparison(
         )  # fmt: skip
         tuner = SettlingTuner(
             client, esc_fam, plant, traj, t.spec,
-            _tuner_config(cfg, ff, cfg.max_experiments, f"{job}-{name.lower()}"),
+            _tuner_config(
+                cfg, ff, cfg.max_experiments, f"{job}-{name.lower()}",
+                cfg.higs_tuning_bound_ratio,
+            ),
             checker=checker,
         )  # fmt: skip
         res = tuner.run()
@@ -344,7 +355,8 @@ def run_higs_comparison(
         "mass_kg": round(mass, 4), "repetitions": cfg.repetitions, "e_b_m": t.e_b_m,
         "dwell_ms": ms(t.dwell_s), "validation_dwell_ms": ms(t.validation_dwell_s),
         "df_robustness": cfg.df_robustness, "plant_uncertainty": cfg.plant_uncertainty,
-        "parallel_lag": cfg.parallel_lag, "wall_s": round(time.perf_counter() - t0, 1),
+        "parallel_lag": cfg.parallel_lag, "higs_tuning_bound_ratio": cfg.higs_tuning_bound_ratio,
+        "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     return row, traces
 
@@ -478,6 +490,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-linear-esc", action="store_true", help="skip the ESC-linear reference")
     ap.add_argument("--no-cert-variant", action="store_true",
                     help="skip the certificate-only ESC-HIGS run (ESC-HIGS-cert)")  # fmt: skip
+    ap.add_argument("--higs-tuning-bound-ratio", type=float, default=HIGS_TUNING_BOUND_RATIO,
+                    help="the ESC-HIGS runs tune for this x e_b (validation: e_b)")  # fmt: skip
     args = ap.parse_args(argv)
     cfg = HigsComparisonConfig(
         task=HeadlineConfig(seed=args.seed),
@@ -490,6 +504,7 @@ def main(argv: list[str] | None = None) -> None:
         parallel_lag=not args.no_parallel_lag,
         linear_esc=not args.no_linear_esc,
         certificate_only_variant=not args.no_cert_variant,
+        higs_tuning_bound_ratio=args.higs_tuning_bound_ratio,
     )
     axis = SimAxis(args.machine)
     axis.configure()

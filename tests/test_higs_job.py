@@ -24,7 +24,7 @@ UPPER = [4.4e6, 300.0, 3000.0, 400.0, 155.0, 3000.0]
 #: seed 001 as published: Table 1 coordinates, no parallel lag, the plain circle criterion on
 #: the measured FRF plus the describing-function modulus margin
 SEED_001 = {"search": "raw", "parallel_lag": False, "plant_uncertainty": 0.0,
-            "df_robustness": True}  # fmt: skip
+            "df_robustness": True, "tuning_bound_ratio": 1.0}  # fmt: skip
 N = 8
 
 
@@ -54,6 +54,9 @@ def test_higs_spec_defaults_and_errors() -> None:
     c = spec.controller
     assert (c.search, c.parallel_lag, c.df_robustness) == ("shape", True, False)
     assert c.plant_uncertainty == pytest.approx(1 / 3) and c.n_parameters == 7
+    assert c.tuner_bound_ratio == 0.9 and parse_spec({}).controller.tuner_bound_ratio == 1.0
+    with pytest.raises(SpecError, match="controller.tuning_bound_ratio"):
+        parse_spec({"controller": {"tuning_bound_ratio": 1.5}})
     with pytest.raises(SpecError, match="controller.lower"):
         parse_spec({"controller": {"family": "higs", "lower": [1.0] * 4, "upper": [2.0] * 4}})
     with pytest.raises(SpecError, match="controller.lower.*has 7 parameters"):
@@ -88,6 +91,8 @@ def test_default_higs_job_runs_only_robustly_certified_lag_candidates(tmp_path) 
     assert np.all(plain.feasible)
     esc = [x for x in log.experiments if x.request.experiment_id.startswith(f"{rec['id']}-esc-")]
     assert len(esc) == N and result["controllers"]["ESC-HIGS"]["experiments"] == N
+    # ESC-HIGS tunes for 0.9 e_b (the validation at e_b): optimizer/families/higs_tuning.py
+    assert result["tuner"]["e_b_m"] == pytest.approx(0.9 * result["e_b_m"])
     ok = {r.theta.tobytes() for r in tuning if r.accepted}
     assert all(np.asarray(x.theta, float).tobytes() in ok for x in esc)
     # FBA-HIGS reaches the axis only through the same certificate

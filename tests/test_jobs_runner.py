@@ -79,6 +79,7 @@ def test_job_end_to_end_logs_exactly_the_counted_experiments(fast_node, tmp_path
     limits = {(x.request.limits.max_abs_e_m, x.request.limits.max_abs_u_n) for x in log.experiments}
     assert limits == {(2e-3, 290.0)}
     assert log.complete and log.result == rec["result"]
+    assert rec["result"]["tuner"]["e_b_m"] == rec["result"]["e_b_m"]  # a PID tunes for e_b
     assert len(set(ids)) == len(ids) == rec["progress"]["executed"]
     assert (
         sum(i.startswith(f"{job_id}-esc-") for i in ids)

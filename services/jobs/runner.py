@@ -983,7 +983,8 @@ class _Execution:
         self._phase("esc")
         b, t = spec.budget, spec.tau
         cfg = TunerConfig(
-            e_b_m=spec.task.e_b_m, tau_lo=t.lo, tau_hi=t.hi, tau_tol=t.tol,
+            e_b_m=spec.task.e_b_m * spec.controller.tuner_bound_ratio,
+            tau_lo=t.lo, tau_hi=t.hi, tau_tol=t.tol,
             max_experiments=b.max_experiments, max_experiments_per_tau=b.max_experiments_per_tau,
             max_wall_s=math.inf if b.max_wall_s is None else b.max_wall_s,
             ff_gains=tuple(float(x) for x in ff), repetitions=spec.task.repetitions,
@@ -1024,6 +1025,7 @@ class _Execution:
                 "controllers": controllers,
                 **reductions,
                 "tuner": {
+                    "e_b_m": cfg.e_b_m,  # what the tuner aimed for (controller.tuning_bound_ratio)
                     "experiments": tres.experiments, "stop_reason": tres.stop_reason,
                     "tau_samples": tres.tau_samples, "tau_interval": list(tres.tau_interval),
                     "feasibility_checks": tres.feasibility_checks, "infeasible": tres.infeasible,

@@ -36,6 +36,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from hal.zenoh_config import check_endpoint
+from optimizer.families.higs_tuning import HIGS_TUNING_BOUND_RATIO
 
 __all__ = [
     "AxisSpec",
@@ -105,6 +106,17 @@ class ControllerSpec(_Strict):
     parallel_lag: bool = True
     plant_uncertainty: float = Field(default=1.0 / 3.0, ge=0.0, lt=1.0)
     df_robustness: bool = False
+    tuning_bound_ratio: float | None = Field(default=None, gt=0.0, le=1.0)
+
+    @property
+    def tuner_bound_ratio(self) -> float:
+        """The ESC tuner aims for ``tuner_bound_ratio x e_b`` (the validation uses ``e_b``):
+        ``tuning_bound_ratio``, else 0.9 for the higs family (tuned for e_b itself its loops end
+        on the bound's edge and a validation can jump) and 1 for pid (for 0.9 e_b it must wait
+        out the base-frame mode: 12.6 ms instead of 8.2 on wb-ref); README, HIGS section."""
+        if self.tuning_bound_ratio is not None:
+            return self.tuning_bound_ratio
+        return HIGS_TUNING_BOUND_RATIO if self.family == "higs" else 1.0
 
     @property
     def n_parameters(self) -> int:
