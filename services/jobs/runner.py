@@ -928,21 +928,21 @@ class _Execution:
         ff = np.array([0.0, 0.0, mass, 0.0, 0.0])
         fspec = self.feasibility_spec()
         self._phase("box")
-        c = spec.controller
-        higs = c.family == "higs"
+        ctrl = spec.controller
+        higs = ctrl.family == "higs"
         checker: Checker | None = None
         if higs:
             checker = higs_checker(
-                fspec if c.df_robustness else None,
-                CircleOptions(plant_uncertainty=c.plant_uncertainty),
+                fspec if ctrl.df_robustness else None,
+                CircleOptions(plant_uncertainty=ctrl.plant_uncertainty),
             )
             self.certificate = checker
-        if higs and c.lower is not None and c.upper is not None:
-            lo, hi = np.array(c.lower), np.array(c.upper)
-            family = higs_family(fs, mass, c.search, c.parallel_lag, lo, hi)
+        if higs and ctrl.lower is not None and ctrl.upper is not None:
+            lo, hi = np.array(ctrl.lower), np.array(ctrl.upper)
+            family = higs_family(fs, mass, ctrl.search, ctrl.parallel_lag, lo, hi)
         elif higs:
             family = higs_search_family(
-                plant, fs, mass, checker, spec.seed, c.search, c.parallel_lag
+                plant, fs, mass, checker, spec.seed, ctrl.search, ctrl.parallel_lag
             )
             lo, hi = family.lower, family.upper
         elif spec.controller.lower is not None and spec.controller.upper is not None:
