@@ -12,7 +12,9 @@ trace criterion such a callable can use.
 Bench (full sample, simulated axes through the HAL, nonlinear plant, no noise)::
 
     .venv/bin/python -m optimizer.feasibility.higs_validation --certified 500 \
-        --machines wb-001 wb-002
+        --machines wb-001 wb-002                      # seed 001's family
+    .venv/bin/python -m optimizer.feasibility.higs_validation --certified 500 \
+        --machines wb-001 wb-002 --parallel-lag --dwell 30   # the job default's family
 
 It judges stability, not the drive: the force limit is raised to ``--max-force`` so that a
 stable high-gain loop saturating the 300 N default is not counted as unstable, and the rest
@@ -146,7 +148,10 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--certified", type=int, default=500, help="certified candidates per machine")
     ap.add_argument("--machines", nargs="+", default=["wb-001", "wb-002"])
-    ap.add_argument("--dwell", type=float, default=1.5, help="dwell after the move (s)")
+    # 10 s: on the nonlinear plant the softest certified loops (k ~ 1e4 N/m, f_i ~ 2.5 Hz) are
+    # still at 0.1 um after 1.5 s and pass after 10 s (measured); the parallel-lag family
+    # creeps for longer still: give it --dwell 30
+    ap.add_argument("--dwell", type=float, default=10.0, help="dwell after the move (s)")
     ap.add_argument("--max-force", type=float, default=1e5, help="trip limit on |u| (N)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--parallel-lag", action="store_true", help="the family with the parallel lag")
