@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hal.messages import ControllerMsg
-from optimizer.families.higs import HigsFamily
+from optimizer.families.higs import HigsFamily, HigsShapeFamily
 from optimizer.feasibility.circle import (
     CERTIFIED,
     REJECTED,
@@ -155,7 +155,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max-force", type=float, default=1e5, help="trip limit on |u| (N)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--parallel-lag", action="store_true", help="the family with the parallel lag")
+    ap.add_argument(
+        "--shape", action="store_true", help="sample HigsShapeFamily's box (as jobs do)"
+    )
+    ap.add_argument(
+        "--plant-uncertainty", type=float, default=0.0, help="rho of the certificate (0: nominal)"
+    )
     args = ap.parse_args(argv)
+    options = CircleOptions(plant_uncertainty=args.plant_uncertainty)
     traj = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=args.dwell)])
     f = np.geomspace(0.5, 4900.0, 1500)
     limits = SafetyLimits(max_abs_u_n=args.max_force, max_abs_e_m=1e-2)
@@ -164,7 +171,12 @@ def main(argv: list[str] | None = None) -> None:
         axis = SimAxis(machine)
         axis.configure()
         axis.activate()
-        fam = HigsFamily(axis.info().fs_hz, parallel_lag=args.parallel_lag)
+        fs = axis.info().fs_hz
+        fam: HigsFamily | HigsShapeFamily = (
+            HigsShapeFamily(fs, axis.stage.moving_mass_kg, parallel_lag=args.parallel_lag)
+            if args.shape
+            else HigsFamily(fs, parallel_lag=args.parallel_lag)
+        )
         plant = Frd(f, axis.stage.true_frf(f))
         counter = iter(range(10**9))
 
@@ -180,8 +192,8 @@ def main(argv: list[str] | None = None) -> None:
             return decays(res.e, int(end_motion), int(end_dwell), floor_m=1e-9)
 
         t0 = time.perf_counter()
-        theta = sample_until_certified(fam, plant, args.certified, seed=args.seed)
-        val = validate_certificate(fam, plant, theta, truth, label=machine)
+        theta = sample_until_certified(fam, plant, args.certified, seed=args.seed, options=options)
+        val = validate_certificate(fam, plant, theta, truth, label=machine, options=options)
         row = val.summary()
         row["seconds"] = round(time.perf_counter() - t0, 1)
         out.append(row)
