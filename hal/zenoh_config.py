@@ -47,10 +47,7 @@ def session_config(
     callers report one line instead of zenoh's JSON5 error."""
     for name, endpoints in (("listen", listen), ("connect", connect)):
         for ep in endpoints:
-            if not _ENDPOINT.match(ep):
-                raise ValueError(
-                    f"{name}: expected an endpoint like tcp/127.0.0.1:7447, got {ep!r}"
-                )
+            check_endpoint(name, ep)
     if lease_ms < 100:
         raise ValueError(f"lease_ms: {lease_ms} is too short (>= 100 ms)")
     conf = zenoh.Config()

@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -61,11 +60,7 @@ def job_log(tmp_path_factory, sim) -> Path:
     mgr = JobManager(runs, LocalConnector({("wb-ref", "x"): AxisClient(sim)}))
     try:
         job_id = mgr.create(SPEC)
-        deadline = time.monotonic() + 60
-        while mgr.wait(job_id, 0.2) not in ("done", "failed", "cancelled"):
-            assert time.monotonic() < deadline, "tiny job did not finish in 60 s"
-        rec = mgr.get(job_id)
-        assert rec["state"] == "done", rec["error"]
+        assert mgr.wait(job_id, 60) == "done", mgr.get(job_id)["error"]
         return mgr.log_path(job_id)
     finally:
         mgr.close()
@@ -247,11 +242,7 @@ def test_the_job_re_run_against_the_replay_node_ends_with_the_same_result(
     mgr = JobManager(tmp_path, HalConnector(endpoint=replay_node))
     try:
         job_id = mgr.create(SPEC)
-        deadline = time.monotonic() + 60
-        while mgr.wait(job_id, 0.2) not in ("done", "failed", "cancelled"):
-            assert time.monotonic() < deadline, "re-run did not finish in 60 s"
-        rec = mgr.get(job_id)
-        assert rec["state"] == "done", rec["error"]
+        assert mgr.wait(job_id, 60) == "done", mgr.get(job_id)["error"]
         rerun = read_log(mgr.log_path(job_id))
     finally:
         mgr.close()

@@ -23,7 +23,7 @@ from services.api.state import ServiceState, State
 router = APIRouter(prefix="/axes", tags=["axes"])
 
 
-def _require_alive(state: ServiceState, machine: str, axis: str) -> None:
+def require_alive(state: ServiceState, machine: str, axis: str) -> None:
     if (machine, axis) not in state.hal.axes():
         raise HTTPException(
             status.HTTP_404_NOT_FOUND, f"axis {machine}/{axis}: no node is up (no liveliness token)"
@@ -51,7 +51,7 @@ def list_axes(state: State) -> list[AxisOut]:
 
 @router.get("/{machine}/{axis}", response_model=AxisInfo, summary="capabilities of one axis")
 def axis_info(machine: str, axis: str, state: State) -> AxisInfo:
-    _require_alive(state, machine, axis)
+    require_alive(state, machine, axis)
     try:
         return state.hal.info(machine, axis, timeout=2.0)
     except HalError as exc:
@@ -95,7 +95,7 @@ def frf_out(res: FrfResult) -> FrfOut:
 )
 def measure_frf(machine: str, axis: str, state: State, body: FrfIn | None = None) -> FrfOut:
     body = body or FrfIn()
-    _require_alive(state, machine, axis)
+    require_alive(state, machine, axis)
     job_id = state.job_on_axis(machine, axis)
     if job_id is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, f"axis {machine}/{axis} busy: job {job_id}")

@@ -16,6 +16,7 @@ from fastapi.responses import FileResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from services.api.models import ExperimentOut, JobCreated, JobOut, TraceOut
+from services.api.routes_axes import require_alive
 from services.api.state import State
 from services.jobs.runner import FINAL_STATES, JobConflict, JobNotFound
 from services.jobs.spec import JobSpec
@@ -69,11 +70,7 @@ KnownJob = Annotated[str, Depends(_known_job)]
     responses={404: {"description": "unknown axis"}, 422: {"description": "invalid spec"}},
 )
 def create_job(spec: JobSpec, state: State) -> JobCreated:
-    machine, axis = spec.axis.machine, spec.axis.axis
-    if (machine, axis) not in state.hal.axes():
-        raise HTTPException(
-            status.HTTP_404_NOT_FOUND, f"axis {machine}/{axis}: no node is up (no liveliness token)"
-        )
+    require_alive(state, spec.axis.machine, spec.axis.axis)
     try:
         job_id = state.jobs.create(spec)
     except JobConflict as exc:

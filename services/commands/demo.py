@@ -75,10 +75,6 @@ def _main(args: argparse.Namespace) -> int:
         return 1
     result = rec["result"]
     print(format_table(result))
-    for key in ("reduction_vs_fba_linear", "reduction_vs_fba_higs"):
-        if result.get(key) is not None:
-            print(f"ESC-HIGS vs {key.removeprefix('reduction_vs_')}: {result[key]:+.1f} % "
-                  "settling time reduction")  # fmt: skip
     print(f"log: {log}")
     if not args.no_plots:
         from services.plots import write_plots

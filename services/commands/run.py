@@ -47,10 +47,12 @@ def format_table(result: dict[str, Any]) -> str:
             f"{name:<10} {('-' if ts is None else f'{ts:.3f}'):>20} {c.get('experiments', 0):>12}"
             f"  {th}"
         )
-    for base in ("fba", "ls"):
-        red = result.get(f"reduction_vs_{base}")
-        if red is not None:
-            rows.append(f"ESC vs {base.upper()}: {red:+.1f} % settling time reduction")
+    esc = next((n for n in result.get("controllers", {}) if n.startswith("ESC")), "ESC")
+    for key, red in result.items():
+        if key.startswith("reduction_vs_") and red is not None:
+            base = key.removeprefix("reduction_vs_")
+            rows.append(f"{esc} vs {base.upper() if base in ('fba', 'ls') else base}: "
+                        f"{red:+.1f} % settling time reduction")  # fmt: skip
     return "\n".join(rows)
 
 

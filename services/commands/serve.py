@@ -12,6 +12,7 @@ import contextlib
 import sys
 from pathlib import Path
 
+from hal.zenoh_config import check_endpoint
 from services.cli import UserError
 
 
@@ -46,8 +47,10 @@ def _run(args: argparse.Namespace) -> int:
     if not 0 < args.port < 65536:
         raise UserError(f"--port: expected 1..65535, got {args.port}")
     for ep in args.endpoint:
-        if "/" not in ep:
-            raise UserError(f"--endpoint: expected e.g. tcp/127.0.0.1:7447, got {ep!r}")
+        try:
+            check_endpoint("--endpoint", ep)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     machines = args.embedded_axis or ([] if args.endpoint else ["wb-ref"])
     try:
         args.runs_dir.mkdir(parents=True, exist_ok=True)

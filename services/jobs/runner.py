@@ -111,7 +111,7 @@ from optimizer.settling_tuner import (
 )
 from services.jobs.spec import AxisSpec, JobSpec, parse_spec
 from services.jobs.store import JobStore, json_safe
-from services.mcap_log import JobLog, read_log
+from services.mcap_log import JobLog, LogContents, read_log
 
 __all__ = [
     "AxisLink",
@@ -287,6 +287,21 @@ class JobManager:
         self._axis_locks: dict[tuple[str, str], threading.Lock] = {}
         self._listeners: list[Callable[[dict], None]] = []
         self._lock = threading.Lock()
+        self._read: tuple[Path, tuple[int, int], LogContents] | None = None
+
+    def _contents(self, path: Path) -> LogContents:
+        """``read_log(path)``, decoded once per version of the file: the dashboard asks for one
+        trace per click, and decoding a 500-experiment log takes seconds (measured 3.6 s)."""
+        st = path.stat()
+        key = (st.st_mtime_ns, st.st_size)
+        with self._lock:
+            hit = self._read
+        if hit is not None and hit[0] == path and hit[1] == key:
+            return hit[2]
+        contents = read_log(path)
+        with self._lock:
+            self._read = (path, key, contents)
+        return contents
 
     # ------------------------------------------------------------------ public API
     def create(self, spec: JobSpec | dict, job_id: str | None = None) -> str:
@@ -394,7 +409,7 @@ class JobManager:
         if not path.exists():
             return []
         out = []
-        for x in read_log(path).experiments:
+        for x in self._contents(path).experiments:
             out.append(
                 json_safe(
                     {
@@ -413,7 +428,7 @@ class JobManager:
         (N), ``segments`` (sample indices: start, end of motion, end of dwell)."""
         path = self.log_path(job_id)
         if path.exists():
-            for x in read_log(path).experiments:
+            for x in self._contents(path).experiments:
                 if x.request.experiment_id == experiment_id:
                     res = x.result
                     return json_safe(
@@ -731,11 +746,12 @@ class _Execution:
             self.cache.clear()
             self._checkpoint()
             result = self._run_on_axis(req, lambda: self.link.client.run_experiment(req))
-            names = None if theta is None else list(names or self.family.names)
-            index = self.log.write_experiment(
-                req, result, theta=theta, theta_names=names, metrics=self._metrics(result)
-            )
         settle = self._settling_s(result)
+        if not replayed:
+            names = None if theta is None else list(names or self.family.names)
+            self.log.write_experiment(
+                req, result, theta=theta, theta_names=names, metrics=self._metrics(result, settle)
+            )
         with self.job.cond:
             p = self.job.progress
             p["replayed" if replayed else "executed"] += 1
@@ -763,8 +779,9 @@ class _Execution:
             metrics.worst_settling_time(res.e, res.fs_hz, res.segments, self.spec.task.e_b_m)
         )
 
-    def _metrics(self, res: ExperimentResult) -> dict[str, float]:
-        out = {"worst_settling_time_s": self._settling_s(res)}
+    def _metrics(self, res: ExperimentResult, settle: float) -> dict[str, float]:
+        """The logged metrics of ``res``; ``settle`` its :meth:`_settling_s` (s)."""
+        out = {"worst_settling_time_s": settle}
         if res.e.size:
             out["max_abs_e_m"] = float(np.max(np.abs(res.e)))
         return out
