@@ -36,7 +36,6 @@ def measure(repetitions: int = 20, rounds: int = 25) -> dict:
     kernels from numba's cache (or compiles them, ~10 s, on a fresh install)."""
     stage = load_stage("wb-ref")
     t0 = time.perf_counter()
-    from sim_backend import kernels  # noqa: F401  (import triggers nothing; first call compiles)
 
     sig = build_task(forward_back(), stage.fs)
     run_motion(stage, pid_lowpass(stage), sig)

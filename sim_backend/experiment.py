@@ -82,13 +82,14 @@ def _run(
     plant = stage.kernel_plant
     nlp = stage.nonlinear_vector()
     if not nonlinear:
-        nlp[[0, 2, 3, 5, 6, 7]] = 0.0  # Coulomb, cable, ripple, cogging, stack-stiffness drift
-        nlp[1] = 1.0
+        k = kernels
+        nlp[[k.P_COULOMB, k.P_CABLE, k.P_CABLE3, k.P_RIPPLE, k.P_COGGING, k.P_STACK_K]] = 0.0
+        nlp[k.P_STRIBECK] = 1.0  # a harmless divisor once Coulomb friction is off
     if noise:
-        nz = gaussian_noise(seed, n, nlp[11])
+        nz = gaussian_noise(seed, n, nlp[kernels.P_NOISE])
     else:
         nz = np.zeros(n)
-        nlp[10] = 0.0  # ideal encoder: no quantisation either
+        nlp[kernels.P_QUANT] = 0.0  # ideal encoder: no quantisation either
     r, u_ff, y, e, u = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     status, ran = kernels.closed_loop(
         plant.vector, plant.at_rest(float(r1[0])), nlp, r1, ff1, packed.c_ff, w, nz,

@@ -15,8 +15,6 @@ import math
 import numpy as np
 from numba import njit
 
-_TWO_PI = 2.0 * math.pi
-_INV_TWO_PI = 1.0 / _TWO_PI
 #: |x| above which tanh(x) rounds to ±1 in double precision
 TANH_SATURATION = 19.1
 

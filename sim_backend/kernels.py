@@ -37,8 +37,10 @@ NL_NONE = 0
 NL_HIGS = 1
 NL_RESET = 2
 
-# indices into the packed nonlinear plant vector (Stage.nonlinear_vector)
-_FC, _VSTR, _KC, _KC3, _PITCH, _RIPPLE, _COG, _KT0, _KSLOPE, _FMAX, _QUANT = range(11)
+# indices into the packed nonlinear plant vector (Stage.nonlinear_vector), N_PLANT_PARAMS long
+(P_COULOMB, P_STRIBECK, P_CABLE, P_CABLE3, P_PITCH, P_RIPPLE, P_COGGING, P_STACK_K,
+ P_STACK_SLOPE, P_FORCE_LIMIT, P_QUANT, P_NOISE) = range(12)  # fmt: skip
+N_PLANT_PARAMS = 12
 
 
 @njit(cache=True, inline="always", fastmath=_FM)
@@ -150,11 +152,12 @@ def closed_loop(
     head = 0
     u_prev = 0.0
     u_cap = min(u_max, 1e300)
-    fc, kc, kc3 = nlp[_FC], nlp[_KC], nlp[_KC3]
-    inv_vstr = 1.0 / nlp[_VSTR]
-    k_pitch = 2.0 * np.pi / nlp[_PITCH]
-    ripple, cog, kt0, kslope = nlp[_RIPPLE], nlp[_COG], nlp[_KT0], nlp[_KSLOPE]
-    fmax, quant = nlp[_FMAX], nlp[_QUANT]
+    fc, kc, kc3 = nlp[P_COULOMB], nlp[P_CABLE], nlp[P_CABLE3]
+    inv_vstr = 1.0 / nlp[P_STRIBECK]
+    k_pitch = 2.0 * np.pi / nlp[P_PITCH]
+    ripple, cog = nlp[P_RIPPLE], nlp[P_COGGING]
+    kt0, kslope = nlp[P_STACK_K], nlp[P_STACK_SLOPE]
+    fmax, quant = nlp[P_FORCE_LIMIT], nlp[P_QUANT]
     inv_quant = 1.0 / quant if quant > 0.0 else 0.0
     o_x = XST_ROW
     for k in range(y_out.size):

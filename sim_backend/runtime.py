@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sim_backend import kernels
-from sim_backend.controller import ControllerDescription, Higs, Reset, validate
+from sim_backend.controller import ControllerDescription, Higs, Reset, identity_sos, validate
 from sim_backend.modal import KernelPlant
 
 
@@ -70,7 +70,7 @@ def _without_identity(sos: np.ndarray) -> np.ndarray:
 _NO_HIGS = np.zeros(2)
 _NO_RESET_MATRIX = np.zeros((1, 1))
 _NO_RESET_VECTOR = np.zeros(1)
-_NO_TRIGGER = np.array([_IDENTITY])
+_NO_TRIGGER = identity_sos()
 
 
 def pack(desc: ControllerDescription, fs: float) -> PackedController:
@@ -109,15 +109,14 @@ def run_controller(desc: ControllerDescription, e: np.ndarray, fs: float) -> np.
     if n == 0:
         return np.zeros(0)
     zero_plant = KernelPlant.zero()
-    nlp = np.zeros(12)
-    nlp[1] = nlp[4] = 1.0  # harmless divisors
-    nlp[9] = np.inf  # no saturation
+    nlp = np.zeros(kernels.N_PLANT_PARAMS)
+    nlp[kernels.P_STRIBECK] = nlp[kernels.P_PITCH] = 1.0  # harmless divisors
+    nlp[kernels.P_FORCE_LIMIT] = np.inf  # no saturation
     zeros = np.zeros(n)
-    no_ff = np.zeros((0, 6))
     u = np.empty(n)
     scratch = [np.empty(n) for _ in range(4)]
     status, ran = kernels.closed_loop(
-        zero_plant.vector, np.zeros(11), nlp, e, zeros, no_ff, np.zeros(0), zeros,
+        zero_plant.vector, np.zeros(11), nlp, e, zeros, _NO_SECTIONS, np.zeros(0), zeros,
         *packed.args(), 0, np.inf, np.inf, *scratch, u,
     )  # fmt: skip
     return u[:ran]

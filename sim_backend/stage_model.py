@@ -210,7 +210,7 @@ class Stage:
         return kernel_plant(*self.zoh)
 
     def nonlinear_vector(self) -> np.ndarray:
-        """Packed nonlinear-force parameters for the compiled loop (indices: kernels._FC ...);
+        """Packed nonlinear-force parameters for the compiled loop (indices: kernels.P_COULOMB ...);
         a fresh copy the caller may change."""
         return self._nonlinear_vector.copy()
 

@@ -135,7 +135,7 @@ def test_rejections_and_trips_are_answers_and_the_node_keeps_serving(client, loc
     )
     with pytest.raises(ExperimentTripped) as trip:
         client.run_experiment(MACHINE, "x", tight)
-    assert trip.value.result.trip_sample is not None and "e" in trip.value.result.reason
+    assert trip.value.result.trip_sample is not None and "|e|" in trip.value.result.reason
     res = client.run_experiment(MACHINE, "x", tight, raise_on_trip=False)
     assert res.status == "tripped"
     # recovered to the safe state, active again, and a normal experiment runs

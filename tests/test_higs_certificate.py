@@ -13,9 +13,6 @@ from optimizer.describing.higs_df import higs_df
 from optimizer.families.base import ControllerError
 from optimizer.families.higs import HigsFamily, HigsParts, HigsShapeFamily, LeadLagPiFamily
 from optimizer.feasibility.circle import (
-    CERTIFIED,
-    REJECTED,
-    UNCERTIFIED,
     CircleOptions,
     certify_family,
     higs_certificate,
@@ -267,14 +264,16 @@ def test_circle_value_equals_direct_formula_on_stage() -> None:
     plant = Frd(GRID, st.true_frf(GRID))
     fam = HigsFamily(FS)
     th = fam.from_unit(np.random.default_rng(3).random((20, 6)))
-    cert = certify_family(fam, th, plant)
     p = fam.linear_parts(th, GRID)
     g = p.pre * plant.response * p.post / (1 + plant.response * p.par)
     direct = np.min(1.0 + np.real(g), axis=1)
-    # the certified minimum subtracts the interpolation uncertainty: never above the raw value
+    # without the uncertainty allowances the certificate's minimum is the formula itself
+    exact = certify_family(fam, th, plant, CircleOptions(uncertainty_factor=0, variance_sigmas=0))
+    np.testing.assert_allclose(exact.circle_min, direct, rtol=1e-12, atol=1e-12)
+    # with them (the default) it subtracts the interpolation uncertainty
+    cert = certify_family(fam, th, plant)
     assert np.all(cert.circle_min <= direct + 1e-12)
-    assert np.all(cert.circle_min[cert.certified] > 0)
-    assert set(np.unique(cert.status)) <= {CERTIFIED, UNCERTIFIED, REJECTED}
+    assert np.any(cert.circle_min < direct - 1e-9)
 
 
 # ---------------------------------------------------------------------------- validation

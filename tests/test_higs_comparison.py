@@ -7,7 +7,7 @@ import pytest
 
 from optimizer import metrics
 from optimizer.families.higs import HigsFamily, LeadLagPiFamily
-from optimizer.feasibility.checkers import higs_checker, lti_checker
+from optimizer.feasibility.checkers import lti_checker
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.higs_comparison import HigsComparisonConfig, Trace, fba_baselines, plot
@@ -63,10 +63,5 @@ def test_fba_baselines_are_feasible_on_their_frf() -> None:
     assert lti_checker(spec)(plant, fam, th[None]).feasible[0]
     fam, th = out["FBA-HIGS"]
     assert isinstance(fam, HigsFamily) and not fam.lifting
-    # feasible on its describing function; the certificate says nothing of that choice
+    # feasible on its describing function (the certificate plays no part in that choice)
     assert lti_checker(spec)(plant, fam, th[None]).feasible[0]
-    assert higs_checker(None)(plant, fam, th[None]).status[0] in {
-        "certified",
-        "uncertified",
-        "rejected",
-    }

@@ -42,5 +42,5 @@ def test_seeded_scaled_and_sized():
     assert not np.array_equal(a, gaussian_noise(4, 1000, 2e-9))
     np.testing.assert_allclose(gaussian_noise(3, 1000, 1.0) * 2e-9, a, rtol=1e-15)
     assert gaussian_noise(-1, 5, 1.0).shape == (5,) and gaussian_noise(0, 0, 1.0).size == 0
-    with pytest.raises(ValueError, match="n"):
+    with pytest.raises(ValueError, match="^n:"):
         gaussian_noise(0, -1, 1.0)

@@ -83,9 +83,10 @@ def test_beats_loop_shaping_within_a_small_budget(setup):
     t_ls = ls_tuner.measure(ls.theta).settling_time_s
     assert np.isfinite(t_ls)
     assert res.settling_time_s < t_ls
-    # the reported settling time is the worst case of the best measured trace
+    # the reported settling time is the smallest worst case over everything measured
     best = tuner.measured[tuner.key(res.theta)]
     assert best.settling_time_s == res.settling_time_s
+    assert res.settling_time_s == min(m.settling_time_s for m in tuner.measured.values())
     assert res.history and res.history[0]["tau"] == tuner.tau_hi
 
 

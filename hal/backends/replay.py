@@ -25,7 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -63,41 +63,33 @@ def _digest(body: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def request_key(req: ExperimentRequest, hard: HardLimits) -> str:
-    """Canonical key (sha256 hex) of an experiment request; see the module docstring."""
+def request_key(req: ExperimentRequest | FrfRequest, hard: HardLimits) -> str:
+    """Canonical key (sha256 hex) of an experiment or FRF request; see the module docstring."""
     limits = safety.clip_limits(req.limits, hard)
     body = req.model_dump(mode="python", exclude=_KEY_EXCLUDE)
     body["limits"] = limits.model_dump(mode="python")
     return _digest(body)
 
 
-def frf_key(req: FrfRequest, hard: HardLimits) -> str:
-    """Canonical key (sha256 hex) of an FRF request, built as :func:`request_key`."""
-    limits = safety.clip_limits(req.limits, hard)
-    body = req.model_dump(mode="python", exclude=_KEY_EXCLUDE)
-    body["limits"] = limits.model_dump(mode="python")
-    return _digest(body)
+#: an FRF request is keyed exactly as an experiment request
+frf_key = request_key
+
+R = TypeVar("R", ExperimentResult, FrfResult)
 
 
 def experiment_table(
-    pairs: Iterable[tuple[ExperimentRequest, ExperimentResult]], hard: HardLimits
-) -> dict[str, ExperimentResult]:
+    pairs: Iterable[tuple[ExperimentRequest | FrfRequest, R]], hard: HardLimits
+) -> dict[str, R]:
     """Key -> result for logged (request, result) pairs; the first of equal requests wins
     (a deterministic axis gives them the same trace; a noisy real one: the earliest is kept)."""
-    table: dict[str, ExperimentResult] = {}
+    table: dict[str, R] = {}
     for req, res in pairs:
         table.setdefault(request_key(req, hard), res)
     return table
 
 
-def frf_table(
-    pairs: Iterable[tuple[FrfRequest, FrfResult]], hard: HardLimits
-) -> dict[str, FrfResult]:
-    """Key -> FRF result for logged (measurement request, result) pairs; the first wins."""
-    table: dict[str, FrfResult] = {}
-    for req, res in pairs:
-        table.setdefault(frf_key(req, hard), res)
-    return table
+#: the FRF table is built as the experiment table
+frf_table = experiment_table
 
 
 def _captured(res: ExperimentResult) -> set[str]:
@@ -138,7 +130,8 @@ class ReplayAxis(Axis):
         logged = self._experiments.get(request_key(req, self._info.hard_limits))
         if logged is None:
             return self._miss(ExperimentResult, req.experiment_id, "request", NOT_IN_LOG)
-        missing = [c for c in req.channels if c not in _captured(logged)]
+        captured = _captured(logged)
+        missing = [c for c in req.channels if c not in captured]
         if missing:
             reason = f"{', '.join(missing)} {NOT_IN_LOG}"
             return self._miss(ExperimentResult, req.experiment_id, "channels", reason)

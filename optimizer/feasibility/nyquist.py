@@ -97,7 +97,6 @@ class NyquistResult:
     stable: decided and ``Z == 0``. decided: no 'undecidable' / end-condition failure.
     encirclements: net clockwise encirclements ``N`` of ``-1`` (valid where decided).
     closed_loop_unstable: ``Z = N + P`` (valid where decided). reason: :class:`Reason` codes.
-    s_peak: ``max |1 / (1 + L)|`` over the linearly interpolated curve (``inf`` through ``-1``).
     """
 
     stable: np.ndarray
@@ -105,7 +104,6 @@ class NyquistResult:
     encirclements: np.ndarray
     closed_loop_unstable: np.ndarray
     reason: np.ndarray
-    s_peak: np.ndarray
 
     def describe(self, i: int) -> str:
         """Short human-readable verdict of candidate ``i``."""
@@ -235,7 +233,6 @@ def nyquist_test(
     unc = opt.uncertainty_factor * interpolation_uncertainty(L) + opt.min_distance
     # systematic errors of a measured FRF (friction, position dependence) are not in its
     # variance: treat them as a multiplicative uncertainty, so 'stable' needs |T| < 1 / rel
-    mag = np.abs(L)
     unc = unc + opt.relative_uncertainty * np.maximum(mag[:, 1:], mag[:, :-1])
     if loop.variance is not None:
         var = np.atleast_2d(np.broadcast_to(loop.variance, loop.response.shape))
@@ -264,15 +261,10 @@ def nyquist_test(
     decided = reason == Reason.STABLE
     unstable = decided & (z != 0)
     reason[unstable] = Reason.UNSTABLE
-    with np.errstate(divide="ignore"):
-        s_peak = np.where(
-            finite, 1.0 / np.min(np.where(np.isfinite(dist), dist, 0.0), axis=1), np.inf
-        )
     return NyquistResult(
         stable=decided & (z == 0),
         decided=decided,
         encirclements=encircle_cw,
         closed_loop_unstable=z,
         reason=reason,
-        s_peak=s_peak,
     )

@@ -77,6 +77,6 @@ def validate_family(
     t = family.validate_theta(theta)
     c = family.frequency_response(t, plant.frequencies_hz)
     report = check_lti(plant, c, spec, family.integrators)
-    judged = report.nyquist.stable & report.feasible
+    judged = report.feasible  # starts from the Nyquist verdict (check_lti)
     truly = np.array([bool(truth(family.to_description(row))) for row in t])
     return confusion_matrix(judged, truly), judged, truly
