@@ -118,16 +118,16 @@ class HigsComparisonConfig:
     linear_esc: bool = True
     certificate_only_variant: bool = True
     higs_tuning_bound_ratio: float = HIGS_TUNING_BOUND_RATIO
+    linear_tuning_bound_ratio: float = 1.0
     wide_lower: tuple[float, ...] = tuple(SHAPE_HIGS_LOWER)
     wide_upper: tuple[float, ...] = tuple(SHAPE_HIGS_UPPER)
 
     def __post_init__(self) -> None:
         if self.repetitions < 1:
             raise ValueError(f"repetitions: must be >= 1, got {self.repetitions}")
-        if not (0 < self.higs_tuning_bound_ratio <= 1):
-            raise ValueError(
-                f"higs_tuning_bound_ratio: must be in (0, 1], got {self.higs_tuning_bound_ratio}"
-            )
+        for name in ("higs_tuning_bound_ratio", "linear_tuning_bound_ratio"):
+            if not (0 < getattr(self, name) <= 1):
+                raise ValueError(f"{name}: must be in (0, 1], got {getattr(self, name)}")
         lo, hi, n = self.bound_ratios
         if not (0 < lo < hi and n >= 2):
             raise ValueError(f"bound_ratios: need 0 < lo < hi and n >= 2, got {self.bound_ratios}")
@@ -303,7 +303,10 @@ def run_higs_comparison(
         pid_fam = search_family(plant, fs, mass, t)
         lin_tuner = SettlingTuner(
             client, pid_fam, plant, traj, t.spec,
-            _tuner_config(cfg, ff, cfg.linear_max_experiments, f"{job}-esc-linear"),
+            _tuner_config(
+                cfg, ff, cfg.linear_max_experiments, f"{job}-esc-linear",
+                cfg.linear_tuning_bound_ratio,
+            ),
         )  # fmt: skip
         lin_res = lin_tuner.run()
         if lin_res.theta is not None:
@@ -356,6 +359,7 @@ def run_higs_comparison(
         "dwell_ms": ms(t.dwell_s), "validation_dwell_ms": ms(t.validation_dwell_s),
         "df_robustness": cfg.df_robustness, "plant_uncertainty": cfg.plant_uncertainty,
         "parallel_lag": cfg.parallel_lag, "higs_tuning_bound_ratio": cfg.higs_tuning_bound_ratio,
+        "linear_tuning_bound_ratio": cfg.linear_tuning_bound_ratio,
         "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     return row, traces
@@ -492,6 +496,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="skip the certificate-only ESC-HIGS run (ESC-HIGS-cert)")  # fmt: skip
     ap.add_argument("--higs-tuning-bound-ratio", type=float, default=HIGS_TUNING_BOUND_RATIO,
                     help="the ESC-HIGS runs tune for this x e_b (validation: e_b)")  # fmt: skip
+    ap.add_argument("--linear-tuning-bound-ratio", type=float, default=1.0,
+                    help="the ESC-linear run tunes for this x e_b (validation: e_b)")  # fmt: skip
     args = ap.parse_args(argv)
     cfg = HigsComparisonConfig(
         task=HeadlineConfig(seed=args.seed),
@@ -505,6 +511,7 @@ def main(argv: list[str] | None = None) -> None:
         linear_esc=not args.no_linear_esc,
         certificate_only_variant=not args.no_cert_variant,
         higs_tuning_bound_ratio=args.higs_tuning_bound_ratio,
+        linear_tuning_bound_ratio=args.linear_tuning_bound_ratio,
     )
     axis = SimAxis(args.machine)
     axis.configure()
