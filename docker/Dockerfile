@@ -8,7 +8,7 @@ COPY sim_backend sim_backend
 COPY services services
 RUN pip install --no-cache-dir . \
     # compile the numba kernels once at build time; the cache lives next to the package
-    && python -c "from sim_backend.bench import measure; measure(repetitions=1, rounds=1)"
+    && python -c "from services.bench.sim import measure; measure(repetitions=1, rounds=1)"
 ENV PYTHONUNBUFFERED=1
 ENTRYPOINT ["settle"]
 CMD ["--help"]

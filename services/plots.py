@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 
 from optimizer import metrics  # noqa: E402
 from optimizer.families.pid import PidFamily
-from optimizer.headline import WIDE_LOWER, WIDE_UPPER  # noqa: E402
+from optimizer.studies.headline import WIDE_LOWER, WIDE_UPPER  # noqa: E402
 from services.mcap_log import LogContents, read_log  # noqa: E402
 
 __all__ = ["write_plots", "plot_errors", "plot_tuning", "plot_loop"]

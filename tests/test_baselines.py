@@ -17,8 +17,14 @@ from optimizer.families.base import ControllerError
 from optimizer.families.pid import PidFamily, pid_continuous, textbook_theta
 from optimizer.feasibility.robustness import check_lti
 from optimizer.frf_data import Frd
-from optimizer.headline import WIDE_LOWER, WIDE_UPPER, HeadlineConfig, forward_back, measure_plant
 from optimizer.settling_tuner import SettlingTuner, TunerConfig, estimate_search_box
+from optimizer.studies.headline import (
+    WIDE_LOWER,
+    WIDE_UPPER,
+    HeadlineConfig,
+    forward_back,
+    measure_plant,
+)
 
 
 @pytest.fixture(scope="module")

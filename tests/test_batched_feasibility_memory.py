@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from optimizer.baselines.fba import _score
-from optimizer.bench_optimizer import bench_plant
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.robustness import FeasibilitySpec
-from optimizer.headline import WIDE_LOWER, WIDE_UPPER
 from optimizer.settling_tuner import estimate_search_box
+from optimizer.studies.headline import WIDE_LOWER, WIDE_UPPER
+from services.bench.optimizer import bench_plant
 
 N = 2048
 

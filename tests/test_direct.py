@@ -15,12 +15,12 @@ from optimizer.direct import (
     STOP_TARGET,
     ModifiedDirect,
 )
-from optimizer.direct_comparison import (
+from optimizer.studies.direct_comparison import (
     compare_with_scipy,
     format_table,
     measure_overhead_us_per_eval,
 )
-from optimizer.test_functions import STANDARD_FUNCTIONS, branin
+from optimizer.studies.test_functions import STANDARD_FUNCTIONS, branin
 
 REL_TOL = 1e-4
 

@@ -13,8 +13,8 @@ from optimizer.feasibility.checkers import Verdicts, higs_checker, lti_checker
 from optimizer.feasibility.circle import CERTIFIED, certify_family
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
 from optimizer.frf_data import Frd
-from optimizer.headline import HeadlineConfig, forward_back
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig
+from optimizer.studies.headline import HeadlineConfig, forward_back
 
 FS = 10_000.0
 GRID = np.geomspace(2.0, 4000.0, 400)

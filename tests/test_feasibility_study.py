@@ -1,6 +1,6 @@
 """The FRF check on FRFs measured like a tuning job does (noise, friction), 2000 candidates."""
 
-from services.feasibility_study import run
+from optimizer.studies.feasibility_study import run
 
 
 def test_no_unstable_loop_judged_stable_on_measured_frfs():

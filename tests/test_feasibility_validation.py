@@ -14,8 +14,12 @@ from hal.backends.sim import to_description
 from hal.frf import design_multisine, estimate_frf
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.robustness import FeasibilitySpec
-from optimizer.feasibility.validation import ConfusionMatrix, confusion_matrix, validate_family
 from optimizer.frf_data import Frd
+from optimizer.studies.feasibility_validation import (
+    ConfusionMatrix,
+    confusion_matrix,
+    validate_family,
+)
 from sim_backend.controller import ControllerDescription
 from sim_backend.experiment import run_injection
 from sim_backend.stage_model import load_stage

@@ -13,8 +13,8 @@ from hal.backends import identification
 from hal.backends.driver import AxisDriver, DriverAxis
 from hal.backends.sim import SimAxis, from_description, to_description
 from hal.backends.sim_driver import SimDriver
-from hal.bench_roundtrip import pid_lowpass, reference_request
 from hal.messages import FrfRequest, MoveMsg, TrajectoryMsg
+from services.bench.hal_roundtrip import pid_lowpass, reference_request
 from sim_backend import experiment as sim_exp
 from sim_backend.controller import gfore
 from sim_backend.trajectory import build_task, forward_back

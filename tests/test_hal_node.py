@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 
 from hal import keys
 from hal.backends.sim import SimAxis
-from hal.bench_roundtrip import free_port, pid_lowpass, reference_request, spawn_node
 from hal.client import (
     AxisLost,
     AxisNotFound,
@@ -36,6 +35,7 @@ from hal.messages import (
     decode,
     encode,
 )
+from services.bench.hal_roundtrip import free_port, pid_lowpass, reference_request, spawn_node
 
 MACHINE = "wb-002"
 CHANNELS = ("r", "y", "e", "u", "u_ff")

@@ -17,13 +17,13 @@ from optimizer.feasibility.circle import (
     certify_family,
     higs_certificate,
 )
-from optimizer.feasibility.higs_validation import (
+from optimizer.feasibility.nyquist import Reason
+from optimizer.frf_data import Frd
+from optimizer.studies.higs_validation import (
     decays,
     sample_until_certified,
     validate_certificate,
 )
-from optimizer.feasibility.nyquist import Reason
-from optimizer.frf_data import Frd
 from sim_backend.controller import validate
 from sim_backend.experiment import SafetyLimits, run_injection, run_motion
 from sim_backend.stage_model import load_stage

@@ -10,7 +10,7 @@ from optimizer.families.higs import HigsFamily, LeadLagPiFamily
 from optimizer.feasibility.checkers import lti_checker
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.higs_comparison import HigsComparisonConfig, Trace, fba_baselines, plot
+from optimizer.studies.higs_comparison import HigsComparisonConfig, Trace, fba_baselines, plot
 from sim_backend.stage_model import load_stage
 
 FS = 10_000.0

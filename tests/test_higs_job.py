@@ -10,9 +10,10 @@ from optimizer.feasibility.checkers import higs_checker
 from optimizer.feasibility.circle import CERTIFIED, REJECTED, UNCERTIFIED, CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.higs_comparison import higs_family
+from optimizer.studies.higs_comparison import higs_family
 from services.embedded import EmbeddedAxis
-from services.jobs.runner import HalConnector, JobManager
+from services.jobs.connectors import HalConnector
+from services.jobs.manager import JobManager
 from services.jobs.spec import SpecError, parse_spec
 from services.mcap_log import read_log
 from services.replay import summarise_contents

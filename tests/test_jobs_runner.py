@@ -20,9 +20,11 @@ import pytest
 
 from optimizer import metrics
 from optimizer.experiment_client import HalAxisClient
-from optimizer.headline import HeadlineConfig, measure_plant
+from optimizer.studies.headline import HeadlineConfig, measure_plant
 from services.embedded import EmbeddedAxis
-from services.jobs.runner import HalConnector, JobConflict, JobManager
+from services.jobs.connectors import HalConnector
+from services.jobs.errors import JobConflict
+from services.jobs.manager import JobManager
 from services.mcap_log import read_log
 from tests.process_helpers import executions, until
 
@@ -204,7 +206,7 @@ def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
     """A changed pipeline (here: other trip limits under the same experiment ids) must not
     pin logged results on controllers that never ran: the resume fails, runs nothing on the
     axis and leaves the log as it was."""
-    from services.jobs import runner
+    from services.jobs import manager
 
     node = EmbeddedAxis(MACHINE, pace=1.0).start()
     mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
@@ -216,7 +218,7 @@ def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
         logged = [x.request.experiment_id for x in read_log(mgr.log_path(job_id)).experiments]
         node.stop()
         node = EmbeddedAxis(MACHINE, port=node.port, pace=1.0).start()
-        parse = runner.parse_spec
+        parse = manager.parse_spec
 
         def changed(spec):
             s = parse(spec)
@@ -224,7 +226,7 @@ def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
                 update={"limits": s.limits.model_copy(update={"max_abs_u_n": 250.0})}
             )
 
-        monkeypatch.setattr(runner, "parse_spec", changed)
+        monkeypatch.setattr(manager, "parse_spec", changed)
         before = executions(node)
         mgr.resume(job_id)
         assert mgr.wait(job_id, 60) == "failed"

@@ -19,12 +19,13 @@ import pytest
 
 from hal.backends.replay import NOT_IN_LOG, ReplayAxis, experiment_table
 from hal.backends.sim import SimAxis
-from hal.bench_roundtrip import free_port
 from hal.client import ExperimentRejected, HalClient
 from optimizer import metrics
 from optimizer.experiment_client import AxisClient
 from services import cli
-from services.jobs.runner import HalConnector, JobManager, LocalConnector
+from services.bench.hal_roundtrip import free_port
+from services.jobs.connectors import HalConnector, LocalConnector
+from services.jobs.manager import JobManager
 from services.mcap_log import JobLog, read_log
 from services.replay_axis import replay_axis, replay_info
 

@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from optimizer.experiment_client import HalAxisClient
-from optimizer.headline import HeadlineConfig, measure_plant
+from optimizer.studies.headline import HeadlineConfig, measure_plant
 from services.embedded import EmbeddedAxis
-from services.jobs.runner import HalConnector, JobManager
+from services.jobs.connectors import HalConnector
+from services.jobs.manager import JobManager
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
 from tests.process_helpers import executions, until

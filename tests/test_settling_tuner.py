@@ -18,7 +18,8 @@ from optimizer.experiment_client import (
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.robustness import check_lti
 from optimizer.frf_data import Frd
-from optimizer.headline import (
+from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig, estimate_search_box
+from optimizer.studies.headline import (
     WIDE_LOWER,
     WIDE_UPPER,
     HeadlineConfig,
@@ -26,7 +27,6 @@ from optimizer.headline import (
     forward_back,
     measure_plant,
 )
-from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig, estimate_search_box
 from tests.recording_client import Recorder
 
 

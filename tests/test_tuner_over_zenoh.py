@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 
 from hal.backends.sim import SimAxis
-from hal.bench_roundtrip import free_port, spawn_node
 from hal.client import HalClient
 from optimizer.experiment_client import AxisClient, ExperimentClient, HalAxisClient
-from optimizer.headline import (
+from optimizer.settling_tuner import SettlingTuner, TunerConfig
+from optimizer.studies.headline import (
     HeadlineConfig,
     estimate_mass,
     forward_back,
     measure_plant,
     search_family,
 )
-from optimizer.settling_tuner import SettlingTuner, TunerConfig
+from services.bench.hal_roundtrip import free_port, spawn_node
 from tests.recording_client import Recorder
 
 MACHINE = "wb-ref"

@@ -74,7 +74,7 @@ class NyquistOptions:
     relative_uncertainty: multiplicative error assumed on top of the variance. On the simulated
     population a measured FRF (friction on) judged one loop with ``|T|`` = 30 dB stable that the
     true model makes unstable; 0.1 (``|T| < 20 dB`` for a verdict) removed it
-    (``python -m services.feasibility_study``).
+    (``python -m optimizer.studies.feasibility_study``).
     """
 
     max_phase_step_deg: float = 60.0

@@ -32,7 +32,7 @@ STATIC_DIR = Path(__file__).with_name("static")
 def open_job_manager(settings: ApiSettings, hal: HalClient):
     """The job manager over ``hal`` with its store and logs under ``settings.runs_dir``."""
     from services.api.connector import SharedHalConnector
-    from services.jobs.runner import JobManager
+    from services.jobs.manager import JobManager
 
     connector = SharedHalConnector(hal, timeout_s=settings.hal_timeout_s)
     return JobManager(runs_dir=settings.runs_dir, connector=connector)

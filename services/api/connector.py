@@ -1,6 +1,6 @@
 """Axis links for the job runner over the service's one Zenoh session.
 
-The runner's own :class:`services.jobs.runner.HalConnector` opens a session per endpoint; the
+The runner's own :class:`services.jobs.connectors.HalConnector` opens a session per endpoint; the
 service already holds one (opened and closed by the app's lifespan), so its jobs share it. A
 spec's ``axis.endpoint`` is therefore not used here: the service talks to the axes its session
 reaches (``settle serve --endpoint ...``).
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from hal.client import HalClient
 from optimizer.experiment_client import HalAxisClient
-from services.jobs.runner import AxisLink
+from services.jobs.connectors import AxisLink
 from services.jobs.spec import AxisSpec
 
 

@@ -18,7 +18,8 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from services.api.models import ExperimentOut, JobCreated, JobOut, TraceOut
 from services.api.routes_axes import require_alive
 from services.api.state import State
-from services.jobs.runner import FINAL_STATES, JobConflict, JobNotFound
+from services.jobs.errors import JobConflict, JobNotFound
+from services.jobs.manager import FINAL_STATES
 from services.jobs.spec import JobSpec
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])

@@ -15,7 +15,7 @@ from services.api.settings import ApiSettings
 
 @dataclass
 class ServiceState:
-    """``jobs`` is the :class:`services.jobs.runner.JobManager` of this process."""
+    """``jobs`` is the :class:`services.jobs.manager.JobManager` of this process."""
 
     settings: ApiSettings
     hal: HalClient

@@ -20,18 +20,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _section(name: str) -> dict:
     if name == "sim":
-        from sim_backend.bench import measure
+        from services.bench.sim import measure
 
         return measure()
     if name == "hal":
-        from hal.bench_roundtrip import measure
+        from services.bench.hal_roundtrip import measure
 
         return measure()
     if name == "service":
-        from services.bench_service import measure
+        from services.bench.service import measure
 
         return measure()
-    from optimizer.bench_optimizer import measure
+    from services.bench.optimizer import measure
 
     return measure()
 

@@ -47,7 +47,8 @@ def _main(args: argparse.Namespace) -> int:
 
     from services.cli import UserError
     from services.commands.run import format_table, run_job
-    from services.jobs.runner import HalConnector, JobManager
+    from services.jobs.connectors import HalConnector
+    from services.jobs.manager import JobManager
     from services.jobs.spec import AxisSpec, BudgetSpec, ControllerSpec, JobSpec, format_errors
 
     t0 = time.perf_counter()

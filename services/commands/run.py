@@ -61,7 +61,7 @@ def run_job(
 ) -> tuple[str, dict[str, Any]]:
     """Create (or resume) a job on ``mgr``, show progress until it is final; (job_id, record)."""
     from services.cli import UserError
-    from services.jobs.runner import JobConflict, JobNotFound
+    from services.jobs.errors import JobConflict, JobNotFound
     from services.jobs.spec import SpecError
     from services.progress import Progress
 
@@ -96,7 +96,8 @@ def run_job(
 
 def _main(args: argparse.Namespace) -> int:
     from services.cli import UserError
-    from services.jobs.runner import HalConnector, JobManager
+    from services.jobs.connectors import HalConnector
+    from services.jobs.manager import JobManager
     from services.jobs.spec import SpecError, load_spec
 
     if bool(args.spec) == bool(args.resume):

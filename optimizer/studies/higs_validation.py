@@ -11,9 +11,9 @@ trace criterion such a callable can use.
 
 Bench (full sample, simulated axes through the HAL, nonlinear plant, no noise)::
 
-    .venv/bin/python -m optimizer.feasibility.higs_validation --certified 500 \
+    .venv/bin/python -m optimizer.studies.higs_validation --certified 500 \
         --machines wb-001 wb-002                      # seed 001's family
-    .venv/bin/python -m optimizer.feasibility.higs_validation --certified 500 \
+    .venv/bin/python -m optimizer.studies.higs_validation --certified 500 \
         --machines wb-001 wb-002 --parallel-lag --dwell 30   # the job default's family
 
 It judges stability, not the drive: the force limit is raised to ``--max-force`` so that a

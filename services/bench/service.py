@@ -16,7 +16,7 @@ baseline, ESC, validation):
   from its log after the first one died (``os._exit``, as kill -9) with 5000 experiments
   logged: the resumed job replays them from memory, so this one holds their traces.
 
-``python -m services.bench_service --child N DWELL_S|default PACE`` is one such process: it runs
+``python -m services.bench.service --child N DWELL_S|default PACE`` is one such process: it runs
 one job and prints ``{"experiments", "tuning_experiments", "wall_s", "logging_s",
 "peak_rss_mb"}`` as one JSON line. ``--die-after N KILL_AT DWELL_S RUNS_DIR`` and
 ``--resume RUNS_DIR`` are the two processes of the resume figure.
@@ -51,8 +51,9 @@ def run_job_once(
     (s) and this process's peak RSS (MB). ``dwell_s`` None = the spec's default window;
     ``pace`` the node's sim time scale (1.0 = real time, as a machine; 0 = flat out)."""
     from services.embedded import EmbeddedAxis
-    from services.jobs import runner
-    from services.jobs.runner import HalConnector, JobManager
+    from services.jobs import manager
+    from services.jobs.connectors import HalConnector
+    from services.jobs.manager import JobManager
     from services.mcap_log import JobLog
 
     logs: list[JobLog] = []
@@ -63,7 +64,7 @@ def run_job_once(
             super().__init__(*args, **kwargs)
             logs.append(self)
 
-    runner.JobLog = _CountedLog  # this process runs only the bench job
+    manager.JobLog = _CountedLog  # this process runs only the bench job
 
     spec = _bench_spec(max_experiments, dwell_s, machine)
     with tempfile.TemporaryDirectory() as runs, EmbeddedAxis(machine, pace=pace) as node:
@@ -112,7 +113,8 @@ def die_after(
     """Run a job in ``runs_dir`` and end this process without any clean-up (``os._exit``, as a
     kill -9) once ``kill_at`` experiments ran; the log stays as the crash left it."""
     from services.embedded import EmbeddedAxis
-    from services.jobs.runner import HalConnector, JobManager
+    from services.jobs.connectors import HalConnector
+    from services.jobs.manager import JobManager
 
     with EmbeddedAxis(machine) as node:
         mgr = JobManager(runs_dir, HalConnector(endpoint=node.endpoint))
@@ -128,7 +130,8 @@ def die_after(
 def resume_once(runs_dir: str, machine: str = "wb-ref") -> dict:
     """Resume the one job logged in ``runs_dir`` to the end; counts, wall time, peak RSS."""
     from services.embedded import EmbeddedAxis
-    from services.jobs.runner import HalConnector, JobManager
+    from services.jobs.connectors import HalConnector
+    from services.jobs.manager import JobManager
 
     (log,) = Path(runs_dir).glob("*/job.mcap")
     with EmbeddedAxis(machine) as node:
@@ -145,7 +148,7 @@ def resume_once(runs_dir: str, machine: str = "wb-ref") -> dict:
 def _run_child(*args: str, expect_exit: int = 0) -> str:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
-    cmd = [sys.executable, "-m", "services.bench_service", *args]
+    cmd = [sys.executable, "-m", "services.bench.service", *args]
     proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != expect_exit:
         raise RuntimeError(f"bench child failed ({proc.returncode}): {proc.stderr[-2000:]}")

@@ -1,11 +1,11 @@
 """The HIGS comparison of seed 001 (issue 6): ESC-HIGS vs FBA-linear vs FBA-HIGS on one machine.
 
 Through an :class:`~optimizer.experiment_client.ExperimentClient`, on the headline's task
-(forward and back, :func:`optimizer.headline.forward_back`) with ``repetitions`` repetitions per
+(forward and back, :func:`optimizer.studies.headline.forward_back`) with ``repetitions`` repetitions per
 experiment and measurement noise:
 
-1. plant FRF and moving mass as in the headline (:func:`~optimizer.headline.measure_plant`,
-   :func:`~optimizer.headline.estimate_mass`); every controller gets acceleration feedforward
+1. plant FRF and moving mass as in the headline (:func:`~optimizer.studies.headline.measure_plant`,
+   :func:`~optimizer.studies.headline.estimate_mass`); every controller gets acceleration feedforward
    ``a3 = m``;
 2. FBA-linear: :func:`~optimizer.baselines.fba.fba_tune` on
    :class:`~optimizer.families.higs.LeadLagPiFamily`; FBA-HIGS: the same on
@@ -22,7 +22,7 @@ experiment and measurement noise:
    on the measured plant alone (seed 001: stability, no robustness requirement).
    ``df_robustness`` adds the former requirement, the 6 dB modulus margin on the
    describing-function loop (an approximation, not a guarantee; it cost ~45 %, see README);
-4. ESC-linear: the headline's ESC PID (:func:`~optimizer.headline.search_family`) tuned on the
+4. ESC-linear: the headline's ESC PID (:func:`~optimizer.studies.headline.search_family`) tuned on the
    same task, the reference the HIGS controller must beat;
 5. one validation experiment per controller in the ``validation_dwell_s`` window (same seed):
    worst-case settling time over both directions and all repetitions, per direction, and as a
@@ -30,7 +30,7 @@ experiment and measurement noise:
 
 Command (in-process simulated axis; table, JSON and plots)::
 
-    python -m optimizer.higs_comparison --machine wb-ref --out runs/higs
+    python -m optimizer.studies.higs_comparison --machine wb-ref --out runs/higs
 """
 
 from __future__ import annotations
@@ -63,13 +63,13 @@ from optimizer.feasibility.checkers import Checker, higs_checker
 from optimizer.feasibility.circle import CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.headline import (
+from optimizer.settling_tuner import SettlingTuner, TunerConfig, estimate_search_box
+from optimizer.studies.headline import (
     HeadlineConfig,
     search_family,
     setup_task,
     validation_request,
 )
-from optimizer.settling_tuner import SettlingTuner, TunerConfig, estimate_search_box
 
 __all__ = [
     "HigsComparisonConfig",

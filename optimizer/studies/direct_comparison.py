@@ -16,7 +16,7 @@ import numpy as np
 from scipy.optimize import direct as scipy_direct
 
 from optimizer.direct import ModifiedDirect
-from optimizer.test_functions import STANDARD_FUNCTIONS, TestFunction
+from optimizer.studies.test_functions import STANDARD_FUNCTIONS, TestFunction
 
 __all__ = ["compare_with_scipy", "format_table", "measure_overhead_us_per_eval"]
 

@@ -5,7 +5,7 @@ stage under a PID + low-pass at 100 Hz crossover. ``measure()`` spawns ``python 
 a free loopback port, runs ``n`` experiments (distinct ids) through :class:`hal.client.HalClient`,
 and the same ``n`` on a :class:`~hal.backends.sim.SimAxis` in this process.
 
-``python -m hal.bench_roundtrip`` prints the result as JSON.
+``python -m services.bench.hal_roundtrip`` prints the result as JSON.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ Per machine, through an :class:`~optimizer.experiment_client.ExperimentClient`:
 
 Command (in-process sim axes)::
 
-    python -m optimizer.headline --machines wb-ref wb-001 wb-002 wb-003 --max-experiments 1500
+    python -m optimizer.studies.headline --machines wb-ref wb-001 wb-002 wb-003 --max-experiments 1500
 """
 
 from __future__ import annotations

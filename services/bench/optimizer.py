@@ -4,7 +4,7 @@
 x = PID + low-pass candidates checked per second (Nyquist + modulus margin, vectorised batch of
 ``batch`` candidates) on an analytic ~400-point log FRF 5 Hz..4 kHz of a 1.5 kg mass with a
 one-sample delay and a 1 kHz mode; y from
-:func:`optimizer.direct_comparison.measure_overhead_us_per_eval`.
+:func:`optimizer.studies.direct_comparison.measure_overhead_us_per_eval`.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import time
 
 import numpy as np
 
-from optimizer.direct_comparison import measure_overhead_us_per_eval
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
 from optimizer.frf_data import Frd
+from optimizer.studies.direct_comparison import measure_overhead_us_per_eval
 
 __all__ = ["measure", "bench_plant"]
 

@@ -1,0 +1,1 @@
+"""The `settle bench` figures: simulator, HAL round trip, optimizer and service benchmarks."""
