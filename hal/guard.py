@@ -15,7 +15,7 @@ from typing import Literal
 
 from hal import safety
 from hal.axis import Axis, LifecycleState
-from hal.messages import ExperimentRequest, ExperimentResult, FrfRequest, FrfResult
+from hal.messages import ExperimentRequest, ExperimentResult, FrfRequest, FrfResult, Rejected
 
 Kind = Literal["experiment", "frf"]
 
@@ -91,11 +91,10 @@ class AxisGuard:
                 safety.check_experiment(req, info, limits)
             else:
                 safety.check_frf(req, info, limits)
-        except safety.Rejected as exc:
-            return result_type(
-                experiment_id=req.experiment_id, status="rejected", field=exc.field,
-                reason=exc.reason, meta={"node_s": time.perf_counter() - t0},
-            )  # fmt: skip
+        except Rejected as exc:
+            return exc.as_result(
+                result_type, req.experiment_id, {"node_s": time.perf_counter() - t0}
+            )
         req = req.model_copy(update={"limits": limits})
         self.executions += 1
         budget_s = limits.max_duration_s + self.watchdog_margin_s

@@ -21,17 +21,9 @@ from hal.messages import (
     ExperimentResult,
     FrfRequest,
     HardLimits,
+    Rejected,
     SafetyLimits,
 )
-
-
-class Rejected(ValueError):
-    """A request the axis cannot execute; ``field`` names the offending part."""
-
-    def __init__(self, field: str, reason: str) -> None:
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
 
 
 def clip_limits(requested: SafetyLimits, hard: HardLimits) -> SafetyLimits:

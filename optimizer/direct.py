@@ -35,6 +35,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from optimizer import unit_box
+
 __all__ = ["ModifiedDirect", "STOP_TARGET", "STOP_MAX_EVALS", "STOP_MAX_ITERS", "STOP_RESOLUTION"]
 
 STOP_TARGET = "target"
@@ -137,8 +139,6 @@ class ModifiedDirect:
         self._lower = lo
         self._upper = hi
         self._log = log_mask
-        self._s_lo = np.where(log_mask, np.log10(np.where(log_mask, lo, 1.0)), lo)
-        self._s_hi = np.where(log_mask, np.log10(np.where(log_mask, hi, 1.0)), hi)
         self._eps = float(eps)
         self._max_evals = int(max_evals)
         self._max_iters = int(max_iters)
@@ -299,9 +299,7 @@ class ModifiedDirect:
 
     # ------------------------------------------------------------------ internals
     def _to_original(self, unit: np.ndarray) -> np.ndarray:
-        s = self._s_lo + unit * (self._s_hi - self._s_lo)
-        x = np.where(self._log, np.power(10.0, s), s)
-        return np.clip(x, self._lower, self._upper)
+        return unit_box.from_unit(unit, self._lower, self._upper, self._log)
 
     def _pending_unit_points(self) -> np.ndarray:
         assert self._pending is not None

@@ -31,6 +31,7 @@ from hal.messages import (
     ExperimentResult,
     FrfRequest,
     FrfResult,
+    Rejected,
 )
 
 __all__ = [
@@ -151,10 +152,7 @@ class HalAxisClient:
         except ExperimentRejected as exc:
             if isinstance(exc.result, ExperimentResult):
                 return exc.result
-            return ExperimentResult(
-                experiment_id=req.experiment_id, status="rejected", field=exc.field,
-                reason=exc.reason,
-            )  # fmt: skip
+            return Rejected(exc.field, exc.reason).as_result(ExperimentResult, req.experiment_id)
 
     def measure_frf(self, req: FrfRequest) -> FrfResult:
         from hal.client import ExperimentRejected, ExperimentTripped

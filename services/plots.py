@@ -22,7 +22,6 @@ import numpy as np  # noqa: E402
 
 from optimizer import metrics  # noqa: E402
 from optimizer.families.pid import PidFamily
-from optimizer.studies.headline import WIDE_LOWER, WIDE_UPPER  # noqa: E402
 from services.mcap_log import LogContents, read_log  # noqa: E402
 
 __all__ = ["write_plots", "plot_errors", "plot_tuning", "plot_loop"]
@@ -109,7 +108,7 @@ def plot_loop(
     if frf is not None:
         f = frf.result.frequencies_hz
         p = frf.result.response
-        fam = PidFamily(float(result["fs_hz"]), WIDE_LOWER, WIDE_UPPER)
+        fam = PidFamily.wide(float(result["fs_hz"]))
         for name, c in result.get("controllers", {}).items():
             if not c.get("pid"):
                 continue

@@ -7,10 +7,12 @@ logged next to each experiment are only compared against, and a difference is re
 Which experiments form the settling-time table:
 
 - A finished job's result names each controller's validation experiment
-  (``controllers.<name>.validation_id``): ESC (the tuner's pick) and the baselines.
+  (``controllers.<name>.validation_id``): the tuned controller (the result's first, e.g. ESC or
+  ESC-HIGS) and the baselines.
 - A log without a result (crashed, or still running): the runner's validation experiments by
-  their id ``<job>-val-<name>``, and, when no ESC validation exists yet, the tuning experiment
-  with the shortest re-computed worst-case settling time as ``ESC*`` (best so far).
+  their id ``<job>-val-<name>``, and, when the tuned controller has no validation yet (none was
+  logged after a tuning experiment: baselines validate before the tuner starts), the tuning
+  experiment with the shortest re-computed worst-case settling time as ``ESC*`` (best so far).
 - Any further experiment asked for by index or id, named ``#<index>``.
 
 A move that is still outside the bound at the end of its dwell has no settling time; the
@@ -34,7 +36,6 @@ from services.mcap_log import LogContents, LoggedExperiment, read_log
 
 VALIDATION_MARK = "-val-"
 BEST_SO_FAR = "ESC*"
-ESC_NAMES = ("ESC", "ESC-HIGS")  # what a job calls its tuned controller
 # Logged and re-computed settling times come from the same formula on the same samples; any
 # difference beyond float rounding means the log or the metric changed.
 _AGREE_ABS_S = 1e-12
@@ -246,7 +247,7 @@ def _select(log: LogContents, e_b_m: float) -> list[tuple[str, LoggedExperiment]
     if controllers:
         return chosen
     chosen = [(_validation_name(x), x) for x in log.experiments if _is_validation(x)]
-    if not any(name in ESC_NAMES for name, _ in chosen):
+    if _tuned_validation(log) is None:
         tuning = [x for x in log.experiments if not _is_validation(x)]
         scored = [(_worst(recompute(x, e_b_m)), x.index, x) for x in tuning]
         finite = [s for s in scored if math.isfinite(s[0])]
@@ -275,10 +276,15 @@ def _best(log: LogContents, table: list[ControllerRow]) -> dict[str, Any] | None
     result = log.result or {}
     names = list(result.get("theta_names") or [])
     controllers = result.get("controllers") or {}
-    # the tuned controller: "ESC" for linear jobs, "ESC-HIGS" for HIGS jobs
-    esc_name = next((n for n in ESC_NAMES if n in controllers), "ESC")
-    esc = controllers.get(esc_name) or {}
-    row = next((r for r in table if r.name in (*ESC_NAMES, BEST_SO_FAR)), None)
+    # the runner lists the tuned controller first; without a result it is the validation
+    # logged after the tuning experiments, or the best tuning experiment so far
+    esc_name = next(iter(controllers), None)
+    esc = controllers.get(esc_name) or {} if esc_name is not None else {}
+    row = next((r for r in table if r.name == esc_name), None) if esc_name else None
+    if row is None:
+        tuned = _tuned_validation(log)
+        tuned_id = BEST_SO_FAR if tuned is None else tuned.request.experiment_id
+        row = next((r for r in table if tuned_id in (r.name, r.experiment_id)), None)
     theta = esc.get("theta") or (row.theta if row else None)
     if theta is None:
         return None
@@ -291,6 +297,15 @@ def _best(log: LogContents, table: list[ControllerRow]) -> dict[str, Any] | None
         "worst_settling_s": row.worst_s if row else None,
         "from_result": bool(esc),
     }
+
+
+def _tuned_validation(log: LogContents) -> LoggedExperiment | None:
+    """The tuned controller's validation in a log without a result: the first validation logged
+    after a tuning experiment (every baseline validates before the tuner starts), or None."""
+    first = next((x.index for x in log.experiments if not _is_validation(x)), None)
+    if first is None:
+        return None
+    return next((x for x in log.experiments if _is_validation(x) and x.index > first), None)
 
 
 def summarise_contents(

@@ -14,13 +14,11 @@ from optimizer.baselines.loop_shaping import (
 )
 from optimizer.experiment_client import AxisClient
 from optimizer.families.base import ControllerError
-from optimizer.families.pid import PidFamily, pid_continuous, textbook_theta
+from optimizer.families.pid import WIDE_LOWER, WIDE_UPPER, PidFamily, pid_continuous, textbook_theta
 from optimizer.feasibility.robustness import check_lti
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import SettlingTuner, TunerConfig, estimate_search_box
 from optimizer.studies.headline import (
-    WIDE_LOWER,
-    WIDE_UPPER,
     HeadlineConfig,
     forward_back,
     measure_plant,

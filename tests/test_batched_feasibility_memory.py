@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from optimizer.baselines.fba import _score
-from optimizer.families.pid import PidFamily
+from optimizer.families.pid import WIDE_LOWER, WIDE_UPPER, PidFamily
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.settling_tuner import estimate_search_box
-from optimizer.studies.headline import WIDE_LOWER, WIDE_UPPER
 from services.bench.optimizer import bench_plant
 
 N = 2048

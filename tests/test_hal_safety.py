@@ -15,6 +15,7 @@ from hal.messages import (
     HardLimits,
     MoveMsg,
     NonlinearElement,
+    Rejected,
     SafetyLimits,
     TrajectoryMsg,
 )
@@ -57,7 +58,7 @@ def test_clip_limits_takes_the_smaller_of_requested_and_hard():
     ],
 )  # fmt: skip
 def test_unexecutable_requests_are_rejected_naming_the_field(req, field):
-    with pytest.raises(safety.Rejected) as exc:
+    with pytest.raises(Rejected) as exc:
         safety.check_experiment(req, INFO, LIMITS)
     assert exc.value.field == field
 
@@ -69,10 +70,10 @@ def test_executable_request_passes():
 def test_frf_checks():
     ctrl = ControllerMsg(fs_hz=1e4)
     safety.check_frf(FrfRequest(experiment_id="f", controller=ctrl), INFO, LIMITS)
-    with pytest.raises(safety.Rejected) as exc:
+    with pytest.raises(Rejected) as exc:
         safety.check_frf(FrfRequest(experiment_id="f", controller=ctrl, rms_n=50), INFO, LIMITS)
     assert exc.value.field == "rms_n"
-    with pytest.raises(safety.Rejected) as exc:
+    with pytest.raises(Rejected) as exc:
         req = FrfRequest(experiment_id="f", controller=ctrl, periods=6)  # 6 s > 5 s
         safety.check_frf(req, INFO, LIMITS)
     assert exc.value.field == "periods"

@@ -10,7 +10,7 @@ from optimizer.feasibility.checkers import higs_checker
 from optimizer.feasibility.circle import CERTIFIED, REJECTED, UNCERTIFIED, CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.studies.higs_comparison import higs_family
+from optimizer.tuning.higs import higs_family
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
@@ -92,7 +92,7 @@ def test_default_higs_job_runs_only_robustly_certified_lag_candidates(tmp_path) 
     assert np.all(plain.feasible)
     esc = [x for x in log.experiments if x.request.experiment_id.startswith(f"{rec['id']}-esc-")]
     assert len(esc) == N and result["controllers"]["ESC-HIGS"]["experiments"] == N
-    # ESC-HIGS tunes for 0.9 e_b (the validation at e_b): optimizer/families/higs_tuning.py
+    # ESC-HIGS tunes for 0.9 e_b (the validation at e_b): optimizer/tuning/higs.py
     assert result["tuner"]["e_b_m"] == pytest.approx(0.9 * result["e_b_m"])
     ok = {r.theta.tobytes() for r in tuning if r.accepted}
     assert all(np.asarray(x.theta, float).tobytes() in ok for x in esc)

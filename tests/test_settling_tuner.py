@@ -15,15 +15,13 @@ from optimizer.experiment_client import (
     ReplayingClient,
     ReplayMismatch,
 )
-from optimizer.families.pid import PidFamily
+from optimizer.families.pid import WIDE_LOWER, WIDE_UPPER, PidFamily
 from optimizer.feasibility.robustness import check_lti
 from optimizer.frf_data import Frd
+from optimizer.identification import estimate_mass
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig, estimate_search_box
 from optimizer.studies.headline import (
-    WIDE_LOWER,
-    WIDE_UPPER,
     HeadlineConfig,
-    estimate_mass,
     forward_back,
     measure_plant,
 )

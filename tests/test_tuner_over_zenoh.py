@@ -13,10 +13,10 @@ import pytest
 from hal.backends.sim import SimAxis
 from hal.client import HalClient
 from optimizer.experiment_client import AxisClient, ExperimentClient, HalAxisClient
+from optimizer.identification import estimate_mass
 from optimizer.settling_tuner import SettlingTuner, TunerConfig
 from optimizer.studies.headline import (
     HeadlineConfig,
-    estimate_mass,
     forward_back,
     measure_plant,
     search_family,

@@ -29,18 +29,14 @@ from hal.messages import (
     ControllerMsg,
     ExperimentRequest,
     ExperimentResult,
-    FieldError,
     FrfRequest,
     FrfResult,
     HardLimits,
+    Rejected,
     SafetyLimits,
 )
 
 _POLL_S = 0.02
-
-
-class DriverRejected(FieldError):
-    """The drive cannot execute an upload; ``field`` uses the HAL message's field path."""
 
 
 @dataclass(frozen=True)
@@ -90,10 +86,10 @@ class AxisDriver(Protocol):
         """Limits the drive itself never exceeds."""
 
     def upload_controller(self, ctrl: ControllerMsg) -> None:
-        """Load a controller to run next; :class:`DriverRejected` if it cannot execute it."""
+        """Load a controller to run next; :class:`Rejected` if it cannot execute it."""
 
     def upload_trajectory(self, sp: Setpoints) -> None:
-        """Load the setpoints to run next; :class:`DriverRejected` if it cannot make them."""
+        """Load the setpoints to run next; :class:`Rejected` if it cannot make them."""
 
     def arm(self, limits: SafetyLimits, seed: int = 0) -> None:
         """Set the trip limits of the next run (``seed`` only matters to simulated drives)."""
@@ -188,11 +184,8 @@ class DriverAxis(Axis):
             sig = setpoints.repeat(one, req.repetitions)
             sp = Setpoints(sig.r, sig.v, sig.a, sig.j, sig.s, np.zeros(sig.n), sig.segments)
             cap = self._execute(sp, req.limits, req.seed)
-        except (DriverRejected, setpoints.SetpointError) as exc:
-            return ExperimentResult(
-                experiment_id=req.experiment_id, status="rejected", field=exc.field,
-                reason=exc.reason, meta=self._meta(t0),
-            )  # fmt: skip
+        except Rejected as exc:
+            return exc.as_result(ExperimentResult, req.experiment_id, self._meta(t0))
         if cap is None:
             return ExperimentResult(
                 experiment_id=req.experiment_id, status="tripped", reason="aborted by request",
@@ -224,11 +217,8 @@ class DriverAxis(Axis):
             zero = np.zeros(w.size)
             sp = Setpoints(zero, zero, zero, zero, zero, w)
             cap = self._execute(sp, req.limits, req.seed)
-        except (DriverRejected, identification.ExcitationError) as exc:
-            return FrfResult(
-                experiment_id=req.experiment_id, status="rejected", field=exc.field,
-                reason=exc.reason, meta=self._meta(t0),
-            )  # fmt: skip
+        except Rejected as exc:
+            return exc.as_result(FrfResult, req.experiment_id, self._meta(t0))
         if cap is None or cap.status != "ok":
             reason = "aborted by request" if cap is None else cap.reason
             return FrfResult(

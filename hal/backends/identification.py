@@ -8,16 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from hal import frf
-from hal.messages import FrfRequest, FrfResult
-
-
-class ExcitationError(ValueError):
-    """An excitation the request's band / period cannot give; ``field`` names the request field."""
-
-    def __init__(self, field: str, reason: str) -> None:
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
+from hal.messages import FrfRequest, FrfResult, Rejected
 
 
 def design_excitation(req: FrfRequest, fs_hz: float) -> frf.Multisine:
@@ -30,7 +21,7 @@ def design_excitation(req: FrfRequest, fs_hz: float) -> frf.Multisine:
         )  # fmt: skip
     except ValueError as exc:
         field, sep, reason = str(exc).partition(": ")
-        raise ExcitationError(field if sep else "excitation", reason if sep else str(exc)) from None
+        raise Rejected(field if sep else "excitation", reason if sep else str(exc)) from None
 
 
 def estimate_to_result(

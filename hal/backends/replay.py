@@ -39,6 +39,7 @@ from hal.messages import (
     FrfRequest,
     FrfResult,
     HardLimits,
+    Rejected,
 )
 
 NOT_IN_LOG = "not in replay log"
@@ -152,9 +153,7 @@ class ReplayAxis(Axis):
     def _miss(self, result_type: type, experiment_id: str, field: str, reason: str) -> Any:
         """A request the log cannot answer: counted, and rejected naming the field."""
         self.misses += 1
-        return result_type(
-            experiment_id=experiment_id, status="rejected", field=field, reason=reason
-        )
+        return Rejected(field, reason).as_result(result_type, experiment_id)
 
     def abort(self) -> None:
         """Nothing runs for longer than a table lookup: nothing to stop."""

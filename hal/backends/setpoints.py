@@ -8,17 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hal.messages import TrajectoryMsg
+from hal.messages import Rejected, TrajectoryMsg
 from sim_backend.trajectory import Move, Task, TaskSignals, TrajectoryError, build_task
-
-
-class SetpointError(ValueError):
-    """A trajectory the axis cannot make; ``field`` is the message's field path."""
-
-    def __init__(self, field: str, reason: str) -> None:
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
 
 
 def to_task(traj: TrajectoryMsg) -> Task:
@@ -32,11 +23,11 @@ def sample(
     stroke_m: tuple[float, float],
     max_accel_m_s2: float | None = None,
 ) -> TaskSignals:
-    """One repetition sampled at ``fs_hz``; :class:`SetpointError` names ``trajectory.<field>``."""
+    """One repetition sampled at ``fs_hz``; :class:`Rejected` names ``trajectory.<field>``."""
     try:
         return build_task(to_task(traj), fs_hz, stroke_m, max_accel_m_s2)
     except TrajectoryError as exc:
-        raise SetpointError(f"trajectory.{exc.field}", exc.reason) from None
+        raise Rejected(f"trajectory.{exc.field}", exc.reason) from None
 
 
 def repeat(signals: TaskSignals, repetitions: int) -> TaskSignals:

@@ -22,10 +22,10 @@ from hal.messages import (
     ControllerMsg,
     ExperimentRequest,
     ExperimentResult,
-    FieldError,
     FrfRequest,
     FrfResult,
     HardLimits,
+    Rejected,
     SafetyLimits,
     TrajectoryMsg,
 )
@@ -43,10 +43,6 @@ from sim_backend.trajectory import TaskSignals
 MAX_SOS_SECTIONS = 16
 MAX_ABS_E_M = 5e-3
 MAX_DURATION_S = 120.0
-
-
-class RejectedByBackend(FieldError):
-    """A request this backend cannot execute; ``field`` uses the message's field names."""
 
 
 def to_description(ctrl: ControllerMsg) -> ControllerDescription:
@@ -107,21 +103,18 @@ def sim_limits(limits: SafetyLimits) -> sim_exp.SafetyLimits:
 
 
 def checked_description(ctrl: ControllerMsg, fs: float) -> ControllerDescription:
-    """The description, or :class:`RejectedByBackend` naming ``controller.<field>``."""
+    """The description, or :class:`Rejected` naming ``controller.<field>``."""
     desc = to_description(ctrl)
     try:
         validate(desc, fs)
     except ControllerError as exc:
-        raise RejectedByBackend(f"controller.{exc.field}", exc.reason) from None
+        raise Rejected(f"controller.{exc.field}", exc.reason) from None
     return desc
 
 
 def sample_task(traj: TrajectoryMsg, stage: Stage) -> TaskSignals:
-    """Sampled reference, or :class:`RejectedByBackend` naming ``trajectory.<field>``."""
-    try:
-        return setpoints.sample(traj, stage.fs, stage.stroke_m, stage.max_accel_m_s2)
-    except setpoints.SetpointError as exc:
-        raise RejectedByBackend(exc.field, exc.reason) from None
+    """Sampled reference, or :class:`Rejected` naming ``trajectory.<field>``."""
+    return setpoints.sample(traj, stage.fs, stage.stroke_m, stage.max_accel_m_s2)
 
 
 def hard_limits(stage: Stage) -> HardLimits:
@@ -216,11 +209,8 @@ class SimAxis(Axis):
         try:
             desc = checked_description(req.controller, self.stage.fs)
             signals = sample_task(req.trajectory, self.stage)
-        except RejectedByBackend as exc:
-            return ExperimentResult(
-                experiment_id=req.experiment_id, status="rejected", field=exc.field,
-                reason=exc.reason, meta=self._meta(t0),
-            )  # fmt: skip
+        except Rejected as exc:
+            return exc.as_result(ExperimentResult, req.experiment_id, self._meta(t0))
         res = sim_exp.run_motion(
             self.stage, desc, signals, req.repetitions, req.seed, sim_limits(req.limits), req.noise
         )
@@ -237,11 +227,8 @@ class SimAxis(Axis):
         try:
             desc = checked_description(req.controller, stage.fs)
             ms = identification.design_excitation(req, stage.fs)
-        except (RejectedByBackend, identification.ExcitationError) as exc:
-            return FrfResult(
-                experiment_id=req.experiment_id, status="rejected", field=exc.field,
-                reason=exc.reason, meta=self._meta(t0),
-            )  # fmt: skip
+        except Rejected as exc:
+            return exc.as_result(FrfResult, req.experiment_id, self._meta(t0))
         w = ms.signal(req.periods)
         res = sim_exp.run_injection(stage, desc, w, req.seed, sim_limits(req.limits), req.noise)
         meta = self._meta(t0)

@@ -13,9 +13,9 @@ import threading
 
 import numpy as np
 
-from hal.backends.driver import Capture, DriverIdentity, DriverRejected, Setpoints
-from hal.backends.sim import RejectedByBackend, checked_description, hard_limits, sim_limits
-from hal.messages import ControllerMsg, HardLimits, SafetyLimits
+from hal.backends.driver import Capture, DriverIdentity, Setpoints
+from hal.backends.sim import checked_description, hard_limits, sim_limits
+from hal.messages import ControllerMsg, HardLimits, Rejected, SafetyLimits
 from sim_backend import experiment as sim_exp
 from sim_backend.controller import ControllerDescription
 from sim_backend.stage_model import load_stage
@@ -55,35 +55,32 @@ class SimDriver:
         return hard_limits(self.stage)
 
     def upload_controller(self, ctrl: ControllerMsg) -> None:
-        try:
-            self._desc = checked_description(ctrl, self.stage.fs)
-        except RejectedByBackend as exc:
-            raise DriverRejected(exc.field, exc.reason) from None
+        self._desc = checked_description(ctrl, self.stage.fs)
 
     def upload_trajectory(self, sp: Setpoints) -> None:
         n = sp.r.size
         for name in ("r", "v", "a", "j", "s", "injection_n"):
             x = getattr(sp, name)
             if x.shape != (n,) or not np.all(np.isfinite(x)):
-                raise DriverRejected(f"setpoints.{name}", f"expected {n} finite samples")
+                raise Rejected(f"setpoints.{name}", f"expected {n} finite samples")
         peak = float(np.max(np.abs(sp.a), initial=0.0))
         if peak > self.stage.max_accel_m_s2:
-            raise DriverRejected(
+            raise Rejected(
                 "setpoints.a", f"{peak:.1f} m/s^2 beyond {self.stage.max_accel_m_s2:.1f} m/s^2"
             )
         moving = np.any(sp.v != 0) or np.any(sp.r != sp.r[0])
         if moving and np.any(sp.injection_n != 0):
-            raise DriverRejected("setpoints.injection_n", "this drive injects only at standstill")
+            raise Rejected("setpoints.injection_n", "this drive injects only at standstill")
         self._sp = sp
 
     def arm(self, limits: SafetyLimits, seed: int = 0) -> None:
         if self._desc is None or self._sp is None:
-            raise DriverRejected("arm", "upload a controller and a trajectory first")
+            raise Rejected("arm", "upload a controller and a trajectory first")
         self._limits, self._seed = limits, seed
 
     def run(self) -> None:
         if self._limits is None:
-            raise DriverRejected("run", "arm first")
+            raise Rejected("run", "arm first")
         self._stop.clear()
         self._capture = None
         self._thread = threading.Thread(target=self._loop, name="sim-driver", daemon=True)

@@ -36,14 +36,6 @@ class FbaResult:
     checks: int
 
 
-def _unit_to_theta(family: Any, u: np.ndarray) -> np.ndarray:
-    lo, hi, lg = family.lower, family.upper, np.asarray(family.log_scale, bool)
-    s_lo = np.where(lg, np.log10(lo), lo)
-    s_hi = np.where(lg, np.log10(hi), hi)
-    s = s_lo + np.clip(u, 0.0, 1.0) * (s_hi - s_lo)
-    return np.clip(np.where(lg, 10.0**s, s), lo, hi)
-
-
 def _score(
     family: Any, plant: Frd, spec: FeasibilitySpec, theta: np.ndarray, batch: int = 1024
 ) -> np.ndarray:
@@ -76,7 +68,7 @@ def fba_tune(
     d = family.dim
     sob = qmc.Sobol(d, scramble=True, seed=seed)
     u = sob.random(n_random)
-    score = _score(family, plant, spec, _unit_to_theta(family, u))
+    score = _score(family, plant, spec, family.from_unit(u))
     checks = n_random
     if not np.isfinite(score.max()):
         raise ValueError("family: no feasible controller in the box for the FBA baseline")
@@ -86,14 +78,14 @@ def fba_tune(
     for r in range(rounds):
         local = qmc.Sobol(d, scramble=True, seed=seed + 1 + r).random(n_local)
         cand = np.clip(best_u + (2.0 * local - 1.0) * half, 0.0, 1.0)
-        s = _score(family, plant, spec, _unit_to_theta(family, cand))
+        s = _score(family, plant, spec, family.from_unit(cand))
         checks += n_local
         i = int(np.argmax(s))
         if s[i] > best_s:
             best_u, best_s = cand[i], float(s[i])
         half *= 0.5
     return FbaResult(
-        theta=_unit_to_theta(family, best_u[None])[0],
+        theta=family.from_unit(best_u[None])[0],
         low_freq_gain=best_s,
         f_low_hz=float(plant.frequencies_hz[0]),
         checks=checks,

@@ -23,6 +23,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from hal.messages import ControllerMsg
+from optimizer import unit_box
 from optimizer.frf_data import sos_frequency_response
 
 
@@ -156,17 +157,8 @@ class ControllerFamily(ABC):
 
     def to_unit(self, theta: np.ndarray) -> np.ndarray:
         """Map parameters to ``[0, 1]^d`` (log-scaled where ``log_scale``)."""
-        t = np.asarray(theta, float)
-        lo, hi = self._scaled(self.lower), self._scaled(self.upper)
-        return (self._scaled(t) - lo) / (hi - lo)
+        return unit_box.to_unit(theta, self.lower, self.upper, self.log_scale)
 
     def from_unit(self, u: np.ndarray) -> np.ndarray:
-        """Inverse of :meth:`to_unit`."""
-        lo, hi = self._scaled(self.lower), self._scaled(self.upper)
-        x = lo + np.asarray(u, float) * (hi - lo)
-        return np.where(self.log_scale, np.exp(x), x)
-
-    def _scaled(self, t: np.ndarray) -> np.ndarray:
-        t = np.asarray(t, float)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(self.log_scale, np.log(np.where(self.log_scale, t, 1.0)), t)
+        """Inverse of :meth:`to_unit`: unit-cube points as parameters in the box."""
+        return unit_box.from_unit(np.asarray(u, float), self.lower, self.upper, self.log_scale)

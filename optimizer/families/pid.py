@@ -28,6 +28,10 @@ from optimizer.families.base import ControllerError, ControllerFamily, tustin_so
 PID_NAMES = ("kp", "ki", "kd", "f")
 PID_LOWER = np.array([2e4, 1e5, 100.0, 300.0])
 PID_UPPER = np.array([5e6, 5e8, 8000.0, 3000.0])
+#: the wide box ``[kp, ki, kd, f]`` of the identification PID and the textbook loop-shaping rule,
+#: which place a crossover anywhere from ~10 Hz to ~1 kHz
+WIDE_LOWER = np.array([1e3, 1e3, 10.0, 100.0])
+WIDE_UPPER = np.array([1e7, 1e9, 2e4, 4500.0])
 
 
 def pid_continuous(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -73,6 +77,15 @@ class PidFamily(ControllerFamily):
         if self.upper[3] >= self.fs / 2.0:
             raise ControllerError("upper.f", f"low-pass corner must stay below fs/2={fs / 2} Hz")
 
+    @classmethod
+    def wide(cls, fs: float) -> PidFamily:
+        """The family on the wide box :data:`WIDE_LOWER`..:data:`WIDE_UPPER` at ``fs`` (Hz)."""
+        return cls(fs, lower=WIDE_LOWER, upper=WIDE_UPPER)
+
+    def pid_theta(self, theta: np.ndarray) -> np.ndarray:
+        """``[kp, ki, kd, f]`` ``(n, 4)``: theta itself (see :func:`pid_of`)."""
+        return np.atleast_2d(np.asarray(theta, float))
+
     def _check_specific(self, theta: np.ndarray) -> None:
         if np.any(theta[:, 3] >= self.fs / 2.0):
             raise ControllerError("theta.f", f"low-pass corner must be < fs/2 = {self.fs / 2} Hz")
@@ -80,3 +93,11 @@ class PidFamily(ControllerFamily):
     def sections(self, theta: np.ndarray) -> np.ndarray:
         num, den = pid_continuous(theta)
         return tustin_sos(num, den, self.fs)[:, None, :]
+
+
+def pid_of(family: ControllerFamily, theta: np.ndarray) -> list[float] | None:
+    """``[kp, ki, kd, f]`` of a point of a PID + low-pass family in any coordinates (the families
+    with ``pid_theta``), None for other controllers (tables and loop plots skip them)."""
+    if not hasattr(family, "pid_theta"):
+        return None
+    return [float(x) for x in family.pid_theta(theta)[0]]

@@ -16,8 +16,8 @@ from hal.backends.sim import SimAxis, to_description
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
+from optimizer.identification import identification_request
 from optimizer.studies.feasibility_validation import ConfusionMatrix, validate_family
-from optimizer.studies.headline import identification_request
 from sim_backend.stage_model import load_stage
 
 MACHINES = ("wb-ref", "wb-001", "wb-002", "wb-003", "wb-004")

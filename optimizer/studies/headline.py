@@ -13,7 +13,8 @@ Per machine, through an :class:`~optimizer.experiment_client.ExperimentClient`:
 
 Command (in-process sim axes)::
 
-    python -m optimizer.studies.headline --machines wb-ref wb-001 wb-002 wb-003 --max-experiments 1500
+    python -m optimizer.studies.headline --machines wb-ref wb-001 wb-002 wb-003 \\
+        --max-experiments 1500
 """
 
 from __future__ import annotations
@@ -29,34 +30,21 @@ import numpy as np
 
 from hal.messages import (
     ExperimentRequest,
-    FrfRequest,
-    MoveMsg,
-    SafetyLimits,
     TrajectoryMsg,
 )
 from optimizer import metrics
 from optimizer.baselines.fba import fba_tune
-from optimizer.baselines.loop_shaping import (
-    SHAPE_LOWER,
-    SHAPE_UPPER,
-    LoopShapePidFamily,
-    loop_shaping_tune,
-)
+from optimizer.baselines.loop_shaping import loop_shaping_tune
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
-from optimizer.families.pid import PidFamily, textbook_theta
+from optimizer.families.pid import PidFamily, pid_of
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.settling_tuner import (
-    SettlingTuner,
-    TunerCallbacks,
-    TunerConfig,
-    estimate_search_box,
-)
+from optimizer.identification import estimate_mass, identification_request
+from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig
+from optimizer.task import VALIDATION_SEED_OFFSET, forward_back_moves
+from optimizer.tuning.pid import pid_search_family
 
-__all__ = ["HeadlineConfig", "estimate_mass", "measure_plant", "run_headline", "forward_back"]
-
-WIDE_LOWER = np.array([1e3, 1e3, 10.0, 100.0])
-WIDE_UPPER = np.array([1e7, 1e9, 2e4, 4500.0])
+__all__ = ["HeadlineConfig", "measure_plant", "run_headline", "forward_back"]
 
 
 @dataclass(frozen=True)
@@ -87,53 +75,7 @@ class HeadlineConfig:
 
 def forward_back(cfg: HeadlineConfig) -> TrajectoryMsg:
     """Forward by ``distance_m`` and back: the reference task (DESIGN.md §4)."""
-    mv = {"move_time_s": cfg.move_time_s, "dwell_s": cfg.dwell_s}
-    return TrajectoryMsg(
-        moves=[MoveMsg(distance_m=cfg.distance_m, **mv), MoveMsg(distance_m=-cfg.distance_m, **mv)]
-    )
-
-
-def _wide_family(fs: float) -> PidFamily:
-    return PidFamily(fs, lower=WIDE_LOWER, upper=WIDE_UPPER)
-
-
-def identification_request(
-    experiment_id: str,
-    fs: float,
-    f_min_hz: float,
-    f_max_hz: float,
-    n_lines: int,
-    rms_n: float,
-    seed: int,
-    id_mass_guess_kg: float = 1.5,
-    id_crossover_hz: float = 100.0,
-    grid: str = "log",
-    period_samples: int | None = None,
-    periods: int = 6,
-    transient_periods: int = 2,
-    max_abs_e_m: float = 5e-3,
-) -> FrfRequest:
-    """The FRF measurement of a tuning job: a multisine of ``rms_n`` N RMS at the plant input,
-    1 s periods by default (6, the first 2 dropped), with a textbook PID at ``id_crossover_hz``
-    (Hz) for a guessed mass (kg) closing the loop. The amplitude is well above the Coulomb
-    friction: at 5 N RMS friction bends the FRF below ~30 Hz by up to 50 % (measured on wb-ref).
-    Raises ``ValueError`` naming ``id_crossover_hz``/``id_mass_guess_kg`` when that PID leaves
-    the identification box."""
-    theta_id = textbook_theta(id_mass_guess_kg, id_crossover_hz)
-    try:
-        ctrl = _wide_family(fs).to_description(theta_id)
-    except ValueError as exc:
-        raise ValueError(
-            f"id_crossover_hz: {id_crossover_hz:g} Hz for {id_mass_guess_kg:g} kg gives an "
-            f"identification PID outside its box ({exc})"
-        ) from None
-    return FrfRequest(
-        experiment_id=experiment_id, controller=ctrl, f_min_hz=f_min_hz, f_max_hz=f_max_hz,
-        n_lines=n_lines, grid=grid,
-        period_samples=int(round(fs)) if period_samples is None else period_samples,
-        periods=periods, transient_periods=transient_periods, rms_n=rms_n, seed=seed,
-        limits=SafetyLimits(max_abs_e_m=max_abs_e_m),
-    )  # fmt: skip
+    return forward_back_moves(cfg.distance_m, cfg.move_time_s, cfg.dwell_s)
 
 
 def measure_plant(client: ExperimentClient, cfg: HeadlineConfig, job: str) -> Frd:
@@ -148,43 +90,9 @@ def measure_plant(client: ExperimentClient, cfg: HeadlineConfig, job: str) -> Fr
     return Frd(res.frequencies_hz, res.response, res.variance)
 
 
-def estimate_mass(plant: Frd, band_hz: tuple[float, float]) -> float:
-    """Rigid-body mass (kg): median of ``1 / (|P| (2 pi f)^2)`` over ``band_hz`` (Hz)."""
-    f = plant.frequencies_hz
-    sel = (f >= band_hz[0]) & (f <= band_hz[1])
-    if not np.any(sel):
-        raise ValueError(f"band_hz: {band_hz} misses the FRF grid")
-    return float(np.median(1.0 / (np.abs(plant.response[sel]) * (2 * np.pi * f[sel]) ** 2)))
-
-
-def build_search_family(
-    plant: Frd, fs: float, mass_kg: float, kind: str, spec: FeasibilitySpec, seed: int = 0
-) -> Any:
-    """The family and box the ESC tuner (and FBA) search: ``kind`` = ``"shape"``
-    (:class:`LoopShapePidFamily`, mass-line anchored) or ``"pid"`` (:class:`PidFamily` in
-    ``[kp, ki, kd, f]``), with the box from random feasibility checks
-    (:func:`estimate_search_box`). Both hand the drive the same PID + low-pass sections."""
-    if kind == "shape":
-
-        def factory(a: np.ndarray, b: np.ndarray) -> Any:
-            return LoopShapePidFamily(fs, mass_kg, lower=a, upper=b)
-
-        wide = (SHAPE_LOWER, SHAPE_UPPER)
-    elif kind == "pid":
-
-        def factory(a: np.ndarray, b: np.ndarray) -> Any:
-            return PidFamily(fs, lower=a, upper=b)
-
-        wide = (WIDE_LOWER, WIDE_UPPER)
-    else:
-        raise ValueError(f"family: expected 'shape' or 'pid', got {kind!r}")
-    lo, hi = estimate_search_box(factory, wide[0], wide[1], plant, spec, seed=seed)
-    return factory(lo, hi)
-
-
 def search_family(plant: Frd, fs: float, mass_kg: float, cfg: HeadlineConfig) -> Any:
-    """:func:`build_search_family` with the headline's settings."""
-    return build_search_family(plant, fs, mass_kg, cfg.family, cfg.spec, cfg.seed)
+    """:func:`~optimizer.tuning.pid.pid_search_family` with the headline's settings."""
+    return pid_search_family(plant, fs, mass_kg, cfg.family, cfg.spec, cfg.seed)
 
 
 @dataclass(frozen=True)
@@ -196,17 +104,12 @@ class Validation:
     censored: bool
 
 
-# validation experiments draw their own noise, apart from every tuning experiment's seed
-VALIDATION_SEED_OFFSET = 10**6
-
-
 def validation_request(
     cfg: HeadlineConfig, ctrl: Any, ff: np.ndarray, eid: str, repetitions: int = 1
 ) -> ExperimentRequest:
     """The validation experiment of controller message ``ctrl`` with feedforward ``ff``: the
     task's moves with the ``validation_dwell_s`` window (s)."""
-    traj = forward_back(HeadlineConfig(distance_m=cfg.distance_m, move_time_s=cfg.move_time_s,
-                                       dwell_s=cfg.validation_dwell_s))  # fmt: skip
+    traj = forward_back_moves(cfg.distance_m, cfg.move_time_s, cfg.validation_dwell_s)
     return ExperimentRequest(
         experiment_id=eid, controller=to_controller_msg(ctrl, ff), trajectory=traj,
         repetitions=repetitions, channels=["r", "e", "u"], seed=cfg.seed + VALIDATION_SEED_OFFSET,
@@ -245,12 +148,6 @@ def _validate(
     return Validation(float(ts), censored)
 
 
-def pid_of(family: Any, theta: np.ndarray) -> list[float]:
-    """``[kp, ki, kd, f]`` of a point of either search family (for the table)."""
-    t = family.pid_theta(theta)[0] if hasattr(family, "pid_theta") else np.asarray(theta)
-    return [float(x) for x in t]
-
-
 def run_headline(
     client: ExperimentClient,
     machine_id: str,
@@ -265,9 +162,9 @@ def run_headline(
     fs, traj, plant, mass, ff = task.fs, task.trajectory, task.plant, task.mass_kg, task.ff
     family = search_family(plant, fs, mass, cfg)
     fba = fba_tune(family, plant, cfg.spec, seed=cfg.seed)
-    ls = loop_shaping_tune(_wide_family(fs), plant, cfg.spec)
+    ls = loop_shaping_tune(PidFamily.wide(fs), plant, cfg.spec)
     v_fba = _validate(client, family.to_description(fba.theta), ff, cfg, f"{job}-val-fba")
-    v_ls = _validate(client, _wide_family(fs).to_description(ls.theta), ff, cfg, f"{job}-val-ls")
+    v_ls = _validate(client, PidFamily.wide(fs).to_description(ls.theta), ff, cfg, f"{job}-val-ls")
     tuner_cfg = TunerConfig(
         e_b_m=cfg.e_b_m, tau_lo=cfg.tau_lo, tau_hi=cfg.tau_hi,
         max_experiments=cfg.max_experiments, max_experiments_per_tau=cfg.max_experiments_per_tau,

@@ -1,12 +1,13 @@
 """The HIGS comparison of seed 001 (issue 6): ESC-HIGS vs FBA-linear vs FBA-HIGS on one machine.
 
 Through an :class:`~optimizer.experiment_client.ExperimentClient`, on the headline's task
-(forward and back, :func:`optimizer.studies.headline.forward_back`) with ``repetitions`` repetitions per
-experiment and measurement noise:
+(forward and back, :func:`optimizer.studies.headline.forward_back`) with ``repetitions``
+repetitions per experiment and measurement noise:
 
-1. plant FRF and moving mass as in the headline (:func:`~optimizer.studies.headline.measure_plant`,
-   :func:`~optimizer.studies.headline.estimate_mass`); every controller gets acceleration feedforward
-   ``a3 = m``;
+1. plant FRF and moving mass as in the headline
+   (:func:`~optimizer.studies.headline.measure_plant`,
+   :func:`~optimizer.identification.estimate_mass`); every controller gets acceleration
+   feedforward ``a3 = m``;
 2. FBA-linear: :func:`~optimizer.baselines.fba.fba_tune` on
    :class:`~optimizer.families.higs.LeadLagPiFamily`; FBA-HIGS: the same on
    ``HigsFamily(lifting=False)``, whose ``frequency_response`` is the describing function (the
@@ -22,8 +23,8 @@ experiment and measurement noise:
    on the measured plant alone (seed 001: stability, no robustness requirement).
    ``df_robustness`` adds the former requirement, the 6 dB modulus margin on the
    describing-function loop (an approximation, not a guarantee; it cost ~45 %, see README);
-4. ESC-linear: the headline's ESC PID (:func:`~optimizer.studies.headline.search_family`) tuned on the
-   same task, the reference the HIGS controller must beat;
+4. ESC-linear: the headline's ESC PID (:func:`~optimizer.studies.headline.search_family`)
+   tuned on the same task, the reference the HIGS controller must beat;
 5. one validation experiment per controller in the ``validation_dwell_s`` window (same seed):
    worst-case settling time over both directions and all repetitions, per direction, and as a
    function of the bound ``0.9 .. 1.1 e_b`` (seed 001 Figs. 4 and 5).
@@ -46,37 +47,35 @@ from typing import Any
 import numpy as np
 
 from optimizer import metrics
-from optimizer.baselines.fba import fba_tune
 from optimizer.experiment_client import ExperimentClient
 from optimizer.families.higs import (
-    HIGS_LOWER,
-    PAR_LOWER,
-    PAR_UPPER,
     SHAPE_HIGS_LOWER,
     SHAPE_HIGS_UPPER,
-    HigsFamily,
     HigsShapeFamily,
-    LeadLagPiFamily,
 )
-from optimizer.families.higs_tuning import HIGS_TUNING_BOUND_RATIO
-from optimizer.feasibility.checkers import Checker, higs_checker
+from optimizer.feasibility.checkers import higs_checker
 from optimizer.feasibility.circle import CircleOptions
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.settling_tuner import SettlingTuner, TunerConfig, estimate_search_box
+from optimizer.settling_tuner import SettlingTuner, TunerConfig
 from optimizer.studies.headline import (
     HeadlineConfig,
     search_family,
     setup_task,
     validation_request,
 )
+from optimizer.tuning.higs import (
+    HIGS_TUNING_BOUND_RATIO,
+    PLANT_UNCERTAINTY,
+    fba_methods,
+    higs_search_family,
+)
+from optimizer.tuning.method import TuningContext
 
 __all__ = [
     "HigsComparisonConfig",
     "Trace",
     "run_higs_comparison",
-    "higs_search_family",
-    "higs_family",
     "fba_baselines",
     "CONTROLLERS",
 ]
@@ -86,15 +85,6 @@ CONTROLLERS = ("ESC-HIGS", "ESC-HIGS-cert", "FBA-linear", "FBA-HIGS", "ESC-linea
 #: bound ratios (x e_b) at which the row reports the worst settling time: a controller tuned
 #: right at ``e_b`` can jump just below it (seed 001 Fig. 5)
 BOUND_PROBES = (0.95, 0.99, 1.0, 1.01, 1.05)
-
-#: wide box ``[k, f_lead, f_lag, f_h, f_i, f_lift]`` (N/m, Hz) of :func:`higs_search_family`:
-#: the family default with ``k``, ``f_h`` and ``f_i`` raised ~3x, as the certified set on wb-ref
-#: reaches past it.
-ESC_HIGS_UPPER = np.array([1e7, 300.0, 3000.0, 400.0, 400.0, 3000.0])
-
-#: ``rho`` of the robust certificate: an LTI loop with ``|S| <= 2`` (the 6 dB modulus margin of
-#: ESC-linear) has ``|T| <= 1 + |S| <= 3``, so it stays stable for every ``|Delta| < 1/3``
-PLANT_UNCERTAINTY = 1.0 / 3.0
 
 
 @dataclass(frozen=True)
@@ -191,69 +181,14 @@ def _tuner_config(
     )  # fmt: skip
 
 
-def higs_family(
-    fs: float,
-    mass_kg: float,
-    search: str = "shape",
-    parallel_lag: bool = True,
-    lower: np.ndarray | None = None,
-    upper: np.ndarray | None = None,
-) -> HigsFamily | HigsShapeFamily:
-    """ESC-HIGS's family in ``search`` coordinates: ``"shape"`` (:class:`HigsShapeFamily`, the
-    crossover on the mass line at ``mass_kg``) or ``"raw"`` (:class:`HigsFamily`, seed 001
-    Table 1); ``lower``/``upper`` its box (default: the family's); fs in Hz."""
-    if search == "shape":
-        return HigsShapeFamily(fs, mass_kg, lower=lower, upper=upper, parallel_lag=parallel_lag)
-    if search == "raw":
-        return HigsFamily(fs, lower=lower, upper=upper, parallel_lag=parallel_lag)
-    raise ValueError(f"search: expected 'shape' or 'raw', got {search!r}")
-
-
-def _wide_box(search: str, parallel_lag: bool) -> tuple[np.ndarray, np.ndarray]:
-    if search == "shape":
-        n = 7 if parallel_lag else 6
-        return SHAPE_HIGS_LOWER[:n], SHAPE_HIGS_UPPER[:n]
-    if parallel_lag:
-        return np.append(HIGS_LOWER, PAR_LOWER), np.append(ESC_HIGS_UPPER, PAR_UPPER)
-    return HIGS_LOWER, ESC_HIGS_UPPER
-
-
-def higs_search_family(
-    plant: Frd,
-    fs: float,
-    mass_kg: float,
-    checker: Checker,
-    seed: int = 0,
-    search: str = "shape",
-    parallel_lag: bool = True,
-    wide_lower: np.ndarray | None = None,
-    wide_upper: np.ndarray | None = None,
-) -> HigsFamily | HigsShapeFamily:
-    """:func:`higs_family` with the box from random samples of the wide box (default: the
-    family's, ``k``, ``f_h``, ``f_i`` raised for raw coordinates) that ``checker`` (e.g.
-    :func:`~optimizer.feasibility.checkers.higs_checker`) accepts (:func:`estimate_search_box`);
-    fs in Hz, mass in kg."""
-    lo_w, hi_w = _wide_box(search, parallel_lag)
-    lo_w = lo_w if wide_lower is None else np.asarray(wide_lower, float)[: lo_w.size]
-    hi_w = hi_w if wide_upper is None else np.asarray(wide_upper, float)[: hi_w.size]
-
-    def factory(a: np.ndarray, b: np.ndarray) -> HigsFamily | HigsShapeFamily:
-        return higs_family(fs, mass_kg, search, parallel_lag, a, b)
-
-    lo, hi = estimate_search_box(factory, lo_w, hi_w, plant, seed=seed, checker=checker)
-    return factory(lo, hi)
-
-
 def fba_baselines(
     plant: Frd, fs: float, spec: FeasibilitySpec, seed: int = 0
 ) -> dict[str, tuple[Any, np.ndarray]]:
-    """The two FRF-only comparison controllers of seed 001: ``{"FBA-linear": (family, theta),
-    "FBA-HIGS": (family, theta)}`` — :func:`fba_tune` on :class:`LeadLagPiFamily` and on
-    ``HigsFamily(lifting=False)`` (its describing function); fs in Hz."""
-    out: dict[str, tuple[Any, np.ndarray]] = {}
-    for name, fam in (("FBA-linear", LeadLagPiFamily(fs)), ("FBA-HIGS", HigsFamily(fs, False))):
-        out[name] = (fam, fba_tune(fam, plant, spec, seed=seed).theta)
-    return out
+    """The two FRF-only comparison controllers of seed 001 (:func:`fba_methods`; the study
+    runs FBA-HIGS without its certificate gate): ``{"FBA-linear": (family, theta), "FBA-HIGS":
+    (family, theta)}``; fs in Hz."""
+    ctx = TuningContext(fs, plant, 1.0, np.zeros(5), spec, seed)
+    return {m.name: (m.family, m.design(ctx, None).theta) for m in fba_methods(fs, higs_checker())}
 
 
 def run_higs_comparison(

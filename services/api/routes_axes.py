@@ -16,7 +16,7 @@ from hal.client import (
     HalError,
 )
 from hal.messages import AxisInfo, FrfRequest, FrfResult
-from optimizer.studies.headline import identification_request as job_identification_request
+from optimizer.identification import identification_request as job_identification_request
 from services.api.models import AxisOut, FrfIn, FrfOut, float_list
 from services.api.state import ServiceState, State
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -23,6 +22,7 @@ import numpy as np
 from scipy import signal
 
 from hal.messages import ControllerMsg, ExperimentRequest, MoveMsg, TrajectoryMsg
+from services.embedded import free_port
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,12 +49,6 @@ def reference_request(experiment_id: str, fs_hz: float, mass_kg: float) -> Exper
     return ExperimentRequest(
         experiment_id=experiment_id, controller=pid_lowpass(fs_hz, mass_kg), trajectory=traj
     )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def spawn_node(machine: str, port: int, *extra: str, backend: str = "sim") -> subprocess.Popen:

@@ -34,8 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="end with the summary as one JSON line")
     p.add_argument("--machine", default="wb-ref", help="simulated machine id (wb-ref, wb-001..)")
     p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help="max ESC experiments")
-    p.add_argument("--controller", choices=["pid", "higs"], default="pid",
-                   help="PID + low-pass, or the HIGS-based lead-lag")  # fmt: skip
+    p.add_argument("--controller", default="pid", metavar="FAMILY",
+                   help="controller family to tune: pid (PID + low-pass, default), higs (the "
+                        "HIGS-based lead-lag), or any other registered family")  # fmt: skip
     p.add_argument("--per-tau", type=int, default=200, help="max experiments per tau")
     p.add_argument("--runs-dir", default="runs", help="where logs and jobs.sqlite live")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -49,14 +50,14 @@ def _main(args: argparse.Namespace) -> int:
     from services.commands.run import format_table, run_job
     from services.jobs.connectors import HalConnector
     from services.jobs.manager import JobManager
-    from services.jobs.spec import AxisSpec, BudgetSpec, ControllerSpec, JobSpec, format_errors
+    from services.jobs.spec import AxisSpec, BudgetSpec, JobSpec, format_errors
 
     t0 = time.perf_counter()
     try:
         spec = JobSpec(
             name="demo",
             axis=AxisSpec(machine=args.machine, endpoint="embedded"),
-            controller=ControllerSpec(family=args.controller),
+            controller={"family": args.controller},
             budget=BudgetSpec(
                 max_experiments=args.budget,
                 max_experiments_per_tau=max(1, min(args.per_tau, args.budget)),

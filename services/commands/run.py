@@ -47,12 +47,13 @@ def format_table(result: dict[str, Any]) -> str:
             f"{name:<10} {('-' if ts is None else f'{ts:.3f}'):>20} {c.get('experiments', 0):>12}"
             f"  {th}"
         )
-    esc = next((n for n in result.get("controllers", {}) if n.startswith("ESC")), "ESC")
+    controllers = list(result.get("controllers", {}))
+    tuned = controllers[0] if controllers else "ESC"  # the runner lists the tuned one first
     for key, red in result.items():
         if key.startswith("reduction_vs_") and red is not None:
-            base = key.removeprefix("reduction_vs_")
-            rows.append(f"{esc} vs {base.upper() if base in ('fba', 'ls') else base}: "
-                        f"{red:+.1f} % settling time reduction")  # fmt: skip
+            base = key.removeprefix("reduction_vs_")  # the baseline's name, lower, '-' -> '_'
+            name = next((n for n in controllers if n.lower().replace("-", "_") == base), base)
+            rows.append(f"{tuned} vs {name}: {red:+.1f} % settling time reduction")
     return "\n".join(rows)
 
 

@@ -1,15 +1,19 @@
 """One run of a job's pipeline (fresh or resumed) on one axis link: :class:`JobRun`.
 
-Every experiment goes through :meth:`JobRun.experiment`: answered from the resume cache or run on
-the axis, and logged (flushed) before the tuner sees and counts it.
+The same steps for every controller family (the family's plan comes from
+:mod:`optimizer.tuning.registry` by ``controller.family``; nothing here knows a family):
+info → FRF (measured, or read from a file) → moving mass and rigid-body feedforward →
+:meth:`FamilyTuning.setup` (search box, certificate, tuner, baselines) → every baseline the spec
+lists, designed on the FRF and validated on the axis (after its gate, when it was designed on an
+approximation) → the tuner on the axis (experiments through :class:`JobAxis`, logged before they
+are counted) → one validation experiment of the tuned controller → result.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -19,43 +23,24 @@ from hal.messages import (
     ExperimentResult,
     FrfRequest,
     FrfResult,
-    MoveMsg,
     SafetyLimits,
     TrajectoryMsg,
-    encode,
 )
 from optimizer import metrics
-from optimizer.baselines.fba import fba_tune
-from optimizer.baselines.loop_shaping import LoopShapePidFamily, loop_shaping_tune
 from optimizer.experiment_client import to_controller_msg
-from optimizer.families.pid import PidFamily
-from optimizer.feasibility.checkers import Checker, higs_checker
-from optimizer.feasibility.circle import CircleOptions
+from optimizer.families.base import ControllerFamily
+from optimizer.families.pid import pid_of
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
-from optimizer.settling_tuner import (
-    SettlingTuner,
-    TunerCallbacks,
-    TunerConfig,
-)
-from optimizer.studies.headline import (
-    VALIDATION_SEED_OFFSET,
-    WIDE_LOWER,
-    WIDE_UPPER,
-    build_search_family,
-    estimate_mass,
-    identification_request,
-    pid_of,
-)
-from optimizer.studies.higs_comparison import fba_baselines, higs_family, higs_search_family
-from services.jobs.errors import JobCancelled, JobFailed
+from optimizer.identification import estimate_mass, identification_request
+from optimizer.settling_tuner import TunerCallbacks, TunerConfig
+from optimizer.task import VALIDATION_SEED_OFFSET, forward_back_moves
+from optimizer.tuning import registry
+from optimizer.tuning.method import Design, Lab, TuningContext
+from services.jobs.errors import JobFailed
 from services.jobs.frf_file import frf_from_file
+from services.jobs.job_axis import JobAxis
 from services.jobs.store import json_safe
-from services.mcap_log import JobLog
-
-if TYPE_CHECKING:
-    from services.jobs.connectors import AxisLink
-    from services.jobs.manager import JobManager, _Job
 
 __all__ = ["JobRun"]
 
@@ -64,7 +49,7 @@ class _ThetaRecorder:
     """The family, remembering the last ``theta`` turned into a controller: the tuner builds
     the request right after ``to_description``, so the runner can log theta with it."""
 
-    def __init__(self, family: PidFamily) -> None:
+    def __init__(self, family: ControllerFamily) -> None:
         self._family = family
         self.last: np.ndarray | None = None
 
@@ -81,199 +66,34 @@ class _ThetaRecorder:
 
 
 class _TunerClient:
-    """What the tuner sees: every experiment goes through :meth:`JobRun.experiment`."""
+    """What the tuner sees: every experiment goes through :meth:`JobAxis.experiment`, with
+    the theta the tuner's family last described."""
 
-    def __init__(self, ex: JobRun) -> None:
-        self.ex = ex
+    def __init__(self, run: JobRun) -> None:
+        self.run = run
 
     def info(self) -> AxisInfo:
-        return self.ex.info()
+        return self.run.info()
 
     def run_experiment(self, req: ExperimentRequest) -> ExperimentResult:
-        return self.ex.experiment(req, self.ex.family.take())
+        fam = self.run.family
+        return self.run.experiment(req, fam.take(), list(fam.names))
 
     def measure_frf(self, req: FrfRequest) -> FrfResult:
-        return self.ex.frf(req)
+        return self.run.frf(req)
 
 
-class JobRun:
-    """One run of a job's pipeline (fresh or resumed) on one axis link."""
+class JobRun(JobAxis):
+    """One run of a job's pipeline; :meth:`run` returns the job's result."""
 
-    def __init__(
-        self, mgr: JobManager, job: _Job, link: AxisLink, log: JobLog, cache: dict[str, Any]
-    ) -> None:
-        self.mgr = mgr
-        self.job = job
-        self.spec = job.spec
-        self.link = link
-        self.log = log
-        self.cache = cache
-        self.family: _ThetaRecorder  # set in run()
-        self.certificate: Checker = higs_checker()  # run() sets the job's (HIGS jobs)
-        self._last_progress = 0.0
-        self._t0 = time.perf_counter()
-
-    # ------------------------------------------------------------------ guarded axis calls
-    def _checkpoint(self) -> None:
-        """Between experiments: honour pause (block) and cancel (raise)."""
-        job = self.job
-        paused = False
-        while True:
-            with job.cond:
-                if job.cancel_requested:
-                    raise JobCancelled()
-                if not job.pause_requested:
-                    break
-            if not paused:
-                paused = True
-                self.mgr.set_state(job, "paused")
-            with job.cond:
-                job.cond.wait(0.5)
-        if paused:
-            self.mgr.set_state(job, "running")
-
-    def _with_axis(self, what: str, call: Callable[[], Any]) -> Any:
-        """``call()``, retried while the axis is away, for at most ``lost_timeout_s``."""
-        from hal.client import AxisLost, AxisNotFound, AxisTimeout, HalError
-
-        axis = self.spec.axis
-        deadline: float | None = None
-        while True:
-            try:
-                out = call()
-                if deadline is not None:
-                    self.mgr.set_state(self.job, "running")
-                return out
-            except (AxisLost, AxisNotFound, AxisTimeout) as exc:
-                now = time.monotonic()
-                if deadline is None:
-                    deadline = now + axis.lost_timeout_s
-                    self.log.write_event("axis_lost", f"{what}: {exc}")
-                    self.mgr.set_state(self.job, "waiting_for_axis", f"{what}: {exc}")
-                if self.link.wait_for is None or now >= deadline:
-                    raise JobFailed(
-                        f"axis {axis.machine}/{axis.axis} lost during {what} and not back within "
-                        f"{axis.lost_timeout_s:g} s: {exc}"
-                    ) from None
-                while time.monotonic() < deadline:
-                    if self.job.cancel_requested:
-                        raise JobCancelled() from None
-                    if self.link.wait_for(min(0.5, max(deadline - time.monotonic(), 0.0))):
-                        break
-            except HalError as exc:
-                if exc.result is not None:
-                    return exc.result
-                raise JobFailed(f"{what}: {exc}") from None
-
-    def info(self) -> AxisInfo:
-        return self._with_axis("info", self.link.client.info)
-
-    def frf(self, req: FrfRequest) -> FrfResult:
-        hit = self.cache.pop(req.experiment_id, None)
-        if isinstance(hit, FrfResult):
-            return hit
-        self._checkpoint()
-        res = self._run_on_axis(req, lambda: self.link.client.measure_frf(req))
-        self.log.write_frf(res, req)
-        return res
-
-    def _run_on_axis(self, req: Any, call: Callable[[], Any]) -> Any:
-        with self.job.cond:
-            self.job.running_experiment = req.experiment_id
-        try:
-            return self._with_axis(req.experiment_id, call)
-        finally:
-            with self.job.cond:
-                self.job.running_experiment = None
-
-    def experiment(
-        self, req: ExperimentRequest, theta: np.ndarray | None, names: list[str] | None = None
-    ) -> ExperimentResult:
-        """Replayed from the cache, or run on the axis and logged before anyone counts it;
-        ``names`` of theta's entries (default the searched family's)."""
-        hit = self.cache.pop(req.experiment_id, None)
-        replayed = hit is not None
-        if replayed:
-            logged_req, result = hit
-            if encode(logged_req) != encode(req):
-                # the pipeline asked for something else under this id (code or spec changed):
-                # a replayed result would be pinned on a controller that never ran
-                raise JobFailed(
-                    f"resume: logged experiment {req.experiment_id} was a different request; "
-                    "the log does not match this job's pipeline"
-                )
-        else:
-            # the first request the log cannot answer ends the replay: what is left in the cache
-            # was never asked for again and must not keep the job in replay mode
-            self.cache.clear()
-            self._checkpoint()
-            result = self._run_on_axis(req, lambda: self.link.client.run_experiment(req))
-        settle = self._settling_s(result)
-        if not replayed:
-            names = None if theta is None else list(names or self.family.names)
-            self.log.write_experiment(
-                req, result, theta=theta, theta_names=names, metrics=self._metrics(result, settle)
-            )
-        with self.job.cond:
-            p = self.job.progress
-            p["replayed" if replayed else "executed"] += 1
-            if req.experiment_id.startswith(f"{self.job.id}-esc-"):
-                p["experiments"] += 1
-            if math.isfinite(settle) and (
-                p["best_settling_ms"] is None or 1e3 * settle < p["best_settling_ms"]
-            ):
-                p["best_settling_ms"] = round(1e3 * settle, 3)
-            index = p["executed"] + p["replayed"] - 1
-        self.mgr.emit(
-            self.job, "experiment",
-            {"index": index, "experiment_id": req.experiment_id, "status": result.status,
-             "settling_ms": 1e3 * settle, "replayed": replayed},
-        )  # fmt: skip
-        self._store_progress()
-        if self.job.cancel_requested:
-            raise JobCancelled()
-        return result
-
-    def _settling_s(self, res: ExperimentResult) -> float:
-        if res.status != "ok" or res.e.size == 0:
-            return math.inf
-        return float(
-            metrics.worst_settling_time(res.e, res.fs_hz, res.segments, self.spec.task.e_b_m)
-        )
-
-    def _metrics(self, res: ExperimentResult, settle: float) -> dict[str, float]:
-        """The logged metrics of ``res``; ``settle`` its :meth:`_settling_s` (s)."""
-        out = {"worst_settling_time_s": settle}
-        if res.e.size:
-            out["max_abs_e_m"] = float(np.max(np.abs(res.e)))
-        return out
-
-    def _store_progress(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if force or now - self._last_progress >= self.mgr.progress_every_s:
-            self._last_progress = now
-            with self.job.cond:
-                progress = dict(self.job.progress)
-            self.mgr.store.update(self.job.id, progress=progress)
-
-    def _phase(self, phase: str, **data: Any) -> None:
-        with self.job.cond:
-            self.job.progress["phase"] = phase
-        self.log.write_event("phase", phase, data)
-        self.mgr.emit(self.job, "phase", {"phase": phase, **data})
-        self._store_progress(force=True)
-
-    @property
-    def replaying(self) -> bool:
-        return bool(self.cache)
+    family: _ThetaRecorder  # the family the tuner drives (set when it starts)
 
     # ------------------------------------------------------------------ pipeline
     def trajectory(self, dwell_s: float | None = None) -> TrajectoryMsg:
         """The task's moves; ``dwell_s`` (s) overrides the dwell (the validation window)."""
         t = self.spec.task
-        mv = {"move_time_s": t.move_time_s, "dwell_s": t.dwell_s if dwell_s is None else dwell_s}
-        return TrajectoryMsg(
-            moves=[MoveMsg(distance_m=t.distance_m, **mv), MoveMsg(distance_m=-t.distance_m, **mv)]
+        return forward_back_moves(
+            t.distance_m, t.move_time_s, t.dwell_s if dwell_s is None else dwell_s
         )
 
     def limits(self) -> SafetyLimits:
@@ -303,22 +123,18 @@ class JobRun:
             raise JobFailed(f"frf: measurement {res.status}: {res.field} {res.reason}".strip())
         return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
 
-    def _validate(
-        self, name: str, theta: np.ndarray, ff: np.ndarray, family: Any = None
-    ) -> dict[str, Any]:
-        """One validation experiment of a controller (of ``family``, default the searched one)
-        in the ``validation_dwell_s`` window: its worst-case settling time (ms)."""
-        desc = (family or self.family).to_description(theta)
+    def _validate(self, design: Design, ff: np.ndarray) -> dict[str, Any]:
+        """One validation experiment of ``design`` in the ``validation_dwell_s`` window: its
+        worst-case settling time (ms)."""
+        theta = np.asarray(design.theta, dtype=float)
         req = ExperimentRequest(
-            experiment_id=f"{self.job.id}-val-{name.lower()}",
-            controller=to_controller_msg(desc, ff),
+            experiment_id=f"{self.job.id}-val-{design.name.lower()}",
+            controller=to_controller_msg(design.family.to_description(theta), ff),
             trajectory=self.trajectory(self.spec.task.validation_dwell_s),
             repetitions=self.spec.task.repetitions, channels=["r", "e", "u"],
             seed=self.spec.seed + VALIDATION_SEED_OFFSET, limits=self.limits(),
         )  # fmt: skip
-        self.family.take()  # the recorder saw this description: theta is passed explicitly
-        fam = family or self.family
-        res = self.experiment(req, np.asarray(theta, dtype=float), list(fam.names))
+        res = self.experiment(req, theta, list(design.family.names))
         ts = self._settling_s(res)
         # still outside the bound at the end of the window: the settling time is a lower bound
         censored = res.status != "ok" or bool(
@@ -327,43 +143,63 @@ class JobRun:
         return {
             "theta": [float(x) for x in theta],
             "censored": censored,
-            "pid": pid_of(family or self.family, theta),
+            "pid": pid_of(design.family, theta),
             "worst_settling_ms": round(1e3 * ts, 3) if math.isfinite(ts) else None,
             "status": res.status,
             "validation_id": req.experiment_id,
         }
 
-    def _validate_certified(
-        self, name: str, theta: np.ndarray, ff: np.ndarray, family: Any, plant: Frd
-    ) -> dict[str, Any]:
-        """:meth:`_validate` for a baseline tuned on an approximation (FBA-HIGS on its describing
-        function): a nonlinear controller reaches the axis only with the job's circle
-        certificate on the measured FRF (the one every ESC-HIGS candidate passes); without it
-        the baseline is reported as not run, and why."""
-        if not hasattr(family, "higs_sections"):  # a linear family: its FRF check was exact
-            return self._validate(name, theta, ff, family)
-        verdict = self.certificate(plant, family, np.asarray(theta, float)[None, :])
+    def _validate_gated(self, design: Design, ctx: TuningContext) -> dict[str, Any]:
+        """:meth:`_validate` after the design's gate: a controller designed on an approximation
+        (FBA-HIGS on its describing function) reaches the axis only with the job's certificate
+        on the measured FRF (the one every tuner candidate passes); without it the design is
+        reported as not run, and why."""
+        if design.theta is None:
+            return {
+                "theta": None, "pid": None, "censored": True, "worst_settling_ms": None,
+                "status": "none", "validation_id": None,
+            }  # fmt: skip
+        if design.gate is None:
+            return self._validate(design, ctx.ff)
+        theta = np.asarray(design.theta, float)
+        verdict = design.gate(ctx.plant, design.family, theta[None, :])
         status = None if verdict.status is None else str(verdict.status[0])
         self.log.write_feasibility(
-            theta, bool(verdict.feasible[0]), verdict.reasons[0], theta_names=list(family.names),
-            details={"certificate": status, "baseline": name},
+            theta, bool(verdict.feasible[0]), verdict.reasons[0],
+            theta_names=list(design.family.names),
+            details={"certificate": status, "baseline": design.name},
         )  # fmt: skip
         if verdict.feasible[0]:
-            return self._validate(name, theta, ff, family)
+            return self._validate(design, ctx.ff)
         return {
             "theta": [float(x) for x in theta], "pid": None, "censored": True,
             "worst_settling_ms": None, "status": "not run", "validation_id": None,
             "reason": "; ".join(verdict.reasons[0]) or "not certified",
         }  # fmt: skip
 
-    def _callbacks(self) -> TunerCallbacks:
-        names = list(self.family.names)
-        fs = float(self.family.fs)
+    def _observe(self, family: ControllerFamily) -> _ThetaRecorder:
+        """The tuner's family, wrapped so that each experiment is logged with its theta."""
+        self.family = _ThetaRecorder(family)
+        return self.family
 
+    def _lab(self, ctx: TuningContext) -> Lab:
+        """The axis for an experiment-driven method: the task, budgets and trip limits."""
+        spec = self.spec
+        b, t = spec.budget, spec.tau
+        cfg = TunerConfig(
+            e_b_m=spec.task.e_b_m, tau_lo=t.lo, tau_hi=t.hi, tau_tol=t.tol,
+            max_experiments=b.max_experiments, max_experiments_per_tau=b.max_experiments_per_tau,
+            max_wall_s=math.inf if b.max_wall_s is None else b.max_wall_s,
+            ff_gains=tuple(float(x) for x in ctx.ff), repetitions=spec.task.repetitions,
+            seed=spec.seed, job_id=f"{self.job.id}-esc", limits=self.limits(),
+        )  # fmt: skip
+        return Lab(_TunerClient(self), self.trajectory(), cfg, self._callbacks(), self._observe)
+
+    def _callbacks(self) -> TunerCallbacks:
         def on_feasibility(d: dict) -> None:
             if self.replaying:
                 return
-            status = d.get("status")
+            status, names = d.get("status"), list(self.family.names)
             for i, (theta, ok, why) in enumerate(
                 zip(d["theta"], d["feasible"], d["reasons"], strict=False)
             ):
@@ -377,6 +213,7 @@ class JobRun:
                 self.job.progress["j_best_m"] = d.get("j_best")
             if self.replaying:
                 return
+            fs = float(self.family.fs)
             counts = {k: int(d[k]) for k in ("evals", "experiments", "feasible_in_batch", "batch")}
             lo, hi = self.job.progress["tau_lo"], self.job.progress["tau_hi"]
             self.log.write_iteration(
@@ -399,130 +236,54 @@ class JobRun:
 
     def run(self) -> dict[str, Any]:
         spec, job = self.spec, self.job
-        info = self.info()
-        fs = float(info.fs_hz)
+        fs = float(self.info().fs_hz)
         self._phase("frf")
         plant = self.plant(fs)
         mass = estimate_mass(plant, spec.frf.mass_band_hz)
-        ff = np.array([0.0, 0.0, mass, 0.0, 0.0])
-        fspec = self.feasibility_spec()
+        ctx = TuningContext(fs, plant, mass, np.array([0.0, 0.0, mass, 0.0, 0.0]),
+                            self.feasibility_spec(), spec.seed)  # fmt: skip
         self._phase("box")
-        ctrl = spec.controller
-        higs = ctrl.family == "higs"
-        checker: Checker | None = None
-        if higs:
-            checker = higs_checker(
-                fspec if ctrl.df_robustness else None,
-                CircleOptions(plant_uncertainty=ctrl.plant_uncertainty),
-            )
-            self.certificate = checker
-        if higs and ctrl.lower is not None and ctrl.upper is not None:
-            lo, hi = np.array(ctrl.lower), np.array(ctrl.upper)
-            family = higs_family(fs, mass, ctrl.search, ctrl.parallel_lag, lo, hi)
-        elif higs:
-            family = higs_search_family(
-                plant, fs, mass, checker, spec.seed, ctrl.search, ctrl.parallel_lag
-            )
-            lo, hi = family.lower, family.upper
-        elif spec.controller.lower is not None and spec.controller.upper is not None:
-            lo, hi = np.array(spec.controller.lower), np.array(spec.controller.upper)
-            family = (
-                LoopShapePidFamily(fs, mass, lower=lo, upper=hi)
-                if spec.controller.search == "shape"
-                else PidFamily(fs, lower=lo, upper=hi)
-            )
-        else:
-            family = build_search_family(
-                plant, fs, mass, spec.controller.search, fspec, seed=spec.seed
-            )
-            lo, hi = family.lower, family.upper
-        self.family = _ThetaRecorder(family)
+        setup = registry.tuning_for(spec.controller).setup(ctx)
+        self._observe(setup.search)
         controllers: dict[str, dict[str, Any]] = {}
         self._phase("baselines", baselines=list(spec.baselines))
-        if "fba" in spec.baselines and higs:
-            for name, (fam, theta) in fba_baselines(plant, fs, fspec, seed=spec.seed).items():
-                # theta is not a PID: "pid" stays empty so tables and loop plots skip it
-                c = {**self._validate_certified(name, theta, ff, fam, plant), "experiments": 0,
-                     "pid": None}  # fmt: skip
-                controllers[name] = c
-                self.mgr.emit(job, "baseline", {"name": name, **c})
-        elif "fba" in spec.baselines:
-            fba = fba_tune(self.family, plant, fspec, seed=spec.seed)
-            controllers["FBA"] = {**self._validate("FBA", fba.theta, ff), "experiments": 0}
-            self.mgr.emit(job, "baseline", {"name": "FBA", **controllers["FBA"]})
-        if "ls" in spec.baselines:
-            # the textbook rule places a crossover on the wide PID box, not the searched one
-            wide = PidFamily(fs, WIDE_LOWER, WIDE_UPPER)
-            ls = loop_shaping_tune(wide, plant, fspec)
-            controllers["LS"] = {
-                **self._validate("LS", ls.theta, ff, wide), "experiments": 0,
-                "crossover_hz": ls.crossover_hz,
-            }  # fmt: skip
-            self.mgr.emit(job, "baseline", {"name": "LS", **controllers["LS"]})
+        for name in spec.baselines:
+            for method in setup.baselines[name]:
+                d = method.design(ctx, self._lab(ctx) if method.asks_experiments else None)
+                controllers[d.name] = {**self._validate_gated(d, ctx),
+                                       "experiments": d.experiments, **d.report}  # fmt: skip
+                self.mgr.emit(job, "baseline", {"name": d.name, **controllers[d.name]})
         self._phase("esc")
-        b, t = spec.budget, spec.tau
-        cfg = TunerConfig(
-            e_b_m=spec.task.e_b_m * spec.controller.tuner_bound_ratio,
-            tau_lo=t.lo, tau_hi=t.hi, tau_tol=t.tol,
-            max_experiments=b.max_experiments, max_experiments_per_tau=b.max_experiments_per_tau,
-            max_wall_s=math.inf if b.max_wall_s is None else b.max_wall_s,
-            ff_gains=tuple(float(x) for x in ff), repetitions=spec.task.repetitions,
-            seed=spec.seed, job_id=f"{job.id}-esc", limits=self.limits(),
-        )  # fmt: skip
-        tuner = SettlingTuner(
-            _TunerClient(self), self.family, plant, self.trajectory(), fspec, cfg,
-            self._callbacks(), checker,
-        )  # fmt: skip
-        tres = tuner.run()
-        esc_name = "ESC-HIGS" if higs else "ESC"
+        tuned = setup.tuner.design(ctx, self._lab(ctx) if setup.tuner.asks_experiments else None)
         self._phase("validation")
-        if tres.theta is not None:
-            esc = self._validate(esc_name, tres.theta, ff)
-            if higs:
-                esc["pid"] = None
-        else:
-            esc = {
-                "theta": None,
-                "pid": None,
-                "censored": True,
-                "worst_settling_ms": None,
-                "status": "none",
-                "validation_id": None,
-            }
-        controllers = {esc_name: {**esc, "experiments": tres.experiments}, **controllers}
-        bases = (("fba_linear", "FBA-linear"), ("fba_higs", "FBA-HIGS")) if higs else (
-            ("fba", "FBA"), ("ls", "LS"))  # fmt: skip
-        reductions = {f"reduction_vs_{k}": _reduction(controllers, b, esc_name) for k, b in bases}
+        controllers = {
+            tuned.name: {**self._validate_gated(tuned, ctx), "experiments": tuned.experiments},
+            **controllers,
+        }
+        reductions = {
+            f"reduction_vs_{m.key}": _reduction(controllers, m.name, tuned.name)
+            for m in setup.baseline_methods()
+        }
         self._phase("done")
         self._store_progress(force=True)
         return json_safe(
             {
                 "job_id": job.id, "machine": spec.axis.machine, "axis": spec.axis.axis,
                 "e_b_m": spec.task.e_b_m, "mass_kg": mass, "fs_hz": fs,
-                "theta_names": list(self.family.names),
-                "box": {"lower": lo.tolist(), "upper": hi.tolist()},
+                "theta_names": list(setup.search.names),
+                "box": {"lower": setup.search.lower.tolist(), "upper": setup.search.upper.tolist()},
                 "controllers": controllers,
                 **reductions,
-                "tuner": {
-                    "e_b_m": cfg.e_b_m,  # what the tuner aimed for (controller.tuning_bound_ratio)
-                    "experiments": tres.experiments, "stop_reason": tres.stop_reason,
-                    "tau_samples": tres.tau_samples, "tau_interval": list(tres.tau_interval),
-                    "feasibility_checks": tres.feasibility_checks, "infeasible": tres.infeasible,
-                    "rejections": tres.rejections, "trips": tres.trips,
-                    "cache_hits": tres.cache_hits, "history": tres.history,
-                    **({"certificate": tres.status_counts} if higs else {}),
-                },
+                "tuner": tuned.summary,
                 "wall_s": round(time.perf_counter() - self._t0, 3),
             }
         )  # fmt: skip
 
 
-def _reduction(
-    controllers: dict[str, dict[str, Any]], base: str, esc_name: str = "ESC"
-) -> float | None:
-    """Settling-time reduction of ``esc_name`` vs ``base`` in percent (None if either is
+def _reduction(controllers: dict[str, dict[str, Any]], base: str, tuned: str) -> float | None:
+    """Settling-time reduction of ``tuned`` vs ``base`` in percent (None if either is
     missing)."""
-    esc = controllers.get(esc_name, {}).get("worst_settling_ms")
+    esc = controllers.get(tuned, {}).get("worst_settling_ms")
     ref = controllers.get(base, {}).get("worst_settling_ms")
     if esc is None or ref is None or ref <= 0:
         return None

@@ -28,19 +28,30 @@ Example ``job.toml``::
 from __future__ import annotations
 
 import json
-import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    GetJsonSchemaHandler,
+    SerializeAsAny,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    field_validator,
+    model_validator,
+)
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import CoreSchema
 
 from hal.zenoh_config import check_endpoint
-from optimizer.families.higs_tuning import HIGS_TUNING_BOUND_RATIO
+from optimizer.tuning import registry
+from optimizer.tuning.method import ControllerSpecBase
 
 __all__ = [
     "AxisSpec",
-    "ControllerSpec",
     "TaskSpec",
     "TauSpec",
     "BudgetSpec",
@@ -74,77 +85,6 @@ class AxisSpec(_Strict):
     def _endpoint(self) -> AxisSpec:
         if self.endpoint != "embedded":
             check_endpoint("endpoint", self.endpoint)
-        return self
-
-
-class ControllerSpec(_Strict):
-    """Controller family, the coordinates the optimiser searches, an optional box.
-
-    ``family = "pid"``: PID + low-pass; ``search = "shape"`` (default) searches ``[crossover Hz,
-    integrator-zero ratio, derivative-zero ratio, low-pass ratio]`` anchored on the mass line,
-    ``"pid"`` searches ``[kp, ki, kd, f]`` in N/m, N/(m s), N s/m, Hz.
-
-    ``family = "higs"``: the lead-lag with a HIGS-based integrator of seed 001 and (default
-    ``parallel_lag``) a linear lag in parallel for the base-frame mode
-    (:class:`~optimizer.families.higs.HigsFamily`). ``search = "shape"`` (default) searches
-    ``[crossover Hz, r_lead, r_lag, r_h, r_i, r_lift(, r_p)]``, every corner a ratio to the
-    crossover on the mass line; ``"raw"`` the seed's Table 1 coordinates ``[k (N/m), f_lead,
-    f_lag, f_h, f_i, f_lift(, f_p)]`` (Hz). A candidate runs only when the FRF circle
-    certificate proves it stable for every plant ``P (1 + Delta)``, ``|Delta| <=
-    plant_uncertainty`` (1/3: what the 6 dB modulus margin of the linear loops tolerates; 0
-    certifies the measured plant only), and (``df_robustness``) its describing-function loop
-    also meets the modulus margin. ``parallel_lag = false``, ``search = "raw"``,
-    ``plant_uncertainty = 0`` is seed 001's controller and certificate as published.
-
-    ``lower``/``upper`` are in the searched coordinates. Without them the box is estimated from
-    random feasibility checks on the FRF."""
-
-    family: Literal["pid", "higs"] = "pid"
-    search: Literal["shape", "pid", "raw"] = "shape"
-    lower: list[float] | None = None
-    upper: list[float] | None = None
-    parallel_lag: bool = True
-    plant_uncertainty: float = Field(default=1.0 / 3.0, ge=0.0, lt=1.0)
-    df_robustness: bool = False
-    tuning_bound_ratio: float | None = Field(default=None, gt=0.0, le=1.0)
-
-    @property
-    def tuner_bound_ratio(self) -> float:
-        """The ESC tuner aims for ``tuner_bound_ratio x e_b`` (the validation uses ``e_b``):
-        ``tuning_bound_ratio``, else 0.9 for the higs family (tuned for e_b itself its loops end
-        on the bound's edge and a validation can jump) and 1 for pid (for 0.9 e_b it must wait
-        out the base-frame mode: 12.6 ms instead of 8.2 on wb-ref); README, HIGS section."""
-        if self.tuning_bound_ratio is not None:
-            return self.tuning_bound_ratio
-        return HIGS_TUNING_BOUND_RATIO if self.family == "higs" else 1.0
-
-    @property
-    def n_parameters(self) -> int:
-        if self.family == "pid":
-            return 4
-        return 7 if self.parallel_lag else 6
-
-    @model_validator(mode="after")
-    def _box(self) -> ControllerSpec:
-        allowed = {"pid": ("shape", "pid"), "higs": ("shape", "raw")}[self.family]
-        if self.search not in allowed:
-            raise ValueError(
-                f"search: the {self.family} family searches {' or '.join(map(repr, allowed))}"
-            )
-        if (self.lower is None) != (self.upper is None):
-            raise ValueError("lower/upper: give both bounds or neither")
-        if self.lower is not None and self.upper is not None:
-            n = self.n_parameters
-            lag = ", parallel lag" if self.family == "higs" and self.parallel_lag else ""
-            for side, bounds in (("lower", self.lower), ("upper", self.upper)):
-                if len(bounds) != n:
-                    raise ValueError(
-                        f"{side}: the {self.family} family ({self.search} coordinates{lag}) "
-                        f"has {n} parameters, got {len(bounds)}"
-                    )
-            for lo, hi in zip(self.lower, self.upper, strict=True):
-                if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-                    raise ValueError("lower/upper: every bound finite, > 0 and lower < upper")
         return self
 
 
@@ -242,42 +182,77 @@ class FrfSpec(_Strict):
         return self
 
 
+class _RegisteredControllers:
+    """JSON schema of the ``controller`` field: one of the registered families' sections."""
+
+    def __get_pydantic_json_schema__(
+        self, core_schema: CoreSchema, handler: GetJsonSchemaHandler
+    ) -> JsonSchemaValue:
+        models = [registry.tuning_class(f).spec_model for f in registry.families()]
+        return {
+            "oneOf": [handler(m.__pydantic_core_schema__) for m in models],
+            "discriminator": {"propertyName": "family"},
+        }
+
+
 class JobSpec(_Strict):
-    """One tuning job; see the module docstring for the file form."""
+    """One tuning job; see the module docstring for the file form. ``controller`` is the
+    section of a registered family (:mod:`optimizer.tuning.registry`, by ``family``, default
+    ``"pid"``); ``baselines`` the comparisons it offers (default: the family's own)."""
 
     name: str = ""
     axis: AxisSpec = Field(default_factory=AxisSpec)
-    controller: ControllerSpec = Field(default_factory=ControllerSpec)
+    controller: Annotated[SerializeAsAny[ControllerSpecBase], _RegisteredControllers()] = Field(
+        default_factory=lambda: registry.parse_controller({})
+    )
     task: TaskSpec = Field(default_factory=TaskSpec)
     tau: TauSpec = Field(default_factory=TauSpec)
     budget: BudgetSpec = Field(default_factory=BudgetSpec)
     feasibility: FeasibilitySettings = Field(default_factory=FeasibilitySettings)
     frf: FrfSpec = Field(default_factory=FrfSpec)
     limits: LimitsSpec = Field(default_factory=LimitsSpec)
-    baselines: list[Literal["fba", "ls"]] = Field(default_factory=lambda: ["fba", "ls"])
+    baselines: list[str] = Field(default_factory=lambda: list(_default_baselines({})))
     seed: int = Field(default=0, ge=0, lt=2**31)
+
+    @field_validator("controller", mode="wrap")
+    @classmethod
+    def _controller(cls, value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+        return registry.parse_controller({} if value is None else value)
 
     @model_validator(mode="before")
     @classmethod
     def _family_baselines(cls, data: Any) -> Any:
-        # LS places a PID crossover: the higs family compares with the FBA pair only
-        ctrl = data.get("controller") if isinstance(data, dict) else None
-        family = ctrl.get("family") if isinstance(ctrl, dict) else getattr(ctrl, "family", None)
-        if family == "higs" and isinstance(data, dict):
-            if "baselines" not in data:
-                return {**data, "baselines": ["fba"]}
-            if isinstance(data["baselines"], list) and "ls" in data["baselines"]:
-                raise ValueError(
-                    "baselines: 'ls' tunes a PID; the higs family compares with 'fba' "
-                    "(FBA-linear and FBA-HIGS)"
-                )
+        if isinstance(data, dict) and "baselines" not in data:
+            return {**data, "baselines": list(_default_baselines(data.get("controller")))}
         return data
 
     @model_validator(mode="after")
-    def _unique_baselines(self) -> JobSpec:
+    def _offered_baselines(self) -> JobSpec:
+        offered = registry.tuning_class(self.controller.family).baseline_names
+        for name in self.baselines:
+            if name not in offered:
+                raise ValueError(
+                    f"baselines: {name!r} is not a baseline of the {self.controller.family} "
+                    f"family (it offers {', '.join(map(repr, offered))})"
+                )
         if len(set(self.baselines)) != len(self.baselines):
             raise ValueError("baselines: listed twice")
         return self
+
+
+def _default_baselines(controller: Any) -> tuple[str, ...]:
+    """The default comparisons of a ``[controller]`` section's family (none if it is unknown:
+    the controller's own error says why)."""
+    if isinstance(controller, ControllerSpecBase):
+        family = controller.family
+    elif isinstance(controller, dict):
+        family = controller.get("family", registry.DEFAULT_FAMILY)
+    else:
+        family = registry.DEFAULT_FAMILY
+    try:
+        return registry.tuning_class(family).default_baselines
+    except ValueError:
+        return ()
 
 
 class SpecError(ValueError):
