@@ -15,7 +15,8 @@ from typing import Literal
 
 from hal import safety
 from hal.axis import Axis, LifecycleState
-from hal.messages import ExperimentRequest, ExperimentResult, FrfRequest, FrfResult, Rejected
+from hal.messages import ExperimentRequest, ExperimentResult, FrfRequest, FrfResult
+from hal.safety import Rejected
 
 Kind = Literal["experiment", "frf"]
 

@@ -41,9 +41,6 @@ _ALLOWED_DTYPES = {"<f8": np.float64, "<c16": np.complex128, "<i8": np.int64}
 _ID_RE = re.compile(r"^[A-Za-z0-9_.:\-]{1,128}$")
 
 
-_R = TypeVar("_R")
-
-
 class FieldError(ValueError):
     """An error about one part of a message; ``field`` is its path (``trajectory.moves[1]``)."""
 
@@ -55,20 +52,6 @@ class FieldError(ValueError):
 
 class MessageError(FieldError):
     """A frame or message that cannot be decoded/validated."""
-
-
-class Rejected(FieldError):
-    """A request the axis cannot execute (safety checks, a backend, a drive, the setpoint or
-    excitation design); ``field`` uses the request's field path. Answered as a result with
-    ``status = "rejected"``, ``field`` and ``reason``."""
-
-    def as_result(self, result_type: type[_R], experiment_id: str, meta: dict | None = None) -> _R:
-        """The answer to the rejected request (an ``ExperimentResult`` or ``FrfResult``)."""
-        extra = {} if meta is None else {"meta": meta}
-        return result_type(
-            experiment_id=experiment_id, status="rejected", field=self.field, reason=self.reason,
-            **extra,
-        )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- array field types

@@ -12,6 +12,8 @@ Three layers, in order:
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 
 from hal.messages import (
@@ -19,11 +21,27 @@ from hal.messages import (
     ControllerMsg,
     ExperimentRequest,
     ExperimentResult,
+    FieldError,
     FrfRequest,
     HardLimits,
-    Rejected,
     SafetyLimits,
 )
+
+_R = TypeVar("_R")
+
+
+class Rejected(FieldError):
+    """A request the axis cannot execute (safety checks, a backend, a drive, the setpoint or
+    excitation design); ``field`` uses the request's field path. Answered as a result with
+    ``status = "rejected"``, ``field`` and ``reason``."""
+
+    def as_result(self, result_type: type[_R], experiment_id: str, meta: dict | None = None) -> _R:
+        """The answer to the rejected request (an ``ExperimentResult`` or ``FrfResult``)."""
+        extra = {} if meta is None else {"meta": meta}
+        return result_type(
+            experiment_id=experiment_id, status="rejected", field=self.field, reason=self.reason,
+            **extra,
+        )  # fmt: skip
 
 
 def clip_limits(requested: SafetyLimits, hard: HardLimits) -> SafetyLimits:

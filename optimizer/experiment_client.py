@@ -31,8 +31,8 @@ from hal.messages import (
     ExperimentResult,
     FrfRequest,
     FrfResult,
-    Rejected,
 )
+from hal.safety import Rejected
 
 __all__ = [
     "ExperimentClient",

@@ -15,10 +15,10 @@ from hal.messages import (
     HardLimits,
     MoveMsg,
     NonlinearElement,
-    Rejected,
     SafetyLimits,
     TrajectoryMsg,
 )
+from hal.safety import Rejected
 
 HARD = HardLimits(max_abs_u_n=300.0, max_abs_e_m=5e-3, stroke_m=(-0.04, 0.04), max_duration_s=10.0)
 INFO = AxisInfo(

@@ -5,6 +5,7 @@ services chooses behaviour by family name."""
 from __future__ import annotations
 
 import ast
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ from services.jobs.manager import JobManager
 from services.jobs.spec import JobSpec, SpecError, parse_spec
 from services.mcap_log import read_log
 from tests.discrete_pid_family import DiscretePidFamily, DiscretePidTuning
+from tests.process_helpers import executions
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -121,3 +123,38 @@ def test_no_family_name_chooses_behaviour_in_services() -> None:
             if consts & names:
                 found.append(f"{path.relative_to(REPO)}:{node.lineno}: {sorted(consts & names)}")
     assert found == [], "\n".join(found)
+
+
+def test_a_log_written_before_the_interface_resumes_to_the_same_result(tmp_path) -> None:
+    """``tests/data/pre_interface_job.mcap``: a job of the release before the tuning-method
+    interface (pid family, the former shared controller keys in its spec), killed with 6
+    experiments logged. Resumed now, it asks the axis only for what is not logged and ends
+    where a fresh job of the same spec ends."""
+    log = tmp_path / "runs" / "old" / "job.mcap"
+    log.parent.mkdir(parents=True)
+    shutil.copy(REPO / "tests" / "data" / "pre_interface_job.mcap", log)
+    old = read_log(log)
+    assert old.result is None and len(old.experiments) == 6
+    assert old.spec["controller"]["parallel_lag"] is True  # the former shared keys
+    with EmbeddedAxis("wb-003") as node:
+        mgr = JobManager(tmp_path / "runs", HalConnector(endpoint=node.endpoint))
+        try:
+            before = executions(node)
+            job_id = mgr.resume_from_log(log)
+            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+            resumed, ran = mgr.get(job_id)["result"], executions(node) - before
+            before = executions(node)
+            fresh_id = mgr.create(old.spec)
+            assert mgr.wait(fresh_id, 120) == "done", mgr.get(fresh_id)["error"]
+            fresh, fresh_ran = mgr.get(fresh_id)["result"], executions(node) - before
+        finally:
+            mgr.close()
+    assert ran == fresh_ran - 1 - 6  # the FRF and the 6 experiments came from the log
+    for name, c in fresh["controllers"].items():
+        r = resumed["controllers"][name]
+        assert (r["theta"], r["worst_settling_ms"], r["experiments"]) == (
+            c["theta"],
+            c["worst_settling_ms"],
+            c["experiments"],
+        ), name
+    assert resumed["tuner"] == fresh["tuner"]

@@ -32,9 +32,9 @@ from hal.messages import (
     FrfRequest,
     FrfResult,
     HardLimits,
-    Rejected,
     SafetyLimits,
 )
+from hal.safety import Rejected
 
 _POLL_S = 0.02
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 from hal import frf
-from hal.messages import FrfRequest, FrfResult, Rejected
+from hal.messages import FrfRequest, FrfResult
+from hal.safety import Rejected
 
 
 def design_excitation(req: FrfRequest, fs_hz: float) -> frf.Multisine:

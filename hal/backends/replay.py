@@ -39,8 +39,8 @@ from hal.messages import (
     FrfRequest,
     FrfResult,
     HardLimits,
-    Rejected,
 )
+from hal.safety import Rejected
 
 NOT_IN_LOG = "not in replay log"
 _KEY_EXCLUDE = {"experiment_id", "channels", "schema_version"}

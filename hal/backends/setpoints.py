@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hal.messages import Rejected, TrajectoryMsg
+from hal.messages import TrajectoryMsg
+from hal.safety import Rejected
 from sim_backend.trajectory import Move, Task, TaskSignals, TrajectoryError, build_task
 
 

@@ -25,10 +25,10 @@ from hal.messages import (
     FrfRequest,
     FrfResult,
     HardLimits,
-    Rejected,
     SafetyLimits,
     TrajectoryMsg,
 )
+from hal.safety import Rejected
 from sim_backend import experiment as sim_exp
 from sim_backend.controller import (
     ControllerDescription,

@@ -15,7 +15,8 @@ import numpy as np
 
 from hal.backends.driver import Capture, DriverIdentity, Setpoints
 from hal.backends.sim import checked_description, hard_limits, sim_limits
-from hal.messages import ControllerMsg, HardLimits, Rejected, SafetyLimits
+from hal.messages import ControllerMsg, HardLimits, SafetyLimits
+from hal.safety import Rejected
 from sim_backend import experiment as sim_exp
 from sim_backend.controller import ControllerDescription
 from sim_backend.stage_model import load_stage

@@ -247,7 +247,8 @@ class JobRun(JobAxis):
         self._observe(setup.search)
         controllers: dict[str, dict[str, Any]] = {}
         self._phase("baselines", baselines=list(spec.baselines))
-        for name in spec.baselines:
+        # in the setup's order, whatever the spec's (a job's experiment sequence is fixed)
+        for name in (n for n in setup.baselines if n in spec.baselines):
             for method in setup.baselines[name]:
                 d = method.design(ctx, self._lab(ctx) if method.asks_experiments else None)
                 controllers[d.name] = {**self._validate_gated(d, ctx),
