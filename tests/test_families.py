@@ -126,3 +126,16 @@ def test_validate_theta_names_the_parameter() -> None:
         ind.validate_theta(t)
     with pytest.raises(ControllerError, match="n_notches"):
         IndustrialFamily(FS, n_notches=-1)
+
+
+def test_every_family_names_the_si_unit_of_each_parameter() -> None:
+    from optimizer.baselines.loop_shaping import LoopShapePidFamily
+    from optimizer.families.higs import HigsFamily, HigsShapeFamily
+
+    assert PidFamily(1e4).units == ("N/m", "N/(m s)", "N s/m", "Hz")
+    assert LoopShapePidFamily(1e4, 1.5).units == ("Hz", "1", "1", "1")
+    assert HigsFamily(1e4, parallel_lag=True).units == ("N/m",) + ("Hz",) * 6
+    assert HigsShapeFamily(1e4, 1.5).units == ("Hz",) + ("1",) * 6
+    notch = IndustrialFamily(1e4, n_notches=1)
+    assert dict(zip(notch.names, notch.units, strict=True))["kp"] == "N/m"
+    assert all(u for u in notch.units), notch.names  # no parameter without a unit

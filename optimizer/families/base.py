@@ -58,6 +58,23 @@ class ControllerError(ValueError):
         self.reason = reason
 
 
+#: SI units of the parameter names the families use (ratios are dimensionless, ``"1"``)
+_UNITS = {"k": "N/m", "kp": "N/m", "ki": "N/(m s)", "kd": "N s/m"}
+
+
+def parameter_unit(name: str) -> str:
+    """The unit of a family parameter by the families' naming convention: gains ``k``, ``kp``
+    (N/m), ``ki`` (N/(m s)), ``kd`` (N s/m); frequencies ``f*`` (Hz); ratios ``r*``, damping
+    ratios ``zeta*`` and reset coefficients ``gamma*`` (``"1"``); ``""`` when unknown."""
+    if name in _UNITS:
+        return _UNITS[name]
+    if name.startswith("f"):
+        return "Hz"
+    if name.startswith(("r", "zeta", "gamma")):
+        return "1"
+    return ""
+
+
 class ControllerFamily(ABC):
     """Abstract family. Subclasses set ``names``, ``lower``, ``upper``, ``log_scale``,
     ``integrators`` and implement :meth:`sections`.
@@ -79,6 +96,11 @@ class ControllerFamily(ABC):
     @property
     def dim(self) -> int:
         return len(self.names)
+
+    @property
+    def units(self) -> tuple[str, ...]:
+        """The SI unit of each parameter (:func:`parameter_unit`)."""
+        return tuple(parameter_unit(n) for n in self.names)
 
     # ------------------------------------------------------------------ to implement
     @abstractmethod
