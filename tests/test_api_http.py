@@ -159,6 +159,20 @@ def test_invalid_spec_is_422_naming_the_field_path(api):
     assert all(j["name"] != "api test" for j in api.get("/jobs").json())
 
 
+def test_a_family_field_is_checked_by_its_own_family_over_http(api):
+    """The controller section is its family's: 422 names the family's field, another family's
+    field, or the unknown family."""
+    cases = [
+        ({"family": "higs", "plant_uncertainty": 2.0}, ("body", "controller", "plant_uncertainty")),
+        ({"family": "pid", "parallel_lag": False}, ("body", "controller", "parallel_lag")),
+        ({"family": "nope"}, ("body", "controller", "family")),
+    ]
+    for controller, loc in cases:
+        r = api.post("/jobs", json={**SMALL_JOB, "controller": controller})
+        assert r.status_code == 422, r.text
+        assert loc in {tuple(e["loc"]) for e in r.json()["detail"]}, (loc, r.json())
+
+
 def test_unknown_job_and_experiment_are_404(api):
     routes = [("GET", ""), ("POST", "/pause"), ("POST", "/resume"), ("POST", "/cancel"),
               ("GET", "/events"), ("GET", "/experiments"), ("GET", "/experiments/x"),
