@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from swagger_ui_bundle import swagger_ui_path
 
 from hal.client import HalClient
-from services.api import routes_axes, routes_health, routes_jobs
+from services.api import routes_axes, routes_dashboard, routes_health, routes_jobs
 from services.api.auth import require_token
 from services.api.errors import validation_handler
 from services.api.settings import ApiSettings
@@ -71,6 +71,8 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
     protected = [Depends(require_token)]
     app.include_router(routes_health.router)
     app.include_router(routes_axes.router, dependencies=protected)
+    # before routes_jobs: its /jobs/{job_id} would take /jobs/search
+    app.include_router(routes_dashboard.router, dependencies=protected)
     app.include_router(routes_jobs.router, dependencies=protected)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 

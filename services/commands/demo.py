@@ -20,12 +20,35 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-__all__ = ["register", "DEFAULT_BUDGET"]
+if TYPE_CHECKING:
+    from services.jobs.spec import JobSpec
+
+__all__ = ["register", "DEFAULT_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
 
 # The tuner converges (tau_tol) on wb-ref after ~520 experiments; 800 leaves room for others
 # machines while `make demo` stays within a minute or two on 2 cores.
 DEFAULT_BUDGET = 800
+DEFAULT_PER_TAU = 200
+
+
+def demo_spec(
+    machine: str = "wb-ref", controller: str = "pid", budget: int = DEFAULT_BUDGET,
+    per_tau: int = DEFAULT_PER_TAU,
+) -> JobSpec:  # fmt: skip
+    """The demo's job (the default task, ``budget`` ESC experiments, at most ``per_tau`` per
+    tau) on an embedded ``machine``; the dashboard offers the same. Raises ValidationError."""
+    from services.jobs.spec import AxisSpec, BudgetSpec, ControllerSpec, JobSpec
+
+    return JobSpec(
+        name="demo",
+        axis=AxisSpec(machine=machine, endpoint="embedded"),
+        controller=ControllerSpec(family=controller),
+        budget=BudgetSpec(
+            max_experiments=budget, max_experiments_per_tau=max(1, min(per_tau, budget))
+        ),
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help="max ESC experiments")
     p.add_argument("--controller", choices=["pid", "higs"], default="pid",
                    help="PID + low-pass, or the HIGS-based lead-lag")  # fmt: skip
-    p.add_argument("--per-tau", type=int, default=200, help="max experiments per tau")
+    p.add_argument("--per-tau", type=int, default=DEFAULT_PER_TAU, help="max experiments per tau")
     p.add_argument("--runs-dir", default="runs", help="where logs and jobs.sqlite live")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=_main)
@@ -49,19 +72,11 @@ def _main(args: argparse.Namespace) -> int:
     from services.commands.run import format_table, run_job
     from services.jobs.connectors import HalConnector
     from services.jobs.manager import JobManager
-    from services.jobs.spec import AxisSpec, BudgetSpec, ControllerSpec, JobSpec, format_errors
+    from services.jobs.spec import format_errors
 
     t0 = time.perf_counter()
     try:
-        spec = JobSpec(
-            name="demo",
-            axis=AxisSpec(machine=args.machine, endpoint="embedded"),
-            controller=ControllerSpec(family=args.controller),
-            budget=BudgetSpec(
-                max_experiments=args.budget,
-                max_experiments_per_tau=max(1, min(args.per_tau, args.budget)),
-            ),
-        )
+        spec = demo_spec(args.machine, args.controller, args.budget, args.per_tau)
     except ValidationError as exc:
         path, why = format_errors(exc)[0]
         raise UserError(f"{path}: {why}") from None

@@ -1,4 +1,5 @@
-"""The job manager: creates, runs and controls jobs; each executes a :class:`~services.jobs.spec.JobSpec` against one axis.
+"""The job manager: creates, runs and controls jobs; each executes a
+:class:`~services.jobs.spec.JobSpec` against one axis.
 
 Pipeline of one job, every step logged to ``runs/<job_id>/job.mcap``
 (:class:`services.mcap_log.JobLog`): spec → FRF (measured, or read from a file) → moving mass
@@ -8,13 +9,14 @@ checks) → baselines (FBA, LS: FRF only, one validation experiment each) → ca
 controller → result.
 
 ``controller.family = "higs"`` (seed 001): the searched family is
-:func:`~optimizer.studies.higs_comparison.higs_family` (by default with the parallel lag, in loop-shape
-coordinates), the tuner's feasibility check the robust FRF circle certificate
+:func:`~optimizer.studies.higs_comparison.higs_family` (by default with the parallel lag, in
+loop-shape coordinates), the tuner's feasibility check the robust FRF circle certificate
 (:func:`~optimizer.feasibility.checkers.higs_checker` with the spec's ``plant_uncertainty``;
 every candidate's verdict — certified / uncertified / rejected, and why — goes to the
 feasibility channel, ``details = {"certificate": status}``), the baselines are FBA-linear and
-FBA-HIGS (:func:`~optimizer.studies.higs_comparison.fba_baselines`; FBA-HIGS runs only if it passes the
-same certificate), and the controllers are named ``ESC-HIGS``, ``FBA-linear``, ``FBA-HIGS``.
+FBA-HIGS (:func:`~optimizer.studies.higs_comparison.fba_baselines`; FBA-HIGS runs only if it
+passes the same certificate), and the controllers are named ``ESC-HIGS``, ``FBA-linear``,
+``FBA-HIGS``.
 
 Public API (used by ``settle run``, ``settle demo`` and the REST service)::
 

@@ -1,0 +1,163 @@
+"""The loop analysis the dashboard plots, computed from a job's log and result with numpy.
+
+For the measured plant FRF ``P(j 2 pi f)`` (m/N) and each controller the job put on the axis
+(the baselines' and the ESC validation experiments, or during the tuning the best ESC
+experiment so far): the controller response ``C`` (N/m) evaluated from the very description the
+drive ran (its logged second-order sections at the axis rate), ``L = P C``, ``S = 1 / (1 + L)``,
+the peak ``|S|`` against the job's modulus-margin bound, the crossover, and ``L`` at a few marked
+frequencies for the Nyquist plot. A HIGS controller is shown with the HIGS replaced by its
+describing function (an approximation, first harmonic only; the job certified it on the FRF
+with the circle criterion instead).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hal.messages import ControllerMsg
+from optimizer.describing.higs_df import higs_df
+from optimizer.frf_data import sos_frequency_response
+from services.api.log_tail import LogTail
+from services.api.models import float_list
+
+__all__ = ["controller_response", "loop_data", "parameter_units", "MARK_FREQUENCIES_HZ"]
+
+#: Frequencies (Hz) marked on the Nyquist curve (those inside the measured band).
+MARK_FREQUENCIES_HZ = (20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0)
+
+_UNITS = {
+    "kp": "N/m", "ki": "N/(m s)", "kd": "N s/m", "f": "Hz", "fc": "Hz", "k": "N/m",
+    "f_lead": "Hz", "f_lag": "Hz", "f_h": "Hz", "f_i": "Hz", "f_lift": "Hz", "f_p": "Hz",
+}  # fmt: skip
+
+
+def parameter_units(names: list[str]) -> list[str]:
+    """The unit of each parameter name; ratios (``r*``: a corner over the crossover) are ``-``."""
+    return [_UNITS.get(n, "-" if n.startswith("r") else "") for n in names]
+
+
+def controller_response(ctrl: ControllerMsg, f_hz: np.ndarray) -> tuple[np.ndarray, str]:
+    """``C(e^{j 2 pi f / fs})`` (N/m) of a drive description, and what it is: ``"exact"``
+    (linear), ``"describing function"`` (HIGS) or ``"linear part"`` (reset: element omitted).
+    ``f_hz`` in Hz, > 0."""
+    f = np.asarray(f_hz, dtype=float)
+    fs = ctrl.fs_hz
+    pre = sos_frequency_response(ctrl.c_pre, f, fs)
+    post = sos_frequency_response(ctrl.c_post, f, fs)
+    par = sos_frequency_response(ctrl.c_par, f, fs)
+    nl = ctrl.nonlinear
+    if nl.kind == "higs" and nl.params is not None:
+        d = higs_df(2.0 * np.pi * f, nl.params.omega_h_rad_s, nl.params.k_h)
+        return par + pre * d * post, "describing function"
+    return par + pre * post, "exact" if nl.kind == "none" else "linear part"
+
+
+def _plain(obj: Any) -> Any:
+    """``obj`` with numpy arrays as (nested) lists: the drive description as JSON."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    return obj
+
+
+def _crossover(f: np.ndarray, mag: np.ndarray) -> float | None:
+    """The first frequency (Hz) where ``|L|`` falls through 1, log-interpolated."""
+    above = mag >= 1.0
+    idx = np.flatnonzero(above[:-1] & ~above[1:])
+    if not idx.size:
+        return None
+    i = int(idx[0])
+    a, b = np.log(mag[i]), np.log(mag[i + 1])
+    w = a / (a - b) if a != b else 0.0
+    return float(np.exp(np.log(f[i]) + w * (np.log(f[i + 1]) - np.log(f[i]))))
+
+
+def _controllers(tail: LogTail, result: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """Name -> the logged experiment of each controller: the result's validation experiments,
+    or (job still running) the validations logged so far and the best ESC experiment."""
+    out: dict[str, dict[str, Any]] = {}
+    if result:
+        for name, c in (result.get("controllers") or {}).items():
+            x = tail.experiment(c.get("validation_id") or "")
+            if x is not None:
+                out[name] = {"x": x, "summary": c}
+        return out
+    prefix = f"{tail.job_id}-val-"
+    for row in tail.rows:
+        if row.kind == "validation":
+            x = tail.experiment(row.experiment_id)
+            if x is not None:
+                out[row.experiment_id[len(prefix) :].upper()] = {"x": x, "summary": {}}
+    settled = [r for r in tail.rows if r.kind == "esc" and r.settling_s is not None]
+    if settled and "ESC" not in out and "ESC-HIGS" not in out:
+        best = min(settled, key=lambda r: r.settling_s)
+        x = tail.experiment(best.experiment_id)
+        if x is not None:
+            out["ESC (best so far)"] = {"x": x, "summary": {}}
+    return out
+
+
+def loop_data(
+    tail: LogTail, result: dict[str, Any] | None, modulus_margin_db: float
+) -> dict[str, Any]:
+    """Everything the analysis plots need; see the module docstring. Frequencies in Hz,
+    magnitudes in dB, phases in degrees (unwrapped), ``L`` and ``S`` as real/imag parts."""
+    frf = tail.contents.frf
+    bound = 10.0 ** (modulus_margin_db / 20.0)
+    out: dict[str, Any] = {
+        "modulus_margin_db": modulus_margin_db,
+        "s_bound": bound,
+        "circle_radius": 1.0 / bound,  # |1 + L| >= 1/bound  <=>  |S| <= bound
+        "frf": None,
+        "controllers": {},
+    }
+    if frf is None or frf.result.status != "ok":
+        return out
+    f = np.asarray(frf.result.frequencies_hz, dtype=float)
+    p = np.asarray(frf.result.response, dtype=complex)
+    with np.errstate(divide="ignore"):
+        out["frf"] = {
+            "frequencies_hz": float_list(f),
+            "magnitude_db": float_list(20.0 * np.log10(np.abs(p))),
+            "phase_deg": float_list(np.degrees(np.unwrap(np.angle(p)))),
+            "coherence": float_list(frf.result.coherence),
+        }
+    marks = [m for m in MARK_FREQUENCIES_HZ if f[0] <= m <= f[-1]]
+    mark_idx = [int(np.argmin(np.abs(np.log(f / m)))) for m in marks]
+    for name, item in _controllers(tail, result).items():
+        x = item["x"]
+        ctrl = x.request.controller
+        c, kind = controller_response(ctrl, f)
+        loop = p * c
+        s = 1.0 / (1.0 + loop)
+        s_db = 20.0 * np.log10(np.abs(s))
+        k = int(np.argmax(s_db))
+        names = list(x.theta_names)
+        summary = item["summary"]
+        out["controllers"][name] = {
+            "experiment_id": x.request.experiment_id,
+            "response": kind,
+            "l_re": float_list(loop.real),
+            "l_im": float_list(loop.imag),
+            "s_db": float_list(s_db),
+            "l_db": float_list(20.0 * np.log10(np.abs(loop))),
+            "peak_s_db": float(s_db[k]),
+            "peak_s_hz": float(f[k]),
+            "meets_bound": bool(s_db[k] <= modulus_margin_db),
+            "crossover_hz": _crossover(f, np.abs(loop)),
+            "marks": [
+                {"f_hz": float(f[i]), "re": float(loop[i].real), "im": float(loop[i].imag)}
+                for i in mark_idx
+            ],
+            "theta": None if x.theta is None else float_list(x.theta),
+            "theta_names": names,
+            "theta_units": parameter_units(names),
+            "pid": summary.get("pid"),
+            "worst_settling_ms": summary.get("worst_settling_ms"),
+            "censored": summary.get("censored"),
+            "drive": _plain(ctrl.model_dump()),
+        }
+    return out
