@@ -1,19 +1,38 @@
-// Settle dashboard: plain JS, no build step, no external resources (the machine is offline).
+// Settle dashboard: plain JS, no build step, charts with the vendored uPlot, no external resources
+// (line-side PCs are offline). Network answers and server-sent events only update `model`; a
+// 100 ms timer renders the parts marked dirty, so a flat-out job (hundreds of events a second)
+// costs one small render per tick, never one per event. Experiments are fetched incrementally
+// (/jobs/{id}/live?since=N).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const DEFAULT_SPEC = {
-  name: "dashboard job",
-  axis: { machine: "wb-ref", axis: "x" },
-  task: { distance_m: 0.002, move_time_s: 0.01, dwell_s: 0.015, e_b_m: 1e-6 },
-  budget: { max_experiments: 60, max_experiments_per_tau: 20 },
-  baselines: ["fba"],
+const FINAL = new Set(["done", "failed", "cancelled"]);
+const LIVE = new Set(["queued", "running", "paused", "waiting_for_axis"]);
+// which control each state allows (the manager answers 409 to the others)
+const ALLOWED = {
+  queued: ["pause", "cancel"], running: ["pause", "cancel"], waiting_for_axis: ["pause", "cancel"],
+  paused: ["resume", "cancel"], interrupted: ["resume"], failed: ["resume"], done: [], cancelled: [],
 };
-// the runner's event kinds, sent as named SSE events (EventSource's onmessage sees none of them)
+const COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"];
 const EVENT_KINDS = ["snapshot", "state", "phase", "frf", "baseline", "experiment", "iteration", "tau_step", "result"];
-let currentJob = null;
-let stream = null;
+const POLL_MS = 500;
+const PAGE_ROWS = 50;
+const JOBS_PAGE = 12;
 
+const model = {
+  jobId: null, job: null, eb: null, rows: [], next: 0, iterations: [], itNext: 0, tauSteps: [],
+  verdicts: null, loop: null, loopAt: 0, bode: null, trace: null, traceId: null, rate: [],
+  sort: { key: "index", dir: 1 }, page: 0, jobsOffset: 0, jobsTotal: 0, jobs: [], axes: [],
+  streamCount: 0,
+};
+const dirty = new Set();
+const charts = {};
+let stream = null;
+let pollTimer = null;
+let polling = false;
+let generation = 0; // bumps when another job is opened: stale answers are dropped
+
+// ------------------------------------------------------------------ HTTP
 function token() { return sessionStorage.getItem("settle-token") || ""; }
 function headers(extra) {
   const h = Object.assign({}, extra || {});
@@ -25,78 +44,565 @@ async function api(path, opts) {
   o.headers = headers(o.headers);
   const res = await fetch(path, o);
   const text = await res.text();
-  const body = text ? JSON.parse(text) : null;
+  let body = null;
+  try { body = text ? JSON.parse(text) : null; } catch (e) { body = { detail: text }; }
   if (!res.ok) {
     const d = body && body.detail;
-    const msg = Array.isArray(d) ? d.map((e) => e.loc.join(".") + ": " + e.msg).join("; ") : d;
+    const msg = Array.isArray(d) ? d.map((e) => (e.loc || []).join(".") + ": " + e.msg).join("; ") : d;
     throw new Error(res.status + " " + (msg || res.statusText));
   }
   return body;
 }
-function cell(tr, text) { const td = document.createElement("td"); td.textContent = text; tr.appendChild(td); return td; }
+const enc = encodeURIComponent;
 
+// ------------------------------------------------------------------ formatting
+const fmt = (v, d = 2) => (v == null || !isFinite(v) ? "—" : Number(v).toFixed(d));
+const ms = (s, d = 2) => (s == null ? "—" : (1e3 * s).toFixed(d) + " ms");
+const um = (m, d = 3) => (m == null ? "—" : (1e6 * m).toFixed(d));
+function sig(v) {
+  if (v == null || !isFinite(v)) return "—";
+  const a = Math.abs(v);
+  return a !== 0 && (a >= 1e5 || a < 1e-3) ? v.toExponential(4) : Number(v.toPrecision(6)).toString();
+}
+function settlingText(r) {
+  if (r.status !== "ok") return r.status + (r.reason ? ": " + r.reason : "");
+  if (!r.settled) return "not settled (> " + ms(r.window_s, 0) + ")";
+  return ms(r.settling_s, 3);
+}
+function el(tag, text, cls) {
+  const e = document.createElement(tag);
+  if (text != null) e.textContent = text;
+  if (cls) e.className = cls;
+  return e;
+}
+function row(cells) {
+  const tr = document.createElement("tr");
+  for (const c of cells) tr.appendChild(c instanceof Node ? wrapTd(c) : el("td", c));
+  return tr;
+}
+function wrapTd(node) { const td = document.createElement("td"); td.appendChild(node); return td; }
+
+// ------------------------------------------------------------------ charts
+function width(id) { return Math.max(280, $(id).parentElement.clientWidth - 8); }
+function chart(id, opts, data) {
+  if (!charts[id]) {
+    charts[id] = new uPlot(Object.assign({ width: width(id), height: opts.height || 240 }, opts), data, $(id));
+  } else {
+    charts[id].setData(data);
+  }
+  return charts[id];
+}
+function dropChart(id) { if (charts[id]) { charts[id].destroy(); delete charts[id]; } }
+const axis = (label, extra) => Object.assign({ label, stroke: "#333", grid: { stroke: "#eee" }, ticks: { stroke: "#ddd" } }, extra || {});
+const line = (label, stroke, extra) => Object.assign({ label, stroke, width: 1.3, points: { show: false } }, extra || {});
+const dots = (label, stroke) => ({ label, stroke, fill: stroke, paths: () => null, points: { show: true, size: 4, fill: stroke } });
+new ResizeObserver(() => { for (const [id, c] of Object.entries(charts)) c.setSize({ width: width(id), height: c.height }); })
+  .observe(document.querySelector("main"));
+
+// vertical lines at x values (settling instants), drawn on the chart's canvas
+function vlines(getXs) {
+  return (u) => {
+    const ctx = u.ctx;
+    ctx.save();
+    ctx.setLineDash([4, 3]);
+    ctx.lineWidth = 1.2;
+    for (const [x, color] of getXs()) {
+      if (x == null) continue;
+      const px = u.valToPos(x, "x", true);
+      if (px < u.bbox.left || px > u.bbox.left + u.bbox.width) continue;
+      ctx.strokeStyle = color;
+      ctx.beginPath(); ctx.moveTo(px, u.bbox.top); ctx.lineTo(px, u.bbox.top + u.bbox.height); ctx.stroke();
+    }
+    ctx.restore();
+  };
+}
+
+// ------------------------------------------------------------------ render (≤ 10 per second)
+function mark(...parts) { for (const p of parts) dirty.add(p); }
+function render() {
+  if (!dirty.size) return;
+  const parts = new Set(dirty);
+  dirty.clear();
+  const t0 = performance.now();
+  try {
+    if (parts.has("axes")) renderAxes();
+    if (parts.has("jobs")) renderJobs();
+    if (parts.has("rows")) { renderBest(); renderTable(); }
+    if (parts.has("job") || parts.has("rows")) renderJob();
+    if (parts.has("iterations")) renderJ();
+    if (parts.has("loop")) renderLoop();
+    if (parts.has("bode")) renderBode();
+    if (parts.has("table")) renderTable();
+    if (parts.has("trace")) renderTrace();
+  } catch (e) { console.error(e); }
+  model.lastRenderMs = performance.now() - t0;
+}
+setInterval(render, 100);
+
+function renderAxes() {
+  const tbody = $("axes").querySelector("tbody");
+  tbody.replaceChildren();
+  if (model.axesError) { tbody.appendChild(row([el("span", model.axesError, "error")])); return; }
+  if (!model.axes.length) { tbody.appendChild(row(["no axis node is up"])); return; }
+  for (const a of model.axes) {
+    let st;
+    if (a.job_id) { st = el("a", "job " + a.job_id); st.href = "#job=" + enc(a.job_id); }
+    else st = el("span", a.busy ? "measuring FRF" : "idle");
+    const b = el("button", "measure FRF");
+    b.type = "button";
+    b.disabled = a.busy;
+    b.onclick = () => measureFrf(a.machine, a.axis, b);
+    tbody.appendChild(row([a.machine + "/" + a.axis, st, b]));
+  }
+}
+
+function renderJobs() {
+  const tbody = $("jobs").querySelector("tbody");
+  tbody.replaceChildren();
+  for (const j of model.jobs) {
+    const a = el("a", j.name ? `${j.name} · ${j.id}` : j.id);
+    a.href = "#job=" + enc(j.id);
+    const tr = row([a, el("span", j.state, "badge s-" + j.state), String(j.experiments)]);
+    if (j.id === model.jobId) tr.className = "selected";
+    tbody.appendChild(tr);
+  }
+  if (!model.jobs.length) tbody.appendChild(row([model.jobsError || "no jobs"]));
+  const last = Math.min(model.jobsOffset + JOBS_PAGE, model.jobsTotal);
+  $("jobs-total").textContent = model.jobsTotal ? `(${model.jobsTotal})` : "";
+  $("jobs-page").textContent = model.jobsTotal ? `${model.jobsOffset + 1}–${last}` : "";
+  $("jobs-prev").disabled = model.jobsOffset === 0;
+  $("jobs-next").disabled = last >= model.jobsTotal;
+}
+
+function eta(job) {
+  const p = job.progress || {};
+  const r = model.rate;
+  if (job.state !== "running" || p.phase !== "esc" || r.length < 2) return null;
+  const [t0, n0] = r[0], [t1, n1] = r[r.length - 1];
+  if (n1 <= n0 || t1 <= t0) return null;
+  const left = (p.max_experiments || 0) - (p.experiments || 0);
+  return left > 0 ? left / ((n1 - n0) / ((t1 - t0) / 1e3)) : 0;
+}
+
+function renderJob() {
+  const job = model.job;
+  const allowed = new Set(job ? ALLOWED[job.state] || [] : []);
+  for (const b of document.querySelectorAll("#job-actions button")) b.disabled = !allowed.has(b.dataset.action);
+  if (!job) return;
+  const p = job.progress || {};
+  $("job-id").textContent = (job.name ? job.name + " · " : "") + job.id;
+  $("job-state").textContent = job.state;
+  $("job-state").className = "badge s-" + job.state;
+  $("log-link").href = `/jobs/${enc(job.id)}/log`;
+  $("job-link").href = "#job=" + enc(job.id);
+  const budget = p.max_experiments || (job.spec.budget || {}).max_experiments || 0;
+  const n = p.experiments || 0;
+  const frac = budget ? Math.min(1, n / budget) : 0;
+  const done = job.state === "done";
+  $("progress-bar").style.width = (done ? 100 : 100 * frac).toFixed(1) + "%";
+  $("progress-bar").className = "s-" + job.state;
+  const fs = model.fs || 10000;
+  const tau = p.tau_lo != null ? `τ ∈ [${p.tau_lo}, ${p.tau_hi ?? "end"}] samples = [${fmt(1e3 * p.tau_lo / fs)}, ${p.tau_hi == null ? "end" : fmt(1e3 * p.tau_hi / fs)}] ms` : "τ interval: not yet";
+  const e = eta(job);
+  $("progress-text").textContent = `${n} / ${budget} ESC experiments · phase ${p.phase || "—"} · ${tau}` + (e != null ? ` · ETA ${e.toFixed(0)} s` : "");
+  $("progress").setAttribute("aria-valuenow", String(n));
+  const v = model.verdicts;
+  const cert = v && Object.keys(v.certificate || {}).length
+    ? " · certificate " + Object.entries(v.certificate).map(([k, c]) => `${k} ${c}`).join(", ") : "";
+  const facts = [
+    ["best ESC settling time so far", model.bestEsc == null ? "—" : fmt(model.bestEsc, 3) + " ms"],
+    ["J* (current DIRECT run)", p.j_best_m == null ? "—" : um(p.j_best_m) + " µm"],
+    ["e_b", model.eb == null ? "—" : um(model.eb, 2) + " µm"],
+    ["experiments on the axis", String((p.executed || 0) + (p.replayed || 0))],
+    ["FRF checks", v ? `${v.accepted} feasible, ${v.rejected} rejected${cert}` : "—"],
+  ];
+  $("job-facts").replaceChildren(...facts.map(([k, val]) => { const s = el("span"); s.append(el("b", k + ": "), val); return s; }));
+  $("job-error").textContent = job.error || "";
+  renderResult(job.result);
+  renderTauSteps();
+}
+
+function renderResult(result) {
+  const box = $("result-table");
+  box.replaceChildren();
+  if (!result || !result.controllers) return;
+  const t = el("table");
+  t.id = "result";
+  t.appendChild(row(["controller", "worst settling time (validation)", "tuning experiments", "validation"].map((h) => el("th", h))));
+  for (const [name, c] of Object.entries(result.controllers)) {
+    const ts = c.worst_settling_ms == null ? (c.status === "not run" ? "not run: " + (c.reason || "") : "—")
+      : c.censored ? "not settled (≥ " + fmt(c.worst_settling_ms) + " ms)" : fmt(c.worst_settling_ms, 3) + " ms";
+    let v = "—";
+    if (c.validation_id) { v = el("a", "trace"); v.href = `#job=${enc(result.job_id)}&exp=${enc(c.validation_id)}`; }
+    t.appendChild(row([name, ts, String(c.experiments ?? 0), v]));
+  }
+  const red = Object.entries(result).filter(([k, x]) => k.startsWith("reduction_vs_") && x != null);
+  box.appendChild(t);
+  if (!model.resultShownAt) model.resultShownAt = Date.now();
+  if (red.length) box.appendChild(el("div", "ESC settling-time reduction: " + red.map(([k, x]) => `${x} % vs ${k.slice(13).toUpperCase()}`).join(", "), "facts"));
+}
+
+function renderTauSteps() {
+  const steps = model.tauSteps;
+  const box = $("tau-steps");
+  box.replaceChildren();
+  if (!steps.length) return;
+  const t = el("table");
+  t.appendChild(row(["τ step", "τ (samples)", "τ (ms)", "J* (µm)", "J* ≤ bound", "interval after", "experiments"].map((h) => el("th", h))));
+  const fs = model.fs || 10000;
+  steps.forEach((s, i) => t.appendChild(row([String(i + 1), String(s.tau), fmt(1e3 * s.tau / fs), um(s.j_star),
+    s.reached ? "yes" : "no", `[${s.tau_lo}, ${s.tau_hi}]`, String(s.experiments)])));
+  box.appendChild(el("h3", "J* per τ step (bisection)"));
+  box.appendChild(t);
+}
+
+function renderBest() {
+  const esc = model.rows.filter((r) => r && r.kind === "esc");
+  const x = [], each = [], best = [];
+  let b = null;
+  for (const r of esc) {
+    if (r.settled && r.settling_s != null) { const v = 1e3 * r.settling_s; each.push(v); b = b == null ? v : Math.min(b, v); }
+    else each.push(null);
+    x.push(r.esc_count);
+    best.push(b);
+  }
+  model.bestEsc = b;
+  chart("chart-best", {
+    height: 220, scales: { x: { time: false } },
+    axes: [axis("ESC experiments"), axis("settling time (ms)")],
+    series: [{ label: "experiment" }, dots("settled experiment", "#9ecae1"), line("best so far", "#08519c", { width: 2, paths: uPlot.paths.stepped({ align: 1 }) })],
+  }, [x, each, best]);
+  $("exp-count").textContent = `(${model.rows.length})`;
+}
+
+function renderJ() {
+  const its = model.iterations;
+  const x = its.map((i) => i[0]);
+  const j = its.map((i) => (i[1] == null || i[1] <= 0 ? null : 1e6 * i[1]));
+  const tau = its.map((i) => i[2]);
+  const target = (model.job && model.job.result && model.job.result.tuner) ? model.job.result.tuner.e_b_m : model.eb;
+  chart("chart-j", {
+    height: 220, scales: { x: { time: false }, y: { distr: 3 }, tau: {} },
+    axes: [axis("ESC experiments"), axis("J* (µm)"), axis("τ (samples)", { side: 1, scale: "tau", grid: { show: false } })],
+    series: [{ label: "experiments" }, line("J*", "#d62728", { points: { show: true, size: 3 } }),
+      line("tuner bound", "#333", { dash: [5, 4] }), line("τ", "#2ca02c", { scale: "tau", paths: uPlot.paths.stepped({ align: 1 }) })],
+  }, [x, j, x.map(() => (target == null ? null : 1e6 * target)), tau]);
+}
+
+function renderBode() {
+  const b = model.bode;
+  if (!b) return;
+  $("bode-caption").textContent = "Measured plant FRF P = y/u (m/N), " + b.source;
+  const f = b.frequencies_hz;
+  const log = { x: { time: false, distr: 3 } };
+  chart("chart-bode-mag", { height: 170, scales: log, legend: { show: false }, axes: [axis(""), axis("|P| (dB re 1 m/N)")],
+    series: [{ label: "f (Hz)" }, line("|P|", "#1f77b4")] }, [f, b.magnitude_db]);
+  chart("chart-bode-phase", { height: 150, scales: log, legend: { show: false }, axes: [axis("frequency (Hz)"), axis("∠P (deg)")],
+    series: [{ label: "f (Hz)" }, line("∠P", "#1f77b4")] }, [f, b.phase_deg]);
+}
+
+function renderLoop() {
+  const L = model.loop;
+  if (!L) return;
+  $("loop-source").textContent = L.frf ? "" : "(no FRF logged yet)";
+  if (L.frf) { model.bode = Object.assign({ source: "from the job's log" }, L.frf); renderBode(); }
+  const names = Object.keys(L.controllers || {});
+  // Nyquist: uPlot's x/y mode, one [re, im] series per controller, the bound circle and -1
+  const ph = Array.from({ length: 121 }, (_, i) => (2 * Math.PI * i) / 120);
+  const circle = [ph.map((a) => -1 + L.circle_radius * Math.cos(a)), ph.map((a) => L.circle_radius * Math.sin(a))];
+  const nyq = [null, circle, [[-1], [0]]];
+  const nyqSeries = [{}, line("|S| bound circle", "#333", { dash: [5, 4] }), dots("−1", "#000")];
+  names.forEach((n, i) => { const c = L.controllers[n]; nyq.push([c.l_re, c.l_im]); nyqSeries.push(line(n, COLORS[i % COLORS.length], { width: 1.5 })); });
+  const marks = names.length ? L.controllers[names[0]].marks : [];
+  dropChart("chart-nyquist"); // series count depends on the job
+  chart("chart-nyquist", {
+    mode: 2, height: 380,
+    scales: { x: { time: false, auto: false, range: [-3, 1.5] }, y: { auto: false, range: [-2.5, 2] } },
+    axes: [axis("Re L"), axis("Im L")], series: nyqSeries, legend: { live: false },
+    hooks: { draw: [(u) => {
+      const ctx = u.ctx; ctx.save(); ctx.fillStyle = "#444"; ctx.font = `${11 * devicePixelRatio}px sans-serif`;
+      for (const m of marks) {
+        const px = u.valToPos(m.re, "x", true), py = u.valToPos(m.im, "y", true);
+        if (px < u.bbox.left || px > u.bbox.left + u.bbox.width || py < u.bbox.top || py > u.bbox.top + u.bbox.height) continue;
+        ctx.beginPath(); ctx.arc(px, py, 3 * devicePixelRatio, 0, 2 * Math.PI); ctx.fill();
+        ctx.fillText(m.f_hz >= 1000 ? m.f_hz / 1000 + " kHz" : m.f_hz + " Hz", px + 5, py - 4);
+      }
+      ctx.restore();
+    }] },
+  }, nyq);
+  // |S| over frequency with the bound
+  if (L.frf) {
+    const f = L.frf.frequencies_hz;
+    const data = [f, f.map(() => L.modulus_margin_db)];
+    const series = [{ label: "f (Hz)" }, line("bound", "#333", { dash: [5, 4] })];
+    names.forEach((n, i) => { data.push(L.controllers[n].s_db); series.push(line(n, COLORS[i % COLORS.length])); });
+    dropChart("chart-sens");
+    chart("chart-sens", { height: 260, scales: { x: { time: false, distr: 3 } }, axes: [axis("frequency (Hz)"), axis("|S| (dB)")], series }, data);
+  }
+  renderValidation();
+  renderBestController();
+}
+
+async function renderValidation() {
+  const L = model.loop;
+  const val = Object.entries(L.controllers || {}).filter(([, c]) => c.experiment_id);
+  const gen = generation;
+  const traces = await Promise.all(val.map(([, c]) => traceOf(c.experiment_id).catch(() => null)));
+  if (gen !== generation) return;
+  const ok = val.map(([n], i) => [n, traces[i]]).filter(([, t]) => t && t.t.length);
+  if (!ok.length) return;
+  const longest = ok.reduce((a, [, t]) => (t.t.length > a.length ? t.t : a), []);
+  const x = longest.map((v) => 1e3 * v);
+  const eb = ok[0][1].e_b_m;
+  const data = [x, x.map(() => 1e6 * eb), x.map(() => -1e6 * eb)];
+  const series = [{ label: "t (ms)" }, line("+e_b", "#333", { dash: [5, 4] }), line("−e_b", "#333", { dash: [5, 4] })];
+  const instants = [];
+  ok.forEach(([n, t], i) => {
+    const c = COLORS[i % COLORS.length];
+    data.push(x.map((_, k) => (k < t.e.length && t.e[k] != null ? 1e6 * t.e[k] : null)));
+    series.push(line(`${n} (${t.settling_s == null ? "not settled" : ms(t.settling_s, 2)})`, c));
+    for (const s of t.settled_at_s) instants.push([s == null ? null : 1e3 * s, c]);
+  });
+  dropChart("chart-val");
+  chart("chart-val", {
+    height: 300, scales: { x: { time: false }, y: { auto: false, range: [-10 * 1e6 * eb, 10 * 1e6 * eb] } },
+    axes: [axis("time t (ms)"), axis("error e (µm)")], series, hooks: { draw: [vlines(() => instants)] },
+  }, data);
+}
+
+const traceCache = new Map();
+async function traceOf(eid) {
+  const key = model.jobId + "/" + eid;
+  if (!traceCache.has(key)) {
+    traceCache.set(key, api(`/jobs/${enc(model.jobId)}/traces/${enc(eid)}`).catch((e) => { traceCache.delete(key); throw e; }));
+    if (traceCache.size > 40) traceCache.delete(traceCache.keys().next().value);
+  }
+  return traceCache.get(key);
+}
+
+function bestController() {
+  const L = model.loop;
+  if (!L || !L.controllers) return null;
+  const names = Object.keys(L.controllers);
+  const esc = names.find((n) => n.startsWith("ESC"));
+  return esc ? [esc, L.controllers[esc]] : null;
+}
+
+function renderBestController() {
+  const b = bestController();
+  const tbody = $("best-params").querySelector("tbody");
+  tbody.replaceChildren();
+  for (const id of ["best-copy", "best-download"]) $(id).disabled = !b;
+  if (!b) { $("best-drive").textContent = "—"; $("best-name").textContent = ""; return; }
+  const [name, c] = b;
+  $("best-name").textContent = `${name} · ${c.experiment_id}`;
+  (c.theta || []).forEach((v, i) => tbody.appendChild(row([c.theta_names[i] || "θ" + i, sig(v), c.theta_units[i] || ""])));
+  if (c.pid) ["kp", "ki", "kd", "f (low-pass)"].forEach((n, i) =>
+    tbody.appendChild(row([n + " (PID form)", sig(c.pid[i]), ["N/m", "N/(m s)", "N s/m", "Hz"][i]])));
+  const facts = [
+    ["peak |S|", `${fmt(c.peak_s_db)} dB at ${fmt(c.peak_s_hz, 0)} Hz (bound ${fmt(model.loop.modulus_margin_db)} dB: ${c.meets_bound ? "met" : "NOT met"})`],
+    ["crossover", c.crossover_hz == null ? "—" : fmt(c.crossover_hz, 1) + " Hz"],
+    ["response", c.response],
+  ];
+  if (c.worst_settling_ms != null) facts.unshift(["validated settling time", c.censored ? "not settled" : fmt(c.worst_settling_ms, 3) + " ms"]);
+  $("best-facts").replaceChildren(...facts.map(([k, v]) => { const s = el("div"); s.append(el("b", k + ": "), v); return s; }));
+  $("best-drive").textContent = JSON.stringify(driveJson(name, c), null, 1);
+}
+function driveJson(name, c) {
+  return { job_id: model.jobId, controller: name, experiment_id: c.experiment_id, theta_names: c.theta_names,
+    theta: c.theta, theta_units: c.theta_units, pid_kp_ki_kd_f: c.pid, drive: c.drive };
+}
+
+function filteredRows() {
+  const kind = $("f-kind").value, res = $("f-result").value, text = $("f-text").value.trim().toLowerCase();
+  const out = model.rows.filter((r) => r && (!kind || r.kind === kind)
+    && (!res || (res === "settled" ? r.settled : res === "unsettled" ? r.status === "ok" && !r.settled : r.status !== "ok"))
+    && (!text || r.experiment_id.toLowerCase().includes(text)));
+  const { key, dir } = model.sort;
+  // "not settled" sorts after every settled time, whichever the direction
+  const val = (r) => (key === "settling_s" ? (r.settled ? r.settling_s : Infinity) : r[key]);
+  out.sort((a, b) => {
+    const va = val(a), vb = val(b);
+    if (va == null && vb == null) return a.index - b.index;
+    if (va == null) return 1;
+    if (vb == null) return -1;
+    return (va < vb ? -1 : va > vb ? 1 : a.index - b.index) * dir;
+  });
+  return out;
+}
+
+function renderTable() {
+  const rows = filteredRows();
+  const pages = Math.max(1, Math.ceil(rows.length / PAGE_ROWS));
+  model.page = Math.min(model.page, pages - 1);
+  const start = model.page * PAGE_ROWS;
+  const tbody = $("experiments").querySelector("tbody");
+  const frag = document.createDocumentFragment();
+  for (const r of rows.slice(start, start + PAGE_ROWS)) {
+    const a = el("a", "#" + r.index);
+    a.href = `#job=${enc(model.jobId)}&exp=${enc(r.experiment_id)}`;
+    a.title = r.experiment_id;
+    const theta = (r.theta || []).map((v, i) => `${r.theta_names[i] || "θ" + i}=${sig(v)}`).join(" ");
+    const tr = row([a, r.kind, r.status, el("span", settlingText(r), r.settled ? "" : "muted"), um(r.j_m),
+      r.tau_samples == null ? "—" : String(r.tau_samples), um(r.max_abs_e_m, 2), el("span", theta, "theta")]);
+    tr.dataset.eid = r.experiment_id;
+    if (r.experiment_id === model.traceId) tr.className = "selected";
+    frag.appendChild(tr);
+  }
+  tbody.replaceChildren(frag);
+  $("exp-page").textContent = `${rows.length ? start + 1 : 0}–${Math.min(start + PAGE_ROWS, rows.length)} of ${rows.length}`;
+  $("exp-prev").disabled = model.page === 0;
+  $("exp-next").disabled = model.page >= pages - 1;
+  for (const th of $("experiments").querySelectorAll("th[data-key]")) {
+    th.classList.toggle("sorted", th.dataset.key === model.sort.key);
+    th.dataset.dir = th.dataset.key === model.sort.key ? (model.sort.dir > 0 ? "▲" : "▼") : "";
+  }
+}
+
+function renderTrace() {
+  const t = model.trace;
+  if (!t) return;
+  const x = t.t.map((v) => 1e3 * v);
+  const eb = t.e_b_m;
+  const lim = eb ? 10 * 1e6 * eb : null;
+  const instants = t.settled_at_s.map((s) => [s == null ? null : 1e3 * s, "#2ca02c"]).concat(t.t_m_s.map((s) => [1e3 * s, "#999"]));
+  dropChart("chart-trace");
+  chart("chart-trace", {
+    height: 280, scales: Object.assign({ x: { time: false }, u: {} }, lim ? { y: { auto: false, range: [-lim, lim] } } : {}),
+    axes: [axis("time t (ms)"), axis("error e (µm)"), axis("command u (N)", { side: 1, scale: "u", grid: { show: false } })],
+    series: [{ label: "t (ms)" }, line("e", "#1f77b4"), line("+e_b", "#333", { dash: [5, 4] }), line("−e_b", "#333", { dash: [5, 4] }),
+      line("u", "#bbb", { scale: "u", width: 1 })],
+    hooks: { draw: [vlines(() => instants)] },
+  }, [x, t.e.map((v) => (v == null ? null : 1e6 * v)), x.map(() => (eb ? 1e6 * eb : null)), x.map(() => (eb ? -1e6 * eb : null)), t.u]);
+  const r = model.rows.find((q) => q && q.experiment_id === t.experiment_id);
+  const theta = (t.theta || []).map((v, i) => `${t.theta_names[i]} = ${sig(v)}`).join(", ");
+  $("trace-caption").textContent = `${t.experiment_id} (${t.status}): ` + (r ? settlingText(r) : (t.settling_s == null ? "not settled" : ms(t.settling_s, 3)))
+    + `; end of motion grey, settling instants green, ±e_b = ±${um(eb, 2)} µm` + (theta ? `; ${theta}` : "");
+}
+
+// ------------------------------------------------------------------ data flow
 async function refreshHealth() {
   try {
     const h = await api("/health");
     $("health").textContent = `${h.status} · ${h.axes_alive} axes · ${h.jobs} jobs` + (h.auth ? " · auth" : "");
   } catch (e) { $("health").textContent = e.message; }
 }
-
 async function refreshAxes() {
-  const tbody = $("axes").querySelector("tbody");
-  try {
-    const axes = await api("/axes");
-    tbody.replaceChildren();
-    for (const a of axes) {
-      const tr = document.createElement("tr");
-      cell(tr, a.machine); cell(tr, a.axis); cell(tr, a.busy ? "busy " + (a.job_id || "(FRF)") : "idle");
-      tbody.appendChild(tr);
-    }
-    if (!axes.length) { const tr = document.createElement("tr"); cell(tr, "no axes up"); tbody.appendChild(tr); }
-  } catch (e) { tbody.innerHTML = ""; const tr = document.createElement("tr"); cell(tr, e.message).className = "error"; tbody.appendChild(tr); }
+  try { model.axes = await api("/axes"); model.axesError = ""; } catch (e) { model.axes = []; model.axesError = e.message; }
+  mark("axes");
 }
-
 async function refreshJobs() {
-  const tbody = $("jobs").querySelector("tbody");
   try {
-    const jobs = await api("/jobs");
-    tbody.replaceChildren();
-    for (const j of jobs) {
-      const tr = document.createElement("tr");
-      if (j.id === currentJob) tr.className = "selected";
-      cell(tr, j.id); cell(tr, `${j.machine}/${j.axis}`); cell(tr, j.state); cell(tr, j.experiments);
-      const b = document.createElement("button"); b.textContent = "open"; b.onclick = () => openJob(j.id);
-      cell(tr, "").appendChild(b);
-      tbody.appendChild(tr);
-    }
-  } catch (e) { tbody.innerHTML = ""; const tr = document.createElement("tr"); cell(tr, e.message).className = "error"; tbody.appendChild(tr); }
+    const q = $("job-search").value.trim();
+    const page = await api(`/jobs/search?q=${enc(q)}&offset=${model.jobsOffset}&limit=${JOBS_PAGE}`);
+    model.jobs = page.jobs; model.jobsTotal = page.total; model.jobsError = "";
+  } catch (e) { model.jobs = []; model.jobsError = e.message; }
+  mark("jobs");
 }
 
-function logEvent(text) {
-  const pre = $("events");
-  pre.textContent += text + "\n";
-  pre.scrollTop = pre.scrollHeight;
+async function measureFrf(machine, ax, button) {
+  button.disabled = true;
+  $("axis-status").textContent = `measuring the FRF of ${machine}/${ax} …`;
+  try {
+    const frf = await api(`/axes/${enc(machine)}/${enc(ax)}/frf`, { method: "POST", headers: { "Content-Type": "application/json" }, body: "{}" });
+    model.bode = Object.assign({ source: `axis ${machine}/${ax} measured ${new Date().toLocaleTimeString()} (${frf.status})` }, frf);
+    $("axis-status").textContent = `FRF of ${machine}/${ax}: ${frf.status}, ${frf.frequencies_hz.length} lines (plotted under Loop analysis)`;
+    mark("bode");
+  } catch (e) { $("axis-status").textContent = e.message; }
+  refreshAxes();
+}
+
+function openJob(jobId) {
+  if (jobId === model.jobId) return;
+  generation++;
+  Object.assign(model, { jobId, job: null, eb: null, rows: [], next: 0, iterations: [], itNext: 0, tauSteps: [],
+    verdicts: null, loop: null, loopAt: 0, loopFinal: false, trace: null, traceId: null, rate: [], page: 0,
+    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null });
+  for (const id of ["chart-nyquist", "chart-sens", "chart-val", "chart-trace"]) dropChart(id);
+  $("trace-caption").textContent = "Click an experiment to plot its error trace";
+  follow(jobId);
+  poll();
+  mark("jobs", "rows", "iterations", "job", "table");
+}
+
+// one request in flight at a time; live jobs every POLL_MS, and at once when an event says so
+async function poll() {
+  if (polling || !model.jobId) { if (polling) model.pollAgain = true; return; }
+  polling = true;
+  clearTimeout(pollTimer);
+  const gen = generation, jobId = model.jobId;
+  try {
+    const live = await api(`/jobs/${enc(jobId)}/live?since=${model.next}&iterations_since=${model.itNext}`);
+    if (gen !== generation) return;
+    applyLive(live);
+    const final = !LIVE.has(live.job.state);
+    const esc = (live.job.progress || {}).experiments || 0;
+    // the loop view changes with the baselines, the best experiment and the result
+    if (final ? !model.loopFinal : performance.now() - model.loopAt > 3000 && live.rows.length) {
+      model.loopAt = performance.now();
+      model.loopFinal = final;
+      const loop = await api(`/jobs/${enc(jobId)}/loop`);
+      if (gen !== generation) return;
+      model.loop = loop;
+      model.fs = ((live.job.result || {}).fs_hz) || (loop.controllers && Object.values(loop.controllers)[0] || {}).drive?.fs_hz || model.fs;
+      mark("loop");
+    }
+    if (final) model.rate = [];
+    else { model.rate.push([performance.now(), esc]); while (model.rate.length > 20) model.rate.shift(); }
+  } catch (e) {
+    if (gen === generation) { $("job-error").textContent = e.message; }
+  } finally {
+    polling = false;
+  }
+  if (gen !== generation) return;
+  if (model.pollAgain) { model.pollAgain = false; poll(); return; }
+  if (model.job && LIVE.has(model.job.state)) pollTimer = setTimeout(poll, POLL_MS);
+}
+
+function applyLive(live) {
+  model.job = live.job;
+  model.eb = live.e_b_m;
+  for (const r of live.rows) model.rows[r.index] = r;
+  model.next = live.next;
+  if (live.iterations.length) { model.iterations.push(...live.iterations); model.itNext = live.iterations_start + live.iterations.length; mark("iterations"); }
+  model.tauSteps = live.tau_steps;
+  model.verdicts = live.verdicts;
+  if (live.rows.length) mark("rows");
+  mark("job");
+  if (model.pendingExp) { const eid = model.pendingExp; model.pendingExp = null; openTrace(eid); }
+}
+
+// server-sent events: counters into the model, and a poll when the job's state or phase moves
+function onEvent(ev) {
+  model.streamCount++;
+  const d = ev.data || {};
+  const job = model.job;
+  if (ev.kind === "experiment" && job) {
+    const p = job.progress;
+    if (d.experiment_id && d.experiment_id.includes("-esc-")) p.experiments = (p.experiments || 0) + (d.replayed ? 0 : 1);
+    mark("job");
+    if (!model.pollQueued) { model.pollQueued = true; setTimeout(() => { model.pollQueued = false; poll(); }, POLL_MS); }
+  } else if (ev.kind === "iteration" && job) {
+    job.progress.j_best_m = d.j_best;
+    mark("job");
+  } else if (ev.kind === "state" || ev.kind === "phase" || ev.kind === "result" || ev.kind === "baseline" || ev.kind === "tau_step") {
+    if (ev.kind === "state" && job) { job.state = d.state; mark("job"); }
+    poll();
+  }
 }
 
 // EventSource cannot send an Authorization header: with a token, read the stream with fetch.
 function follow(jobId) {
   if (stream) stream.close();
-  const url = `/jobs/${encodeURIComponent(jobId)}/events`;
-  const onData = (data) => {
-    const ev = JSON.parse(data);
-    const d = ev.data || ev;
-    const what = ev.kind === "experiment" ? `#${d.index} ${d.status} t_s ${d.settling_ms == null ? "—" : d.settling_ms.toFixed(2) + " ms"}`
-      : ev.kind === "phase" ? d.phase : ev.kind === "state" ? d.state + (d.error ? " " + d.error : "")
-      : ev.kind ? JSON.stringify(d).slice(0, 120) : "state " + ev.state;
-    logEvent(`${ev.kind || "snapshot"}: ${what}`);
-    if (ev.kind === "experiment" && d.index % 10 === 0) loadExperiments(currentJob);
-  };
-  const onEnd = () => { logEvent("— end of stream —"); refreshJobs(); loadExperiments(jobId); };
+  stream = null;
+  const url = `/jobs/${enc(jobId)}/events`;
+  const onData = (data) => { try { const ev = JSON.parse(data); if (ev.kind) onEvent(ev); } catch (e) { /* a snapshot */ } };
+  const onEnd = () => { if (jobId === model.jobId) { poll(); refreshJobs(); refreshAxes(); } };
   if (!token()) {
     const es = new EventSource(url);
     for (const kind of EVENT_KINDS) es.addEventListener(kind, (ev) => onData(ev.data));
     es.addEventListener("end", () => { es.close(); onEnd(); });
-    es.onerror = () => { es.close(); };
+    es.onerror = () => es.close();
     stream = es;
     return;
   }
@@ -114,9 +620,9 @@ function follow(jobId) {
       while ((i = buf.indexOf("\n\n")) >= 0) {
         const block = buf.slice(0, i); buf = buf.slice(i + 2);
         let event = "message"; const data = [];
-        for (const line of block.split("\n")) {
-          if (line.startsWith("event:")) event = line.slice(6).trim();
-          else if (line.startsWith("data:")) data.push(line.slice(5).trim());
+        for (const l of block.split("\n")) {
+          if (l.startsWith("event:")) event = l.slice(6).trim();
+          else if (l.startsWith("data:")) data.push(l.slice(5).trim());
         }
         if (event === "end") { onEnd(); return; }
         if (data.length) onData(data.join("\n"));
@@ -125,108 +631,109 @@ function follow(jobId) {
   }).catch(() => {});
 }
 
-async function openJob(jobId) {
-  currentJob = jobId;
-  $("job-id").textContent = jobId;
-  $("events").textContent = "";
-  $("log-link").href = `/jobs/${encodeURIComponent(jobId)}/log`;
-  follow(jobId);
-  refreshJobs();
-  loadExperiments(jobId);
-}
-
-async function loadExperiments(jobId) {
-  const sel = $("experiments");
+async function openTrace(eid) {
+  if (!model.jobId) return;
+  model.traceId = eid;
+  mark("table");
   try {
-    const exps = await api(`/jobs/${encodeURIComponent(jobId)}/experiments`);
-    sel.replaceChildren();
-    for (const x of exps) {
-      const o = document.createElement("option");
-      o.value = x.experiment_id;
-      const s = x.metrics && x.metrics.worst_settling_time_s;
-      const ts = s == null ? "—" : (1e3 * s).toFixed(2) + " ms";
-      o.textContent = `#${x.index} ${x.experiment_id} ${x.status} t_s ${ts}`;
-      sel.appendChild(o);
-    }
-  } catch (e) { sel.replaceChildren(); }
+    const t = await traceOf(eid);
+    if (model.traceId !== eid) return;
+    model.trace = t;
+    mark("trace");
+    $("trace-figure").scrollIntoView({ block: "nearest" });
+  } catch (e) { $("trace-caption").textContent = e.message; }
 }
 
-async function plotExperiment(jobId, eid) {
-  const tr = await api(`/jobs/${encodeURIComponent(jobId)}/experiments/${encodeURIComponent(eid)}`);
-  drawTrace($("plot"), tr.t, tr.e, tr.e_b_m);
-  $("plot-caption").textContent = `${eid}: servo error e (µm) over t (ms), bound ±${tr.e_b_m ? (1e6 * tr.e_b_m).toFixed(2) : "?"} µm`;
+async function jobAction(action) {
+  if (!model.jobId) return;
+  for (const b of document.querySelectorAll("#job-actions button")) b.disabled = true;
+  try { model.job = await api(`/jobs/${enc(model.jobId)}/${action}`, { method: "POST" }); $("job-error").textContent = ""; }
+  catch (e) { $("job-error").textContent = e.message; }
+  mark("job");
+  poll();
+  refreshJobs();
 }
 
-function drawTrace(canvas, t, e, eb) {
-  const g = canvas.getContext("2d");
-  const W = canvas.width, H = canvas.height, L = 60, R = 10, T = 10, B = 30;
-  g.clearRect(0, 0, W, H);
-  if (!t || !t.length) return;
-  const ys = e.map((v) => (v == null ? 0 : v * 1e6));
-  let lim = eb ? 4 * eb * 1e6 : Math.max(...ys.map(Math.abs));
-  lim = Math.max(lim, 1e-3);
-  const t0 = t[0] * 1e3, t1 = t[t.length - 1] * 1e3;
-  const X = (v) => L + ((v - t0) / (t1 - t0 || 1)) * (W - L - R);
-  const Y = (v) => T + (1 - (Math.max(-lim, Math.min(lim, v)) + lim) / (2 * lim)) * (H - T - B);
-  g.strokeStyle = "#999"; g.lineWidth = 1; g.strokeRect(L, T, W - L - R, H - T - B);
-  g.fillStyle = "#333"; g.font = "11px sans-serif";
-  for (const v of [-lim, 0, lim]) { g.fillText(v.toFixed(2), 4, Y(v) + 4); }
-  g.fillText(t0.toFixed(0) + " ms", L, H - 10); g.fillText(t1.toFixed(0) + " ms", W - R - 50, H - 10);
-  if (eb) {
-    g.strokeStyle = "#d33"; g.setLineDash([5, 4]);
-    for (const v of [-eb * 1e6, eb * 1e6]) { g.beginPath(); g.moveTo(L, Y(v)); g.lineTo(W - R, Y(v)); g.stroke(); }
-    g.setLineDash([]);
-  }
-  g.strokeStyle = "#1f5fbf"; g.beginPath();
-  for (let i = 0; i < t.length; i++) {
-    const x = X(t[i] * 1e3), y = Y(ys[i]);
-    if (i === 0) g.moveTo(x, y); else g.lineTo(x, y);
-  }
-  g.stroke();
+async function loadDefaultSpec() {
+  try { $("spec").value = JSON.stringify(await api("/jobs/demo-spec"), null, 2); }
+  catch (e) { $("start-status").textContent = "demo spec: " + e.message; }
 }
-
 async function startJob() {
-  $("start-status").textContent = "";
-  $("start-status").className = "";
+  $("start-status").textContent = ""; $("start-status").className = "";
   try {
     const spec = JSON.parse($("spec").value);
     const job = await api("/jobs", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(spec) });
     $("start-status").textContent = "started " + job.id;
-    openJob(job.id);
+    $("new-job").hidden = true;
+    location.hash = "job=" + enc(job.id);
+    refreshJobs(); refreshAxes();
   } catch (e) { $("start-status").textContent = e.message; $("start-status").className = "error"; }
 }
 
-async function jobAction(action) {
-  if (!currentJob) return;
-  try { await api(`/jobs/${encodeURIComponent(currentJob)}/${action}`, { method: "POST" }); logEvent("→ " + action); }
-  catch (e) { logEvent("! " + e.message); }
-  refreshJobs();
+// deep links: #job=<id> opens a job, #job=<id>&exp=<experiment id> also plots that experiment
+function route() {
+  const link = new URLSearchParams(location.hash.slice(1));
+  const job = link.get("job"), exp = link.get("exp");
+  if (job) openJob(job);
+  if (job && exp) { if (model.job) openTrace(exp); else model.pendingExp = exp; }
 }
 
+// ------------------------------------------------------------------ wiring
+$("token").value = token();
+$("token").addEventListener("change", () => { sessionStorage.setItem("settle-token", $("token").value); refreshAll(); loadDefaultSpec(); });
+$("new-job-open").onclick = () => { $("new-job").hidden = false; $("spec").focus(); };
+$("new-job-close").onclick = () => { $("new-job").hidden = true; };
+$("spec-reset").onclick = loadDefaultSpec;
+$("start").onclick = startJob;
+for (const b of document.querySelectorAll("#job-actions button")) b.onclick = () => jobAction(b.dataset.action);
+let searchTimer = null;
+$("job-search").addEventListener("input", () => { clearTimeout(searchTimer); searchTimer = setTimeout(() => { model.jobsOffset = 0; refreshJobs(); }, 250); });
+$("jobs-prev").onclick = () => { model.jobsOffset = Math.max(0, model.jobsOffset - JOBS_PAGE); refreshJobs(); };
+$("jobs-next").onclick = () => { model.jobsOffset += JOBS_PAGE; refreshJobs(); };
+for (const id of ["f-kind", "f-result", "f-text"]) $(id).addEventListener("input", () => { model.page = 0; mark("table"); });
+$("exp-prev").onclick = () => { model.page = Math.max(0, model.page - 1); mark("table"); };
+$("exp-next").onclick = () => { model.page++; mark("table"); };
+for (const th of $("experiments").querySelectorAll("th[data-key]")) {
+  th.onclick = () => {
+    const k = th.dataset.key;
+    model.sort = { key: k, dir: model.sort.key === k ? -model.sort.dir : 1 };
+    mark("table");
+  };
+}
+$("experiments").querySelector("tbody").addEventListener("click", (ev) => {
+  const tr = ev.target.closest("tr");
+  if (!tr || !tr.dataset.eid || ev.target.closest("a")) return;
+  location.hash = `job=${enc(model.jobId)}&exp=${enc(tr.dataset.eid)}`;
+});
+$("best-copy").onclick = async () => {
+  const b = bestController();
+  if (!b) return;
+  try { await navigator.clipboard.writeText(JSON.stringify(driveJson(...b), null, 2)); $("best-copy-status").textContent = "copied"; }
+  catch (e) { $("best-copy-status").textContent = "copy failed: " + e.message; }
+};
+$("best-download").onclick = () => {
+  const b = bestController();
+  if (!b) return;
+  const url = URL.createObjectURL(new Blob([JSON.stringify(driveJson(...b), null, 2)], { type: "application/json" }));
+  const a = document.createElement("a"); a.href = url; a.download = `${model.jobId}-${b[0]}.json`.replace(/[^\w.-]+/g, "_"); a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
+};
 // the log link must carry the token too: download through fetch when one is set
 $("log-link").addEventListener("click", async (ev) => {
-  if (!token() || !currentJob) return;
+  if (!token() || !model.jobId) return;
   ev.preventDefault();
-  const res = await fetch(`/jobs/${encodeURIComponent(currentJob)}/log`, { headers: headers() });
+  const res = await fetch(`/jobs/${enc(model.jobId)}/log`, { headers: headers() });
   const url = URL.createObjectURL(await res.blob());
-  const a = document.createElement("a"); a.href = url; a.download = currentJob + ".mcap"; a.click();
-  URL.revokeObjectURL(url);
+  const a = document.createElement("a"); a.href = url; a.download = model.jobId + ".mcap"; a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
 });
-
-$("spec").value = JSON.stringify(DEFAULT_SPEC, null, 2);
-$("token").value = token();
-$("token").addEventListener("change", () => { sessionStorage.setItem("settle-token", $("token").value); refreshAll(); });
-$("refresh").onclick = () => refreshAll();
-$("start").onclick = startJob;
-$("experiments").addEventListener("change", (ev) => { if (currentJob) plotExperiment(currentJob, ev.target.value).catch((e) => { $("plot-caption").textContent = e.message; }); });
-for (const b of document.querySelectorAll("#job-actions button")) b.onclick = () => jobAction(b.dataset.action);
+window.addEventListener("hashchange", route);
 
 function refreshAll() { refreshHealth(); refreshAxes(); refreshJobs(); }
 refreshAll();
-// deep link: #job=<id>&exp=<experiment id> opens the job and plots that experiment
-const link = new URLSearchParams(location.hash.slice(1));
-if (link.get("job")) {
-  openJob(link.get("job"));
-  if (link.get("exp")) plotExperiment(link.get("job"), link.get("exp")).catch((e) => { $("plot-caption").textContent = e.message; });
-}
-setInterval(refreshAll, 5000);
+loadDefaultSpec();
+mark("job");
+route();
+setInterval(refreshAll, 4000);
+// for tests and the curious: the render cost and how many events arrived
+window.settleDashboard = { model, charts };

@@ -1,0 +1,216 @@
+"""The dashboard in a real browser: headless Chromium (Debian package) driven by Playwright,
+against a real ``settle serve --embedded-axis wb-ref`` on a free port.
+
+Two jobs, both started from the page: one is paused, resumed and cancelled with the page's
+buttons; the other is the demo job itself (800 ESC experiments, flat out), during which every
+main-thread task longer than 50 ms is recorded with a PerformanceObserver. A missing Chromium
+fails these tests (``tests/browser.py``); ``.ci/run`` installs it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import pytest
+
+from services.commands.demo import DEFAULT_BUDGET, demo_spec
+from tests.api_server import ServeProcess
+from tests.browser import chromium_page
+
+# Issue 14's goals for the flat-out demo job.
+MAX_TASK_MS = 200.0
+MAX_RESULT_DELAY_S = 2.0
+
+# Every task over 50 ms (the long-task threshold) from the first paint on.
+LONG_TASKS = """
+window.__longTasks = [];
+new PerformanceObserver((list) => {
+  for (const e of list.getEntries()) window.__longTasks.push([e.startTime, e.duration]);
+}).observe({ type: "longtask", buffered: true });
+"""
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = ServeProcess(tmp_path_factory.mktemp("runs"))
+    try:
+        srv.wait_ready()
+        yield srv
+    finally:
+        assert srv.stop() == 0, srv.output()
+
+
+@pytest.fixture(scope="module")
+def api(server):
+    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+        yield c
+
+
+@pytest.fixture()
+def page(server):
+    with chromium_page() as p:
+        errors: list[str] = []
+        p.on("pageerror", lambda e: errors.append(str(e)))
+        p.add_init_script(LONG_TASKS)
+        p.goto(server.url + "/")
+        yield p
+        assert not errors, errors
+
+
+def _model(page, expr: str):
+    return page.evaluate(f"() => {{ const m = window.settleDashboard.model; return {expr}; }}")
+
+
+def _start_from_page(page, edit=None) -> str:
+    """Open the new-job form, check it offers the demo's spec, optionally edit it, start."""
+    page.click("#new-job-open")
+    page.wait_for_function("document.querySelector('#spec').value.includes('max_experiments')")
+    spec = json.loads(page.input_value("#spec"))
+    if edit is not None:
+        spec = edit(spec)
+        page.fill("#spec", json.dumps(spec))
+    page.click("#start")
+    page.wait_for_function("location.hash.startsWith('#job=')")
+    return page.evaluate("() => decodeURIComponent(location.hash.slice(5))")
+
+
+def _state_badge(page, state: str, timeout_s: float = 60.0) -> None:
+    page.wait_for_function(
+        f"document.querySelector('#job-state').textContent === '{state}'",
+        timeout=timeout_s * 1e3,
+    )
+
+
+def _enabled(page) -> set[str]:
+    return set(
+        page.eval_on_selector_all(
+            "#job-actions button", "bs => bs.filter(b => !b.disabled).map(b => b.dataset.action)"
+        )
+    )
+
+
+def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
+    offered = api.get("/jobs/demo-spec").json()
+    demo = demo_spec()
+    assert offered["budget"]["max_experiments"] == DEFAULT_BUDGET == demo.budget.max_experiments
+    assert offered["task"] == demo.task.model_dump(mode="json")
+    assert offered["budget"] == demo.budget.model_dump(mode="json")
+    page.click("#new-job-open")
+    page.wait_for_function("document.querySelector('#spec').value.includes('max_experiments')")
+    assert json.loads(page.input_value("#spec")) == offered
+    page.click("#new-job-close")
+
+    job_id = _start_from_page(page)
+    # the tuning phase, with experiments arriving, before pausing
+    page.wait_for_function(
+        "(() => { const m = window.settleDashboard.model;"
+        " return m.job && m.job.progress.phase === 'esc' && m.rows.length > 5; })()",
+        timeout=90_000,
+    )
+    assert _enabled(page) == {"pause", "cancel"}
+    page.click("#job-actions button[data-action=pause]")
+    _state_badge(page, "paused")
+    assert _enabled(page) == {"resume", "cancel"}
+    n = api.get(f"/jobs/{job_id}").json()["experiments"]
+    time.sleep(1.0)
+    assert api.get(f"/jobs/{job_id}").json()["experiments"] == n, "a paused job ran experiments"
+    page.click("#job-actions button[data-action=resume]")
+    _state_badge(page, "running")
+    page.wait_for_function(
+        f"window.settleDashboard.model.rows.length > {n + 3}", timeout=60_000
+    )  # it goes on
+    page.click("#job-actions button[data-action=cancel]")
+    _state_badge(page, "cancelled")
+    assert _enabled(page) == set()
+    assert api.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
+    # the axis is free again, and the page says so
+    page.wait_for_function(
+        "[...document.querySelectorAll('#axes tbody td')].some(t => t.textContent === 'idle')",
+        timeout=15_000,
+    )
+
+
+def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, server):
+    job_id = _start_from_page(page)
+    t_start = page.evaluate("performance.now()")
+    _state_badge(page, "done", timeout_s=240)
+    rec = api.get(f"/jobs/{job_id}").json()
+    assert rec["state"] == "done" and rec["experiments"] >= 100
+    # the result table appears within 2 s of the job's end (same machine clock)
+    page.wait_for_selector("#result tr:nth-child(2)", timeout=5_000)
+    shown_ms = _model(page, "m.resultShownAt")
+    delay_s = shown_ms / 1e3 - rec["updated"]
+    tasks = page.evaluate("window.__longTasks")
+    during = [d for s, d in tasks if s >= t_start]
+    print(
+        f"\nflat-out job {job_id}: {rec['experiments']} experiments, result shown "
+        f"{delay_s:.2f} s after the end; long tasks during the job: {len(during)}, "
+        f"longest {max(during, default=0):.0f} ms"
+    )
+    assert delay_s < MAX_RESULT_DELAY_S
+    assert max(during, default=0.0) < MAX_TASK_MS, sorted(during)[-5:]
+
+    # every logged experiment is in the page's model, fetched incrementally
+    n_logged = len(api.get(f"/jobs/{job_id}/experiments").json())
+    page.wait_for_function(f"window.settleDashboard.model.rows.length === {n_logged}")
+    # the plots have data: convergence, J*, Bode, Nyquist, |S|, the validation traces
+    page.wait_for_function("window.settleDashboard.charts['chart-val'] !== undefined", timeout=15_000)
+    lengths = page.evaluate(
+        """() => { const c = window.settleDashboard.charts; const n = (id, i) => {
+             const d = c[id].data[i]; return Array.isArray(d[0]) ? d[0].length : d.length; };
+           return { best: n('chart-best', 0), j: n('chart-j', 0), bode: n('chart-bode-mag', 1),
+                    nyq: c['chart-nyquist'].data.length, nyqEsc: n('chart-nyquist', 3),
+                    sens: c['chart-sens'].data.length, val: c['chart-val'].data.length }; }"""
+    )
+    loop = api.get(f"/jobs/{job_id}/loop").json()
+    n_lines = len(loop["frf"]["frequencies_hz"])
+    assert lengths["best"] == rec["result"]["tuner"]["experiments"]
+    assert lengths["j"] > 10 and lengths["bode"] == n_lines and lengths["nyqEsc"] == n_lines
+    # ESC, FBA, LS: one curve each (+ the circle and -1 on the Nyquist, the bound on |S|,
+    # +-e_b on the traces)
+    assert lengths["nyq"] == 3 + 3 and lengths["sens"] == 2 + 3 and lengths["val"] == 3 + 3
+    # the best controller: parameters with units and the drive's sections
+    drive = json.loads(page.text_content("#best-drive"))
+    assert drive["controller"] == "ESC" and drive["drive"]["fs_hz"] == 10_000.0
+    assert drive["theta"] == rec["result"]["controllers"]["ESC"]["theta"]
+    assert page.locator("#best-params tbody tr").count() == len(drive["theta"]) + 4
+
+    # never a censored window length shown as a settling time
+    page.select_option("#f-result", "unsettled")
+    cells = page.eval_on_selector_all(
+        "#experiments tbody tr td:nth-child(4)", "tds => tds.map(t => t.textContent)"
+    )
+    assert cells and all(c.startswith("not settled") for c in cells), cells[:5]
+    # sort by settling time: settled ones first, ascending
+    page.select_option("#f-result", "settled")
+    page.click("#experiments th[data-key=settling_s]")
+    ts = page.eval_on_selector_all(
+        "#experiments tbody tr td:nth-child(4)", "tds => tds.map(t => parseFloat(t.textContent))"
+    )
+    assert len(ts) > 2 and ts == sorted(ts)
+
+    # a click opens a trace; the plot has its samples and the bound
+    page.click("#experiments tbody tr:nth-child(1)")
+    page.wait_for_function("window.settleDashboard.model.trace !== null", timeout=10_000)
+    eid = _model(page, "m.trace.experiment_id")
+    assert eid == _model(page, "m.traceId") and f"exp={eid}" in page.evaluate("location.hash")
+    trace = api.get(f"/jobs/{job_id}/traces/{eid}").json()
+    n_trace = page.evaluate("window.settleDashboard.charts['chart-trace'].data[1].length")
+    assert n_trace == len(trace["e"]) > 1000
+    assert eid in page.text_content("#trace-caption")
+
+    # the job list finds it; a deep link in a fresh page opens job and experiment
+    page.fill("#job-search", job_id[-4:])
+    page.wait_for_function(
+        f"[...document.querySelectorAll('#jobs a')].some(a => a.textContent.includes('{job_id}'))"
+    )
+    with chromium_page() as fresh:
+        fresh.goto(f"{server.url}/#job={job_id}&exp={eid}")
+        fresh.wait_for_function(
+            "window.settleDashboard.model.trace &&"
+            f" window.settleDashboard.model.trace.experiment_id === '{eid}'",
+            timeout=15_000,
+        )
+        assert fresh.text_content("#job-state") == "done"
