@@ -8,6 +8,7 @@ error, never a skip: a CI run without it must fail loudly.
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,9 +20,19 @@ CHROMIUM_ARGS = [
 ]  # fmt: skip
 
 
+def _niced(nice: int, directory: str) -> str:
+    """A launcher running Chromium at niceness ``nice`` (raising a priority needs root; without
+    it ``nice`` warns and runs it unchanged)."""
+    path = Path(directory) / "chromium"
+    path.write_text(f'#!/bin/sh\nexec nice -n {nice} {CHROMIUM} "$@"\n')
+    path.chmod(0o755)
+    return str(path)
+
+
 @contextmanager
-def chromium_page(width: int = 1400, height: int = 1000) -> Iterator:
-    """A fresh page in a headless Chromium; raises RuntimeError when the browser is missing."""
+def chromium_page(width: int = 1400, height: int = 1000, nice: int = 0) -> Iterator:
+    """A fresh page in a headless Chromium (at ``nice`` relative to this process); raises
+    RuntimeError when the browser is missing."""
     from playwright.sync_api import sync_playwright
 
     if not CHROMIUM.exists():
@@ -29,8 +40,9 @@ def chromium_page(width: int = 1400, height: int = 1000) -> Iterator:
             f"{CHROMIUM} not found: install it with `apt-get update && apt-get install -y "
             "chromium` (.ci/run does), or point SETTLE_CHROMIUM at a Chromium binary"
         )
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as pw:
+        exe = _niced(nice, tmp) if nice else str(CHROMIUM)
+        browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         try:
             ctx = browser.new_context(viewport={"width": width, "height": height})
             yield ctx.new_page()

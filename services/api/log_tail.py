@@ -59,6 +59,7 @@ class ExperimentRow:
     theta: list[float] | None
     theta_names: list[str]
     esc_count: int  # ESC experiments up to and including this one (0 for the others)
+    version: int = 0  # the tail's version when this row last changed
 
     def to_json(self) -> dict[str, Any]:
         return {k: _finite(v) for k, v in self.__dict__.items()}
@@ -104,6 +105,7 @@ class LogTail:
         self._esc = 0
         self._pending: list[int] = []  # ESC rows still waiting for their batch's tau
         self._n_iterations = 0
+        self.version = 0  # bumped by every row added or changed
 
     # ------------------------------------------------------------------ reading
     def update(self) -> LogTail:
@@ -200,6 +202,8 @@ class LogTail:
             theta=None if x.theta is None else [float(v) for v in x.theta],
             theta_names=list(x.theta_names), esc_count=self._esc if kind == "esc" else 0,
         )  # fmt: skip
+        self.version += 1
+        row.version = self.version
         self.rows.append(row)
         if kind == "esc":
             self._pending.append(len(self.rows) - 1)
@@ -218,17 +222,19 @@ class LogTail:
                 keep.append(i)
                 continue
             row.tau_samples = int(tau)
+            self.version += 1
+            row.version = self.version
             x = self.contents.experiments[i]
             if row.status == "ok" and x.result.e.size:
                 row.j_m = float(metrics.peak_after(x.result.e, x.result.segments, [tau])[0])
         self._pending = keep
 
-    def rows_since(self, since: int) -> tuple[int, list[dict[str, Any]]]:
-        """Rows from index ``min(since, first row still waiting for its J)``: rows the caller
-        has whose J is still open come again. Returns the first index sent and the rows."""
+    def rows_since(self, since: int, version: int = 0) -> tuple[int, list[dict[str, Any]]]:
+        """Rows from index ``since`` on, and any earlier row changed after ``version`` (its J
+        arrived with its batch's iteration); the tail's version to pass next time."""
         with self._lock:
-            start = min([max(0, since), *self._pending[:1]])
-            return start, [r.to_json() for r in self.rows[start:]]
+            rows = [r.to_json() for r in self.rows if r.index >= since or r.version > version]
+            return self.version, rows
 
     def experiment(self, experiment_id: str) -> LoggedExperiment | None:
         with self._lock:

@@ -42,15 +42,15 @@ class JobPage(_Out):
 class LiveOut(_Out):
     """What changed in a job since the caller's ``since`` experiments.
 
-    ``rows`` start at index ``start`` (≤ ``since``: rows whose ``j_m`` was still open are sent
-    again), ``next`` is the ``since`` of the next call. ``iterations`` from index
-    ``iterations_start``: ``[experiments, J* (m), tau (samples)]`` per DIRECT batch. ``tau_steps``
-    every bisection decision so far. ``verdicts``: feasibility checks accepted / rejected, and the
-    HIGS certificate's labels. Times in s, errors in m."""
+    ``rows``: those from index ``since`` on and the earlier ones changed after ``version`` (their
+    ``j_m`` arrived); pass ``next`` and ``version`` back as ``since`` and ``version``.
+    ``iterations`` from index ``iterations_start``: ``[experiments, J* (m), tau (samples)]`` per
+    DIRECT batch. ``tau_steps`` every bisection decision so far. ``verdicts``: feasibility checks
+    accepted / rejected, and the HIGS certificate's labels. Times in s, errors in m."""
 
     job: JobOut
     e_b_m: float | None
-    start: int
+    version: int
     next: int
     rows: list[dict[str, Any]]
     iterations_start: int
@@ -118,15 +118,16 @@ def job_live(
     job_id: str,
     state: State,
     since: Annotated[int, Query(ge=0)] = 0,
+    version: Annotated[int, Query(ge=0)] = 0,
     iterations_since: Annotated[int, Query(ge=0)] = 0,
 ) -> LiveOut:
     rec, tail = _tail(state, job_id)
-    start, rows = tail.rows_since(since)
+    new_version, rows = tail.rows_since(since, version)
     its = tail.contents.iterations[iterations_since:]
     steps = [ev.data for ev in tail.contents.events if ev.kind == "tau_step"]
     c = tail.counts
     return LiveOut(
-        job=_job_out(rec), e_b_m=tail.e_b_m, start=start, next=start + len(rows), rows=rows,
+        job=_job_out(rec), e_b_m=tail.e_b_m, version=new_version, next=len(tail.rows), rows=rows,
         iterations_start=iterations_since,
         iterations=[
             [it.counts.get("experiments", 0), float_list([it.best_j_m])[0], it.extra.get("tau")]

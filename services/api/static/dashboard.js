@@ -20,10 +20,10 @@ const PAGE_ROWS = 50;
 const JOBS_PAGE = 12;
 
 const model = {
-  jobId: null, job: null, eb: null, rows: [], next: 0, iterations: [], itNext: 0, tauSteps: [],
+  jobId: null, job: null, eb: null, rows: [], next: 0, version: 0, iterations: [], itNext: 0, tauSteps: [],
   verdicts: null, loop: null, loopAt: 0, bode: null, trace: null, traceId: null, rate: [],
   sort: { key: "index", dir: 1 }, page: 0, jobsOffset: 0, jobsTotal: 0, jobs: [], axes: [],
-  streamCount: 0,
+  streamCount: 0, renderMaxMs: {},
 };
 const dirty = new Set();
 const charts = {};
@@ -96,8 +96,14 @@ function dropChart(id) { if (charts[id]) { charts[id].destroy(); delete charts[i
 const axis = (label, extra) => Object.assign({ label, stroke: "#333", grid: { stroke: "#eee" }, ticks: { stroke: "#ddd" } }, extra || {});
 const line = (label, stroke, extra) => Object.assign({ label, stroke, width: 1.3, points: { show: false } }, extra || {});
 const dots = (label, stroke) => ({ label, stroke, fill: stroke, paths: () => null, points: { show: true, size: 4, fill: stroke } });
-new ResizeObserver(() => { for (const [id, c] of Object.entries(charts)) c.setSize({ width: width(id), height: c.height }); })
-  .observe(document.querySelector("main"));
+// only a change of width resizes the charts (the page's height changes with every table row)
+let mainWidth = 0;
+new ResizeObserver((entries) => {
+  const w = Math.round(entries[0].contentRect.width);
+  if (w === mainWidth) return;
+  mainWidth = w;
+  for (const [id, c] of Object.entries(charts)) c.setSize({ width: width(id), height: c.height });
+}).observe(document.querySelector("main"));
 
 // vertical lines at x values (settling instants), drawn on the chart's canvas
 function vlines(getXs) {
@@ -119,23 +125,32 @@ function vlines(getXs) {
 
 // ------------------------------------------------------------------ render (≤ 10 per second)
 function mark(...parts) { for (const p of parts) dirty.add(p); }
+// Charts of a live job redraw at most once a second, the table and job facts at most 4 times:
+// a redraw is the costly part (paint and compositing of the canvases), not the data.
+const MIN_INTERVAL_MS = { rows: 1000, iterations: 1000, table: 250, job: 250 };
+const lastDrawn = {};
+function due(part, now) {
+  const live = model.job && LIVE.has(model.job.state);
+  if (!live || now - (lastDrawn[part] || 0) >= (MIN_INTERVAL_MS[part] || 0)) { lastDrawn[part] = now; return true; }
+  return false;
+}
 function render() {
   if (!dirty.size) return;
-  const parts = new Set(dirty);
-  dirty.clear();
-  const t0 = performance.now();
-  try {
-    if (parts.has("axes")) renderAxes();
-    if (parts.has("jobs")) renderJobs();
-    if (parts.has("rows")) { renderBest(); renderTable(); }
-    if (parts.has("job") || parts.has("rows")) renderJob();
-    if (parts.has("iterations")) renderJ();
-    if (parts.has("loop")) renderLoop();
-    if (parts.has("bode")) renderBode();
-    if (parts.has("table")) renderTable();
-    if (parts.has("trace")) renderTrace();
-  } catch (e) { console.error(e); }
-  model.lastRenderMs = performance.now() - t0;
+  const now = performance.now();
+  const parts = new Set();
+  for (const p of dirty) if (due(p, now)) parts.add(p);
+  for (const p of parts) dirty.delete(p);
+  if (!parts.size) return;
+  if (parts.has("rows")) parts.add("table").add("job");
+  const steps = [["axes", renderAxes], ["jobs", renderJobs], ["rows", renderBest], ["job", renderJob],
+    ["iterations", renderJ], ["loop", renderLoop], ["bode", renderBode], ["table", renderTable], ["trace", renderTrace]];
+  for (const [part, fn] of steps) {
+    if (!parts.has(part)) continue;
+    const t = performance.now();
+    try { fn(); } catch (e) { console.error(e); }
+    // the longest of each render step, for tests and tuning
+    model.renderMaxMs[part] = Math.max(model.renderMaxMs[part] || 0, Math.round(performance.now() - t));
+  }
 }
 setInterval(render, 100);
 
@@ -199,7 +214,7 @@ function renderJob() {
   const n = p.experiments || 0;
   const frac = budget ? Math.min(1, n / budget) : 0;
   const done = job.state === "done";
-  $("progress-bar").style.width = (done ? 100 : 100 * frac).toFixed(1) + "%";
+  $("progress-bar").style.transform = `scaleX(${done ? 1 : frac.toFixed(4)})`;
   $("progress-bar").className = "s-" + job.state;
   const fs = model.fs || 10000;
   const tau = p.tau_lo != null ? `τ ∈ [${p.tau_lo}, ${p.tau_hi ?? "end"}] samples = [${fmt(1e3 * p.tau_lo / fs)}, ${p.tau_hi == null ? "end" : fmt(1e3 * p.tau_hi / fs)}] ms` : "τ interval: not yet";
@@ -224,6 +239,9 @@ function renderJob() {
 
 function renderResult(result) {
   const box = $("result-table");
+  const key = result ? model.jobId : null;
+  if (box.dataset.key === String(key)) return;
+  box.dataset.key = String(key);
   box.replaceChildren();
   if (!result || !result.controllers) return;
   const t = el("table");
@@ -245,6 +263,9 @@ function renderResult(result) {
 function renderTauSteps() {
   const steps = model.tauSteps;
   const box = $("tau-steps");
+  const key = model.jobId + ":" + steps.length;
+  if (box.dataset.key === key) return;
+  box.dataset.key = key;
   box.replaceChildren();
   if (!steps.length) return;
   const t = el("table");
@@ -436,9 +457,15 @@ function renderTable() {
   const pages = Math.max(1, Math.ceil(rows.length / PAGE_ROWS));
   model.page = Math.min(model.page, pages - 1);
   const start = model.page * PAGE_ROWS;
+  const shown = rows.slice(start, start + PAGE_ROWS);
+  const sigOf = (r) => `${r.index}:${r.status}:${r.settling_s}:${r.j_m}`;
+  const signature = [model.jobId, model.traceId, rows.length, model.sort.key, model.sort.dir, model.page,
+    $("f-kind").value, $("f-result").value, $("f-text").value, ...shown.map(sigOf)].join("|");
+  if (signature === model.tableSignature) return;
+  model.tableSignature = signature;
   const tbody = $("experiments").querySelector("tbody");
   const frag = document.createDocumentFragment();
-  for (const r of rows.slice(start, start + PAGE_ROWS)) {
+  for (const r of shown) {
     const a = el("a", "#" + r.index);
     a.href = `#job=${enc(model.jobId)}&exp=${enc(r.experiment_id)}`;
     a.title = r.experiment_id;
@@ -515,9 +542,9 @@ async function measureFrf(machine, ax, button) {
 function openJob(jobId) {
   if (jobId === model.jobId) return;
   generation++;
-  Object.assign(model, { jobId, job: null, eb: null, rows: [], next: 0, iterations: [], itNext: 0, tauSteps: [],
+  Object.assign(model, { jobId, job: null, eb: null, rows: [], next: 0, version: 0, iterations: [], itNext: 0, tauSteps: [],
     verdicts: null, loop: null, loopAt: 0, loopFinal: false, trace: null, traceId: null, rate: [], page: 0,
-    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null });
+    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null, tableSignature: null });
   for (const id of ["chart-nyquist", "chart-sens", "chart-val", "chart-trace"]) dropChart(id);
   $("trace-caption").textContent = "Click an experiment to plot its error trace";
   follow(jobId);
@@ -532,7 +559,7 @@ async function poll() {
   clearTimeout(pollTimer);
   const gen = generation, jobId = model.jobId;
   try {
-    const live = await api(`/jobs/${enc(jobId)}/live?since=${model.next}&iterations_since=${model.itNext}`);
+    const live = await api(`/jobs/${enc(jobId)}/live?since=${model.next}&version=${model.version}&iterations_since=${model.itNext}`);
     if (gen !== generation) return;
     applyLive(live);
     const final = !LIVE.has(live.job.state);
@@ -543,9 +570,12 @@ async function poll() {
       model.loopFinal = final;
       const loop = await api(`/jobs/${enc(jobId)}/loop`);
       if (gen !== generation) return;
+      // redraw only when a controller came or went (a new baseline, a better ESC experiment)
+      const key = (l) => JSON.stringify([!!l.frf, Object.entries(l.controllers || {}).map(([n, c]) => [n, c.experiment_id])]);
+      const changed = !model.loop || key(model.loop) !== key(loop);
       model.loop = loop;
-      model.fs = ((live.job.result || {}).fs_hz) || (loop.controllers && Object.values(loop.controllers)[0] || {}).drive?.fs_hz || model.fs;
-      mark("loop");
+      model.fs = ((live.job.result || {}).fs_hz) || (Object.values(loop.controllers || {})[0] || {}).drive?.fs_hz || model.fs;
+      if (changed) mark("loop");
     }
     if (final) model.rate = [];
     else { model.rate.push([performance.now(), esc]); while (model.rate.length > 20) model.rate.shift(); }
@@ -564,6 +594,7 @@ function applyLive(live) {
   model.eb = live.e_b_m;
   for (const r of live.rows) model.rows[r.index] = r;
   model.next = live.next;
+  model.version = live.version;
   if (live.iterations.length) { model.iterations.push(...live.iterations); model.itNext = live.iterations_start + live.iterations.length; mark("iterations"); }
   model.tauSteps = live.tau_steps;
   model.verdicts = live.verdicts;

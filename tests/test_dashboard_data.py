@@ -1,0 +1,159 @@
+"""The dashboard's server-side data: the incremental log tail against ``read_log`` and the
+trace metrics, and the loop data against the controller families' own frequency responses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hal.messages import ControllerMsg, ExperimentRequest, ExperimentResult
+from optimizer import metrics
+from optimizer.families.higs import HigsFamily
+from optimizer.families.pid import PidFamily
+from optimizer.studies.headline import WIDE_LOWER, WIDE_UPPER
+from services.api.log_tail import LogTail
+from services.api.loop_data import controller_response, loop_data, parameter_units
+from services.mcap_log import JobLog, read_log
+from tests.test_mcap_log import _frf, make_pair
+
+JOB = "job-7"
+E_B = 1e-6
+FS = 10_000.0
+PID = np.array([3e5, 1e7, 800.0, 1500.0])
+
+
+def _esc(i: int, e_tail: float) -> tuple[ExperimentRequest, ExperimentResult]:
+    """An ESC experiment whose error after each end of motion decays to ``e_tail`` (m)."""
+    req, res = make_pair(i)
+    e = np.zeros(res.e.size)
+    for _, t_m, end in res.segments:
+        k = np.arange(end - t_m)
+        e[t_m:end] = 5e-6 * np.exp(-k / 20.0) + e_tail
+    eid = f"{JOB}-esc-e{i:05d}"
+    return (
+        req.model_copy(update={"experiment_id": eid}),
+        res.model_copy(update={"experiment_id": eid, "e": e}),
+    )
+
+
+def _write(log: JobLog, i: int, e_tail: float) -> None:
+    req, res = _esc(i, e_tail)
+    log.write_experiment(req, res, theta=[1.0 + i, 2.0], theta_names=["fc", "ri"],
+                         metrics={"worst_settling_time_s": 0.01})  # fmt: skip
+
+
+def test_tail_reads_only_what_was_appended_and_matches_read_log(tmp_path: Path):
+    path = tmp_path / "job.mcap"
+    log = JobLog(path, JOB)
+    log.write_spec({"task": {"e_b_m": E_B}})
+    log.write_frf(*_frf())
+    tail = LogTail(path, JOB).update()
+    assert tail.rows == [] and tail.contents.frf is not None and tail.e_b_m == E_B
+
+    _write(log, 0, 0.0)  # settles
+    _write(log, 1, 2e-6)  # never inside 1 um: not settled, whatever the logged time says
+    tail.update()
+    version, rows = tail.rows_since(0)
+    assert [r["settled"] for r in rows] == [True, False]
+    assert rows[1]["settling_s"] is None and rows[0]["settling_s"] == 0.01
+    assert rows[0]["window_s"] == 150 / FS
+    assert [r["j_m"] for r in rows] == [None, None]  # no iteration logged yet
+    log.write_iteration(0, 0.0, 0.015, 1e-6, {"experiments": 2}, extra={"tau": 30})
+    log.write_feasibility([1.0, 2.0], True, theta_names=["fc", "ri"])
+    log.write_feasibility([9.0, 2.0], False, ["|S| > bound"], theta_names=["fc", "ri"],
+                          details={"certificate": "rejected"})  # fmt: skip
+    _write(log, 2, 0.0)
+    tail.update()
+    # the new row, and the two the caller has whose J arrived since
+    version, rows = tail.rows_since(2, version)
+    assert [r["index"] for r in rows] == [0, 1, 2]
+    assert rows[0]["j_m"] is not None and rows[2]["j_m"] is None
+    pos = tail._pos
+    assert tail.rows_since(3, version) == (version, [])
+    assert tail.update()._pos == pos  # nothing new: nothing read
+
+    ref = read_log(path)
+    for x, row in zip(ref.experiments, tail.rows, strict=True):
+        assert row.experiment_id == x.request.experiment_id
+        assert row.theta == x.theta.tolist()
+    j0 = metrics.peak_after(ref.experiments[1].result.e, ref.experiments[1].result.segments, [30])
+    assert tail.rows[1].j_m == float(j0[0]) and tail.rows[1].tau_samples == 30
+    assert (tail.counts.accepted, tail.counts.rejected) == (1, 1)
+    assert tail.counts.by_status == {"rejected": 1}
+    log.close()
+
+    # JobLog.resume rewrites the file (a new inode): the tail starts over and agrees
+    resumed = JobLog.resume(path)
+    _write(resumed, 3, 0.0)
+    resumed.close()
+    tail.update()
+    assert [r.experiment_id for r in tail.rows] == [
+        x.request.experiment_id for x in read_log(path).experiments
+    ]
+    assert len(tail.rows) == 4
+
+
+def test_linear_controller_response_is_the_familys():
+    fam = PidFamily(FS, WIDE_LOWER, WIDE_UPPER)
+    f = np.geomspace(10, 4000, 200)
+    c, kind = controller_response(fam.to_description(PID), f)
+    assert kind == "exact"
+    np.testing.assert_allclose(c, fam.frequency_response(PID[None, :], f)[0], rtol=1e-12)
+
+
+def test_higs_controller_response_is_the_describing_function():
+    fam = HigsFamily(FS)
+    theta = 0.5 * (fam.lower + fam.upper)
+    f = np.geomspace(10, 4000, 200)
+    c, kind = controller_response(fam.to_description(theta), f)
+    assert kind == "describing function"
+    np.testing.assert_allclose(c, fam.describing_response(theta[None, :], f)[0], rtol=1e-9)
+
+
+def test_loop_data_of_a_logged_controller(tmp_path: Path):
+    path = tmp_path / "job.mcap"
+    fam = PidFamily(FS, WIDE_LOWER, WIDE_UPPER)
+    frf, frf_req = _frf()
+    with JobLog(path, JOB) as log:
+        log.write_spec({"task": {"e_b_m": E_B}})
+        log.write_frf(frf, frf_req)
+        req, res = _esc(0, 0.0)
+        vid = f"{JOB}-val-esc"
+        ctrl = fam.to_description(PID)
+        log.write_experiment(
+            req.model_copy(update={"experiment_id": vid, "controller": ctrl}),
+            res.model_copy(update={"experiment_id": vid}),
+            theta=PID, theta_names=list(fam.names), metrics={"worst_settling_time_s": 0.01},
+        )  # fmt: skip
+    tail = LogTail(path, JOB).update()
+    result = {"controllers": {"ESC": {"validation_id": vid, "pid": PID.tolist(),
+                                      "worst_settling_ms": 10.0, "censored": False}}}  # fmt: skip
+    out = loop_data(tail, result, 6.02)
+    c = out["controllers"]["ESC"]
+    f = frf.frequencies_hz
+    loop = frf.response * fam.frequency_response(PID[None, :], f)[0]
+    s_db = 20 * np.log10(np.abs(1 / (1 + loop)))
+    np.testing.assert_allclose(c["s_db"], s_db, rtol=1e-9)
+    np.testing.assert_allclose(np.array(c["l_re"]) + 1j * np.array(c["l_im"]), loop, rtol=1e-12)
+    assert c["peak_s_db"] == float(s_db.max()) and c["meets_bound"] == (s_db.max() <= 6.02)
+    assert abs(out["circle_radius"] - 10 ** (-6.02 / 20)) < 1e-12
+    # the crossover lies between the FRF lines where |L| falls through 1
+    k = int(np.flatnonzero(np.abs(loop) < 1)[0])
+    assert f[k - 1] <= c["crossover_hz"] <= f[k]
+    assert [m["f_hz"] for m in c["marks"]] == [f[np.argmin(abs(np.log(f / m)))] for m in
+                                               (20, 50, 100, 200, 500, 1000, 2000)]  # fmt: skip
+    assert c["theta_units"] == ["N/m", "N/(m s)", "N s/m", "Hz"]
+    # the drive's own sections, as JSON, rebuild the same controller
+    assert ControllerMsg(**c["drive"]).c_pre.tolist() == ctrl.c_pre.tolist()
+
+
+def test_parameter_units():
+    assert parameter_units(["fc", "ri", "k", "f_lead", "r_p", "x"]) == [
+        "Hz",
+        "-",
+        "N/m",
+        "Hz",
+        "-",
+        "",
+    ]
