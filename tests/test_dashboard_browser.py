@@ -208,18 +208,20 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     assert page.locator("#best-params tbody tr").count() == len(drive["theta"]) + 4
 
     # never a censored window length shown as a settling time
+    cells_js = "[...document.querySelectorAll('#experiments tbody tr td:nth-child(4)')]"
     page.select_option("#f-result", "unsettled")
-    cells = page.eval_on_selector_all(
-        "#experiments tbody tr td:nth-child(4)", "tds => tds.map(t => t.textContent)"
+    page.wait_for_function(  # the table redraws on the next render tick
+        f"{cells_js}.length > 0 && {cells_js}.every(t => t.textContent.startsWith('not settled'))",
+        timeout=5e3,
     )
-    assert cells and all(c.startswith("not settled") for c in cells), cells[:5]
     # sort by settling time: settled ones first, ascending
     page.select_option("#f-result", "settled")
     page.click("#experiments th[data-key=settling_s]")
-    ts = page.eval_on_selector_all(
-        "#experiments tbody tr td:nth-child(4)", "tds => tds.map(t => parseFloat(t.textContent))"
+    page.wait_for_function(
+        f"{cells_js}.length > 2 && {cells_js}.every((t, i, a) => i === 0 ||"
+        " parseFloat(a[i - 1].textContent) <= parseFloat(t.textContent))",
+        timeout=5e3,
     )
-    assert len(ts) > 2 and ts == sorted(ts)
 
     # a click opens a trace; the plot has its samples and the bound
     page.click("#experiments tbody tr:nth-child(1)")
@@ -236,14 +238,15 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     page.wait_for_function(
         f"[...document.querySelectorAll('#jobs a')].some(a => a.textContent.includes('{job_id}'))"
     )
-    with chromium_page() as fresh:
-        fresh.goto(f"{server.url}/#job={job_id}&exp={eid}")
-        fresh.wait_for_function(
-            "window.settleDashboard.model.trace &&"
-            f" window.settleDashboard.model.trace.experiment_id === '{eid}'",
-            timeout=15_000,
-        )
-        assert fresh.text_content("#job-state") == "done"
+    fresh = page.context.browser.new_context().new_page()
+    fresh.goto(f"{server.url}/#job={job_id}&exp={eid}")
+    fresh.wait_for_function(
+        "window.settleDashboard.model.trace &&"
+        f" window.settleDashboard.model.trace.experiment_id === '{eid}'",
+        timeout=15_000,
+    )
+    assert fresh.text_content("#job-state") == "done"
+    fresh.context.close()
 
 
 def test_job_list_pages_newest_first_and_unknown_ids_are_404(api):

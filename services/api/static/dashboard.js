@@ -16,7 +16,7 @@ const ALLOWED = {
 const COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"];
 const EVENT_KINDS = ["snapshot", "state", "phase", "frf", "baseline", "experiment", "iteration", "tau_step", "result"];
 const POLL_MS = 500;
-const PAGE_ROWS = 50;
+const PAGE_ROWS = 25;
 const JOBS_PAGE = 12;
 
 const model = {
