@@ -101,7 +101,10 @@ def test_frf_invalid_band_is_422_naming_the_field(api):
 
 def test_dashboard_and_openapi_are_served(server):
     page = httpx.get(f"{server.url}/", timeout=5.0)
-    assert page.status_code == 200 and "<canvas" in page.text
+    assert page.status_code == 200 and 'id="chart-nyquist"' in page.text
+    # the charting library is served from the package, not from a CDN
+    lib = httpx.get(f"{server.url}/static/vendor/uplot/uPlot.iife.min.js", timeout=5.0)
+    assert lib.status_code == 200 and "uPlot" in lib.text
     js = httpx.get(f"{server.url}/static/dashboard.js", timeout=5.0)
     assert js.status_code == 200 and "EventSource" in js.text
     # offline machine: the page must not pull anything from another host

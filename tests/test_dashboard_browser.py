@@ -146,11 +146,18 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
     _state_badge(page, "cancelled")
     assert _enabled(page) == set()
     assert api.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
-    # the axis is free again, and the page says so
+    # the axis is free again, and the page says so; its FRF button measures and plots
     page.wait_for_function(
         "[...document.querySelectorAll('#axes tbody td')].some(t => t.textContent === 'idle')",
         timeout=15_000,
     )
+    page.click("#axes button:not([disabled])")
+    page.wait_for_function(
+        "document.querySelector('#bode-caption').textContent.includes('axis wb-ref/x')",
+        timeout=60_000,
+    )
+    n_lines = page.evaluate("window.settleDashboard.charts['chart-bode-mag'].data[1].length")
+    assert n_lines == 200  # the REST measurement's default grid (FrfIn.n_lines)
 
 
 def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, server):
