@@ -24,6 +24,7 @@ import zenoh
 from pydantic import BaseModel
 
 from hal import keys
+from hal.lease import LeaseReply, LeaseRequest
 from hal.messages import (
     AbortReply,
     AbortRequest,
@@ -271,6 +272,11 @@ class HalClient:
         """Stop the running experiment (only if it is ``experiment_id``, when given)."""
         frame = encode(AbortRequest(experiment_id=experiment_id))
         return decode(self._query(machine, axis, "abort", frame, timeout), AbortReply).aborted
+
+    def lease(self, machine: str, axis: str, req: LeaseRequest, timeout: float = 2.0) -> LeaseReply:
+        """Acquire, renew or release the axis's lease (:mod:`hal.lease`); the node's answer."""
+        self._await(machine, axis, timeout)
+        return decode(self._query(machine, axis, "lease", encode(req), timeout), LeaseReply)
 
     def _await(self, machine: str, axis: str, timeout: float) -> None:
         if not self.wait_for_axis(machine, axis, min(timeout, 5.0)):

@@ -6,8 +6,8 @@ import re
 from typing import Literal
 
 PREFIX = "settle/v1"
-Leaf = Literal["info", "experiment", "frf", "abort", "alive"]
-LEAVES: tuple[Leaf, ...] = ("info", "experiment", "frf", "abort", "alive")
+Leaf = Literal["info", "experiment", "frf", "abort", "lease", "alive"]
+LEAVES: tuple[Leaf, ...] = ("info", "experiment", "frf", "abort", "lease", "alive")
 ALIVE_ALL = f"{PREFIX}/axis/*/*/alive"
 _NAME_RE = re.compile(r"^[A-Za-z0-9_\-.]{1,64}$")
 _ALIVE_RE = re.compile(rf"^{re.escape(PREFIX)}/axis/([^/]+)/([^/]+)/alive$")

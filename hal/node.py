@@ -2,8 +2,8 @@
 
 ``python -m hal.node sim --machine wb-001 --axis x --listen tcp/127.0.0.1:7447``
 
-Keys (:mod:`hal.keys`): queryables ``info``, ``experiment``, ``frf``, ``abort`` and the liveliness
-token ``alive`` under ``settle/v1/axis/<machine>/<axis>/``.
+Keys (:mod:`hal.keys`): queryables ``info``, ``experiment``, ``frf``, ``abort``, ``lease`` and the
+liveliness token ``alive`` under ``settle/v1/axis/<machine>/<axis>/``.
 
 - Queryable callbacks only decode, answer from the result cache or enqueue: zenoh runs each
   entity's callbacks on one thread, so a long experiment there would block ``abort`` and ``info``.
@@ -13,6 +13,9 @@ token ``alive`` under ``settle/v1/axis/<machine>/<axis>/``.
   field.
 - Results are kept by experiment id in a bounded LRU, and a request whose id is already running is
   attached to the running one: a retried request is answered, never executed twice.
+- An aborted experiment's result is answered but not cached: it did not run to its end, so the
+  same id asked again (a resumed job) runs again.
+- ``lease``: one owner at a time (:mod:`hal.lease`), with expiry so a crashed owner frees it.
 - After a trip or a backend exception the axis goes to ERROR, is recovered to its safe state and
   re-activated; the node keeps serving.
 - Zenoh shared memory is off: our frames are ~1-25 KB, where it saves well under a millisecond,
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import queue
 import signal
 import sys
@@ -35,6 +39,7 @@ import zenoh
 from hal import keys
 from hal.axis import Axis, LifecycleState
 from hal.guard import AxisGuard, Kind
+from hal.lease import LeaseRequest, LeaseTable
 from hal.messages import (
     AbortReply,
     AbortRequest,
@@ -85,6 +90,8 @@ class AxisNode:
         self._lock = threading.Lock()
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._entities: list = []
+        self._aborted: set[str] = set()
+        self.leases = LeaseTable()
         self._worker = threading.Thread(target=self._work, name="hal-node-worker", daemon=True)
 
     def key(self, leaf: keys.Leaf) -> str:
@@ -106,6 +113,7 @@ class AxisNode:
             ),
             s.declare_queryable(self.key("frf"), lambda q: self._on_request(q, "frf")),
             s.declare_queryable(self.key("abort"), self._on_abort),
+            s.declare_queryable(self.key("lease"), self._on_lease),
         ]
         # the token goes last: a client that sees it can query every key at once
         self._entities.append(s.liveliness().declare_token(self.key("alive")))
@@ -187,9 +195,19 @@ class AxisNode:
             running = self._running
             hit = running is not None and req.experiment_id in (None, running.req.experiment_id)
         if hit:
+            self._aborted.add(running.req.experiment_id)
             self.axis.abort()
         eid = running.req.experiment_id if hit and running else req.experiment_id
         _reply(query, self.key("abort"), encode(AbortReply(aborted=hit, experiment_id=eid)))
+
+    def _on_lease(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            req = decode(payload.to_bytes() if payload is not None else b"", LeaseRequest)
+        except MessageError as exc:
+            _reply_error(query, "bad_request", exc.field, exc.reason)
+            return
+        _reply(query, self.key("lease"), encode(self.leases.handle(req)))
 
     # ---------------------------------------------------------------- worker
     def _work(self) -> None:
@@ -209,7 +227,9 @@ class AxisNode:
             with self._lock:
                 self._running = None
                 self._inflight.pop(ident, None)
-                if frame is not None:
+                aborted = job.req.experiment_id in self._aborted
+                self._aborted.discard(job.req.experiment_id)
+                if frame is not None and not aborted:
                     self._cache[ident] = frame
                     while len(self._cache) > self.cache_size:
                         self._cache.popitem(last=False)
@@ -281,7 +301,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pace", type=float, default=0.0, help="sim time scale: 1.0 = real time")
     p.add_argument("--cache", type=int, default=64, help="results kept by experiment id")
     p.add_argument("--shm", action="store_true", help="enable zenoh shared memory")
+    p.add_argument(
+        "--parent-fd", type=int, default=None, metavar="FD",
+        help="read end of a pipe from the launching process: stop when it closes (EOF)",
+    )  # fmt: skip
     return p
+
+
+def watch_parent(fd: int, stop: threading.Event) -> threading.Thread:
+    """Set ``stop`` when the pipe ``fd`` reaches EOF: every write end is closed, i.e. the
+    process that launched us is gone, however it died (a SIGKILL runs no cleanup)."""
+
+    def wait() -> None:
+        try:
+            while os.read(fd, 64):
+                pass
+        except OSError:
+            pass
+        stop.set()
+
+    t = threading.Thread(target=wait, name="hal-node-parent-watch", daemon=True)
+    t.start()
+    return t
 
 
 def serve(
@@ -294,13 +335,17 @@ def serve(
     shm: bool = False,
     cache: int = 64,
     banner: str = "",
+    parent_fd: int | None = None,
 ) -> int:
     """Serve ``axis`` until SIGINT/SIGTERM; returns the process exit code.
 
     Prints ``hal.node ready <alive key>`` (plus ``banner``) once the liveliness token is out,
     which is what launchers wait for. A bad endpoint or a port in use is exit code 1.
+    ``parent_fd``: stop also when this pipe closes (:func:`watch_parent`).
     """
     stop = threading.Event()
+    if parent_fd is not None:
+        watch_parent(parent_fd, stop)
     previous = {
         sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
     }
@@ -338,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     return serve(
         axis, args.machine, args.axis, args.listen, args.connect, args.lease_ms, args.shm,
-        args.cache,
+        args.cache, parent_fd=args.parent_fd,
     )  # fmt: skip
 
 

@@ -17,6 +17,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from types import TracebackType
 
@@ -24,7 +25,8 @@ from hal.client import HalClient
 
 __all__ = ["EmbeddedAxis", "EmbeddedAxisError", "free_port"]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+# the directory holding our packages (the checkout, or site-packages of an installed wheel)
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 
 
 class EmbeddedAxisError(RuntimeError):
@@ -65,6 +67,7 @@ class EmbeddedAxis:
         self.proc: subprocess.Popen | None = None
         self.client: HalClient | None = None
         self._stderr = None
+        self._parent_pipe: int | None = None
 
     def command(self) -> list[str]:
         return [
@@ -74,32 +77,46 @@ class EmbeddedAxis:
         ]  # fmt: skip
 
     def start(self) -> EmbeddedAxis:
-        """Spawn the node and block until it is discoverable; raises EmbeddedAxisError."""
+        """Spawn the node and block until it is discoverable; raises EmbeddedAxisError at once
+        (with the node's own message) when it exits during start-up."""
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p
+            p for p in (str(PACKAGE_ROOT), env.get("PYTHONPATH", "")) if p
         )
         # Own process group: a Ctrl-C in the terminal reaches us, and we stop the node cleanly.
         # stderr to a file, not a pipe: a chatty node must never block on a full pipe.
         self._stderr = tempfile.TemporaryFile()
-        self.proc = subprocess.Popen(
-            self.command(), cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL,
-            stderr=self._stderr, start_new_session=True,
-        )  # fmt: skip
+        # The parent pipe: the node holds the read end and stops when it reads EOF, i.e. when
+        # this process is gone however it died (SIGKILL included). Our write end is not
+        # inheritable, so no other child keeps the node alive.
+        read_end, self._parent_pipe = os.pipe()
+        try:
+            self.proc = subprocess.Popen(
+                [*self.command(), "--parent-fd", str(read_end)], env=env,
+                stdout=subprocess.DEVNULL, stderr=self._stderr, start_new_session=True,
+                pass_fds=(read_end,),
+            )  # fmt: skip
+        finally:
+            os.close(read_end)
         try:
             self.client = HalClient(self.endpoint)
-            if not self.client.wait_for_axis(self.machine, self.axis, self.start_timeout_s):
-                code = self.proc.poll()
-                why = (
-                    f"exited with code {code}: {self._stderr_tail()}"
-                    if code is not None
-                    else f"no liveliness token within {self.start_timeout_s:g} s"
-                )
-                raise EmbeddedAxisError(f"embedded axis {self.machine}/{self.axis}: {why}")
+            self._wait_up()
         except BaseException:
             self.stop()
             raise
         return self
+
+    def _wait_up(self) -> None:
+        deadline = time.monotonic() + self.start_timeout_s
+        while not self.client.wait_for_axis(self.machine, self.axis, 0.1):
+            code = self.proc.poll()
+            if code is not None:
+                why = f"exited with code {code}: {self._stderr_tail()}"
+            elif time.monotonic() >= deadline:
+                why = f"no liveliness token within {self.start_timeout_s:g} s"
+            else:
+                continue
+            raise EmbeddedAxisError(f"embedded axis {self.machine}/{self.axis}: {why}")
 
     def _stderr_tail(self) -> str:
         if self._stderr is None:
@@ -131,6 +148,9 @@ class EmbeddedAxis:
         if self._stderr is not None:
             self._stderr.close()
             self._stderr = None
+        if self._parent_pipe is not None:
+            os.close(self._parent_pipe)
+            self._parent_pipe = None
         return proc.returncode
 
     def __enter__(self) -> EmbeddedAxis:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 from services.embedded import EmbeddedAxis
@@ -23,3 +24,29 @@ def until(pred, timeout_s: float, what: str, poll_s: float = 0.05) -> Any:
 def executions(node: EmbeddedAxis) -> int:
     """Requests that reached the node's backend (AxisInfo.executions)."""
     return node.client.info(node.machine, node.axis).executions
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live descendant of ``pid`` now (from /proc)."""
+    kids: dict[int, set[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            kids.setdefault(int(fields[1]), set()).add(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for k in kids.get(todo.pop(), ()):
+            out.add(k)
+            todo.append(k)
+    return out
+
+
+def alive(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False

@@ -107,6 +107,9 @@ def test_dashboard_and_openapi_are_served(server):
     # offline machine: the page must not pull anything from another host
     assert "http://" not in page.text and "https://" not in page.text
     spec = httpx.get(f"{server.url}/openapi.json", timeout=5.0).json()
+    # this server has a token: the schema says so (and only then: tests/test_api_hostile.py)
+    assert "HTTPBearer" in spec["components"]["securitySchemes"]
+    assert spec["paths"]["/jobs"]["post"]["security"] == [{"HTTPBearer": []}]
     for path in ("/health", "/axes", "/axes/{machine}/{axis}/frf", "/jobs", "/jobs/{job_id}"):
         assert path in spec["paths"], path
     docs = httpx.get(f"{server.url}/docs", timeout=5.0)
@@ -183,13 +186,19 @@ def test_small_job_runs_to_completion_and_its_log_reads_back(api, tmp_path):
     assert events[-1][1]["state"] == "done"
     phases = [d["data"]["phase"] for k, d in events if k == "phase"]
     assert phases[-1] == "done" and {"esc", "validation"} <= set(phases)
-    streamed = [d["data"]["experiment_id"] for k, d in events if k == "experiment"]
+    # progress events a reader gets late are coalesced: each stands for data.coalesced of them
+    streamed = [d["data"] for k, d in events if k == "experiment"]
 
     job = api.get(f"/jobs/{job_id}").json()
     assert job["state"] == "done" and job["result"]["controllers"]["ESC"]["experiments"] <= 6
     exps = api.get(f"/jobs/{job_id}/experiments").json()
     ids = [x["experiment_id"] for x in exps]
-    assert ids == streamed and len(ids) == job["experiments"] >= 2
+    assert len(ids) == job["experiments"] >= 2
+    assert sum(d.get("coalesced", 1) for d in streamed) == len(ids)
+    assert streamed[-1]["experiment_id"] == ids[-1]
+    assert [d["experiment_id"] for d in streamed] == [
+        x for x in ids if x in {d["experiment_id"] for d in streamed}
+    ]  # in log order
     assert [x["index"] for x in exps] == list(range(len(exps)))
 
     trace = api.get(f"/jobs/{job_id}/experiments/{ids[-1]}").json()

@@ -1,9 +1,12 @@
 """docker/compose.yaml without Docker: it parses, it wires what the issue asks for, and every
-``settle`` command line it names is one the CLI accepts (``hal ...`` goes on to hal.node)."""
+``settle`` command line it names — commands and healthchecks — is one the CLI accepts (``hal
+...`` goes on to hal.node); the healthcheck of a node is run against a real node. What the
+image runs is the wheel, which tests/test_packaging.py installs and runs."""
 
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import pytest
@@ -11,9 +14,13 @@ import yaml
 
 from hal.node import build_parser as build_hal_parser
 from services.cli import build_parser
+from services.commands.hal import build_ping_parser
+from services.embedded import EmbeddedAxis, free_port
 
 COMPOSE = Path(__file__).resolve().parents[1] / "docker" / "compose.yaml"
 DOCKERFILE = COMPOSE.parent / "Dockerfile"
+DOCKERIGNORE = COMPOSE.parents[1] / ".dockerignore"
+IMAGE = "settle-tuner:0.1.0"
 
 
 @pytest.fixture(scope="module")
@@ -22,12 +29,11 @@ def compose() -> dict:
 
 
 def _settle_services(compose: dict) -> dict[str, list[str]]:
-    """Services built from our Dockerfile (ENTRYPOINT ``settle``): their command lists."""
+    """Services running our image (ENTRYPOINT ``settle``): their command lists."""
     return {
         name: svc["command"]
         for name, svc in compose["services"].items()
-        if isinstance(svc.get("build"), dict)
-        and svc["build"].get("dockerfile") == "docker/Dockerfile"
+        if svc.get("image") == IMAGE
     }
 
 
@@ -52,8 +58,10 @@ def _strict(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def _parse(argv: list[str]) -> argparse.Namespace:
     args = _strict(build_parser()).parse_args(argv)
     if args.command == "hal":
-        # settle hal forwards its REMAINDER to hal.node (replay has its own parser)
+        # settle hal forwards its REMAINDER to hal.node (replay and ping have their own parsers)
         assert args.rest[:1] != ["replay"], "compose runs simulated nodes, not replays"
+        if args.rest[:1] == ["ping"]:
+            return _strict(build_ping_parser()).parse_args(args.rest[1:])
         return _strict(build_hal_parser()).parse_args(args.rest)
     return args
 
@@ -71,9 +79,65 @@ def test_compose_parses_into_router_two_nodes_and_the_service(compose):
         assert "router" in compose["services"][name]["depends_on"]
 
 
-def test_the_image_entrypoint_is_settle():
-    lines = [ln.strip() for ln in DOCKERFILE.read_text().splitlines()]
+def test_the_image_is_built_from_the_wheel_and_warmed():
+    text = DOCKERFILE.read_text()
+    lines = [ln.strip() for ln in text.splitlines()]
     assert 'ENTRYPOINT ["settle"]' in lines
+    stages = re.split(r"^FROM ", text, flags=re.M)[1:]
+    assert len(stages) == 2 and "pip wheel" in stages[0]
+    final = stages[1]
+    # the final stage installs the wheel and copies nothing of the source tree
+    assert "COPY --from=wheel /wheels /wheels" in final and "/wheels/*.whl" in final
+    assert [ln for ln in final.splitlines() if ln.startswith("COPY")] == [
+        "COPY --from=wheel /wheels /wheels"
+    ]
+    # the numba cache is compiled from the installed package at build time
+    assert "from services.bench.sim import measure" in final
+    ignored = DOCKERIGNORE.read_text().split()
+    assert {".git", ".venv", "runs", "**/__pycache__"} <= set(ignored)
+
+
+def test_one_image_restarts_healthchecks_and_no_port_beyond_loopback(compose):
+    services = compose["services"]
+    settle = _settle_services(compose)
+    assert [n for n in settle if "build" in services[n]] == ["hal-wb-001"]  # built once
+    for name, svc in services.items():
+        assert svc["restart"] == "unless-stopped", name
+        for port in svc.get("ports", []):
+            assert str(port).startswith("127.0.0.1:"), (name, port)
+        if name != "router":
+            assert svc["healthcheck"]["test"][0] == "CMD", name
+    assert "ports" not in services["router"]  # the compose network only
+    for node in ("hal-wb-001", "hal-wb-002"):
+        check = _parse(services[node]["healthcheck"]["test"][2:])
+        assert check.machine == settle[node][settle[node].index("--machine") + 1]
+        assert check.connect == ["tcp/router:7447"]
+    probe = services["service"]["healthcheck"]["test"]
+    assert probe[1] == "python" and "http://127.0.0.1:8000/health" in probe[-1]
+
+
+def test_the_node_healthcheck_sees_a_live_node_and_fails_without_one():
+    with EmbeddedAxis("wb-ref") as node:
+        ok = _settle_cli(["hal", "ping", "--machine", "wb-ref", "--connect", node.endpoint])
+        assert ok.returncode == 0 and "alive" in ok.stdout
+        other = _settle_cli(["hal", "ping", "--machine", "wb-999", "--connect", node.endpoint,
+                             "--timeout", "1"])  # fmt: skip
+        assert other.returncode == 1 and node.endpoint in other.stdout
+    dead = f"tcp/127.0.0.1:{free_port()}"
+    gone = _settle_cli(["hal", "ping", "--machine", "wb-ref", "--connect", dead, "--timeout", "1"])
+    assert gone.returncode == 1
+
+
+def _settle_cli(argv: list[str]):
+    import os
+    import subprocess
+    import sys
+
+    repo = COMPOSE.parents[1]
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *argv], cwd=repo, capture_output=True, text=True,
+        env=dict(os.environ, PYTHONPATH=str(repo)), timeout=60,
+    )  # fmt: skip
 
 
 def test_every_compose_command_is_accepted_by_the_cli(compose):

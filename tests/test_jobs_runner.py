@@ -23,7 +23,7 @@ from optimizer.experiment_client import HalAxisClient
 from optimizer.studies.headline import HeadlineConfig, measure_plant
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
-from services.jobs.errors import JobConflict
+from services.jobs.errors import AxisBusy, JobConflict
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
 from tests.process_helpers import executions, until
@@ -240,7 +240,7 @@ def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
         node.stop()
 
 
-def test_pause_queue_and_cancel(frf_npz, tmp_path):
+def test_pause_busy_axis_and_cancel(frf_npz, tmp_path):
     with EmbeddedAxis(MACHINE, pace=1.0) as node:
         mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
         j1 = mgr.create(_spec("embedded", 500, frf_npz))
@@ -248,14 +248,15 @@ def test_pause_queue_and_cancel(frf_npz, tmp_path):
         mgr.pause(j1)
         until(lambda: mgr.get(j1)["state"] == "paused", 5, "paused")
         held = executions(node)
-        j2 = mgr.create(_spec("embedded", 3, frf_npz))  # same axis: must wait
-        time.sleep(0.6)
+        # same axis: j1 holds its lease (paused too), so a second job is refused at once
+        with pytest.raises(AxisBusy, match=rf"axis {MACHINE}/x is busy: job {j1} since 20"):
+            mgr.create(_spec("embedded", 3, frf_npz))
         assert executions(node) == held
-        assert mgr.get(j2)["state"] == "queued"
         mgr.resume(j1)
         until(lambda: executions(node) > held + 1, 10, "experiments after resume")
         mgr.cancel(j1)
         assert mgr.wait(j1, 10) == "cancelled"
+        j2 = mgr.create(_spec("embedded", 3, frf_npz))  # the lease was released
         assert mgr.wait(j2, 60) == "done"
         with pytest.raises(JobConflict):
             mgr.pause(j1)

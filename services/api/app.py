@@ -21,7 +21,7 @@ from swagger_ui_bundle import swagger_ui_path
 
 from hal.client import HalClient
 from services.api import routes_axes, routes_health, routes_jobs
-from services.api.auth import require_token
+from services.api.auth import require_same_origin, require_token
 from services.api.errors import validation_handler
 from services.api.settings import ApiSettings
 from services.api.state import ServiceState
@@ -34,8 +34,11 @@ def open_job_manager(settings: ApiSettings, hal: HalClient):
     from services.api.connector import SharedHalConnector
     from services.jobs.manager import JobManager
 
-    connector = SharedHalConnector(hal, timeout_s=settings.hal_timeout_s)
-    return JobManager(runs_dir=settings.runs_dir, connector=connector)
+    where = ", ".join(settings.connect) or "the service's Zenoh session"
+    connector = SharedHalConnector(hal, timeout_s=settings.hal_timeout_s, endpoint=where)
+    return JobManager(
+        runs_dir=settings.runs_dir, connector=connector, max_live_jobs=settings.max_live_jobs
+    )
 
 
 @asynccontextmanager
@@ -65,10 +68,12 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
         version="1",
         lifespan=_lifespan,
         docs_url=None,  # served below from the local swagger-ui-bundle: line PCs are offline
+        redoc_url=None,  # ReDoc would load from a CDN; /docs covers the same schema offline
+        max_body_size=(settings or ApiSettings()).max_body_bytes,
     )
-    app.state.settings = settings or ApiSettings()
+    app.state.settings = settings = settings or ApiSettings()
     app.add_exception_handler(RequestValidationError, validation_handler)
-    protected = [Depends(require_token)]
+    protected = [Depends(require_token), Depends(require_same_origin)]
     app.include_router(routes_health.router)
     app.include_router(routes_axes.router, dependencies=protected)
     app.include_router(routes_jobs.router, dependencies=protected)
@@ -90,4 +95,20 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
     def dashboard() -> FileResponse:
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
+    if settings.token is None:
+        app.openapi = lambda: _without_auth(FastAPI.openapi(app))  # type: ignore[method-assign]
     return app
+
+
+def _without_auth(schema: dict) -> dict:
+    """The schema of a service without a token: no route requires the bearer scheme."""
+    for path in schema.get("paths", {}).values():
+        for op in path.values():
+            if isinstance(op, dict):
+                op.pop("security", None)
+    schemes = schema.get("components", {}).get("securitySchemes")
+    if schemes is not None:
+        schemes.pop("HTTPBearer", None)
+        if not schemes:
+            schema["components"].pop("securitySchemes")
+    return schema

@@ -9,25 +9,20 @@ reaches (``settle serve --endpoint ...``).
 from __future__ import annotations
 
 from hal.client import HalClient
-from optimizer.experiment_client import HalAxisClient
-from services.jobs.connectors import AxisLink
+from services.jobs.connectors import AxisLink, hal_link
 from services.jobs.spec import AxisSpec
 
 
 class SharedHalConnector:
     """``link(axis)`` over ``hal``; ``close()`` leaves the session to its owner."""
 
-    def __init__(self, hal: HalClient, timeout_s: float = 30.0) -> None:
+    def __init__(self, hal: HalClient, timeout_s: float = 30.0, endpoint: str = "") -> None:
         self.hal = hal
         self.timeout_s = float(timeout_s)
+        self.endpoint = endpoint or "the service's Zenoh session"
 
     def link(self, axis: AxisSpec) -> AxisLink:
-        hal, m, a = self.hal, axis.machine, axis.axis
-        return AxisLink(
-            client=HalAxisClient(hal, m, a, timeout_s=self.timeout_s),
-            abort=lambda eid: hal.abort(m, a, eid),
-            wait_for=lambda t: hal.wait_for_axis(m, a, t),
-        )
+        return hal_link(self.hal, axis, self.timeout_s, self.endpoint)
 
     def close(self) -> None:
         return None

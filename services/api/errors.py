@@ -8,20 +8,30 @@ and ``"must be > f_min_hz"``.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from fastapi import Request
+from fastapi import HTTPException, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+
+from services.api.json_body import NonFinite
+from services.jobs.spec import SpecError
 
 _PREFIX = "Value error, "
 
 
 def refine_error(err: dict[str, Any]) -> dict[str, Any]:
-    """One pydantic error with a ``"field: reason"`` message split into ``loc`` and ``msg``."""
+    """One pydantic error with a ``"field: reason"`` message split into ``loc`` and ``msg``; a
+    non-finite number (:class:`~services.api.json_body.NonFinite`) said so, its input as
+    written."""
     loc = list(err.get("loc", ()))
     msg = str(err.get("msg", ""))
+    if isinstance(err.get("input"), NonFinite):
+        text = err["input"].text
+        return {"loc": loc, "msg": f"must be a finite number, got {text}", "type": "finite_number",
+                "input": text}  # fmt: skip
     if msg.startswith(_PREFIX):
         msg = msg[len(_PREFIX) :]
         head, sep, rest = msg.partition(": ")
@@ -35,8 +45,24 @@ def refine_error(err: dict[str, Any]) -> dict[str, Any]:
 
 
 async def validation_handler(request: Request, exc: RequestValidationError) -> JSONResponse:
-    detail = [refine_error(e) for e in exc.errors()]
     return JSONResponse(
-        status_code=422,
-        content=jsonable_encoder({"detail": detail}),
+        status_code=422, content={"detail": [_echo(refine_error(e)) for e in exc.errors()]}
     )
+
+
+def _echo(err: dict[str, Any]) -> dict[str, Any]:
+    """``err`` as JSON, its ``input`` kept only when that is strict JSON: a NaN inside an echoed
+    object would otherwise turn the 422 into a 500."""
+    try:
+        out = jsonable_encoder(err)
+        json.dumps(out, allow_nan=False)
+    except (TypeError, ValueError):
+        out = jsonable_encoder({k: v for k, v in err.items() if k != "input"})
+    return out
+
+
+def spec_error_422(exc: SpecError) -> HTTPException:
+    """A :class:`SpecError` found after parsing (a service rule) as the same 422 body."""
+    detail = [{"loc": ["body", *path.split(".")], "msg": msg, "type": "value_error"}
+              for path, msg in exc.errors]  # fmt: skip
+    return HTTPException(422, detail)

@@ -15,12 +15,14 @@ from hal.client import (
     ExperimentTripped,
     HalError,
 )
+from hal.lease import LeaseRequest, busy_message
 from hal.messages import AxisInfo, FrfRequest, FrfResult
 from optimizer.studies.headline import identification_request as job_identification_request
+from services.api.json_body import FiniteJsonRoute
 from services.api.models import AxisOut, FrfIn, FrfOut, float_list
 from services.api.state import ServiceState, State
 
-router = APIRouter(prefix="/axes", tags=["axes"])
+router = APIRouter(prefix="/axes", tags=["axes"], route_class=FiniteJsonRoute)
 
 
 def require_alive(state: ServiceState, machine: str, axis: str) -> None:
@@ -103,9 +105,15 @@ def measure_frf(machine: str, axis: str, state: State, body: FrfIn | None = None
         raise HTTPException(
             status.HTTP_409_CONFLICT, f"axis {machine}/{axis} busy: an FRF measurement is running"
         )
+    eid = f"api-frf-{uuid.uuid4().hex[:12]}"
     try:
+        # the axis's lease, so no job of another process or host runs on it meanwhile
+        ttl = body.timeout_s + 10.0
+        lease = state.hal.lease(machine, axis, LeaseRequest(op="acquire", owner=eid, ttl_s=ttl))
+        if not lease.granted:
+            raise HTTPException(status.HTTP_409_CONFLICT, busy_message(machine, axis, lease))
         info = state.hal.info(machine, axis, timeout=2.0)
-        req = identification_request(body, info.fs_hz, f"api-frf-{uuid.uuid4().hex[:12]}")
+        req = identification_request(body, info.fs_hz, eid)
         res = state.hal.measure_frf(machine, axis, req, timeout=body.timeout_s, retries=0)
     except ExperimentRejected as exc:
         raise HTTPException(
@@ -117,5 +125,13 @@ def measure_frf(machine: str, axis: str, state: State, body: FrfIn | None = None
     except HalError as exc:
         raise _hal_failure(exc) from None
     finally:
+        _release(state, machine, axis, eid)
         state.release_axis(machine, axis)
     return frf_out(res)
+
+
+def _release(state: ServiceState, machine: str, axis: str, owner: str) -> None:
+    try:
+        state.hal.lease(machine, axis, LeaseRequest(op="release", owner=owner))
+    except HalError:  # the node is gone: the lease went with it
+        pass

@@ -1,28 +1,35 @@
 """``/jobs``: create, list, control and inspect tuning jobs (the JobManager's REST face).
 
 Errors: unknown job or experiment → 404, a state conflict (pausing a finished job, resuming one
-that is neither paused nor interrupted/failed) → 409, an invalid spec → 422 naming the field.
+that is neither paused nor interrupted/failed) → 409, a busy axis (another job — in this process
+or any other, on any host — holds its lease) → 409 ``axis M/A is busy: job <id> since <time>``:
+jobs do not queue; too many live jobs → 429; an invalid spec → 422 naming the field, also for
+an ``frf.file`` outside the service's data directory.
 """
 
 from __future__ import annotations
 
 import asyncio
-import queue
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, status
-from fastapi.responses import FileResponse
+from fastapi.responses import Response, StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
+from services.api.errors import spec_error_422
+from services.api.json_body import FiniteJsonRoute
 from services.api.models import ExperimentOut, JobCreated, JobOut, TraceOut
 from services.api.routes_axes import require_alive
 from services.api.state import State
-from services.jobs.errors import JobConflict, JobNotFound
+from services.jobs.errors import AxisUnavailable, JobConflict, JobNotFound, QueueFull
+from services.jobs.frf_file import confine_frf_file
 from services.jobs.manager import FINAL_STATES
-from services.jobs.spec import JobSpec
+from services.jobs.spec import JobSpec, SpecError
+from services.jobs.subscription import Subscription
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=FiniteJsonRoute)
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"description": "unknown job"},
@@ -67,15 +74,28 @@ KnownJob = Annotated[str, Depends(_known_job)]
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=JobCreated,
-    summary="start a tuning job (it queues while its axis is busy)",
-    responses={404: {"description": "unknown axis"}, 422: {"description": "invalid spec"}},
+    summary="start a tuning job (409 while another job holds its axis: jobs do not queue)",
+    responses={
+        404: {"description": "unknown axis"},
+        409: {"description": "axis busy"},
+        422: {"description": "invalid spec"},
+        429: {"description": "too many live jobs"},
+    },  # fmt: skip
 )
 def create_job(spec: JobSpec, state: State) -> JobCreated:
+    try:
+        spec = confine_frf_file(spec, state.settings.runs_dir)
+    except SpecError as exc:
+        raise spec_error_422(exc) from None
     require_alive(state, spec.axis.machine, spec.axis.axis)
     try:
         job_id = state.jobs.create(spec)
     except JobConflict as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    except QueueFull as exc:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, str(exc)) from None
+    except AxisUnavailable as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from None
     rec = state.jobs.get(job_id)
     return JobCreated(
         id=job_id, state=rec["state"], url=f"/jobs/{job_id}", events=f"/jobs/{job_id}/events"
@@ -120,6 +140,10 @@ def cancel_job(job_id: str, state: State) -> JobOut:
     return _control(state, job_id, "cancel")
 
 
+# a reader gets at most one batch of events per this many seconds (the rest coalesces meanwhile)
+SSE_BATCH_S = 0.2
+
+
 def _sse(event: dict[str, Any]) -> ServerSentEvent:
     return ServerSentEvent(data=event, event=event["kind"], id=str(event.get("seq", "")))
 
@@ -131,9 +155,17 @@ def _sse(event: dict[str, Any]) -> ServerSentEvent:
     summary="server-sent events of the job's progress; ends with an `end` event when it is final",
 )
 async def job_events(job_id: KnownJob, state: State) -> AsyncIterator[ServerSentEvent]:
+    """Every ``SSE_BATCH_S`` at most one batch of what is pending: progress events coalesced
+    (the latest of each kind, ``data.coalesced`` = how many it stands for), the rest in order;
+    ``dropped`` if the reader fell more than a queue behind. Woken by the job thread through
+    the loop, so a reader holds no worker thread while it waits."""
     jobs = state.jobs
+    loop = asyncio.get_running_loop()
+    ready = asyncio.Event()
     try:
-        inbox: queue.Queue | None = jobs.subscribe(job_id)
+        inbox: Subscription | None = jobs.subscribe(
+            job_id, on_ready=lambda: loop.call_soon_threadsafe(ready.set)
+        )
     except JobConflict:  # known but not running in this process (e.g. interrupted)
         inbox = None
     try:
@@ -143,13 +175,19 @@ async def job_events(job_id: KnownJob, state: State) -> AsyncIterator[ServerSent
         final = inbox is None or rec["state"] in FINAL_STATES
         while not final:
             try:
-                event = await asyncio.to_thread(inbox.get, True, state.settings.sse_poll_s)
-            except queue.Empty:
+                await asyncio.wait_for(ready.wait(), state.settings.sse_poll_s)
+            except TimeoutError:
                 # the final event can only be missed by a job that ended before subscribe
                 final = jobs.get(job_id)["state"] in FINAL_STATES and inbox.empty()
                 continue
-            yield _sse(event)
-            final = event["kind"] == "state" and event["data"].get("state") in FINAL_STATES
+            ready.clear()
+            for event in inbox.drain():
+                yield _sse(event)
+                final = event["kind"] == "state" and event["data"].get("state") in FINAL_STATES
+                if final:
+                    break
+            if not final:
+                await asyncio.sleep(SSE_BATCH_S)
         rec = jobs.get(job_id)
         yield ServerSentEvent(data={"job_id": job_id, "state": rec["state"]}, event="end")
     finally:
@@ -180,15 +218,33 @@ def experiment_trace(job_id: str, experiment_id: str, state: State) -> TraceOut:
 
 @router.get(
     "/{job_id}/log",
-    response_class=FileResponse,
+    response_class=Response,
     responses={**_ERRORS, 200: {"content": {"application/octet-stream": {}}}},
     summary="download the job's MCAP log (readable while the job runs)",
 )
-def job_log(job_id: str, state: State) -> FileResponse:
+def job_log(job_id: str, state: State) -> Response:
+    """A finished log as a file; a running job's as the prefix written when the request came
+    (taken between two log writes): every complete chunk in it reads back, and the file's
+    growth cannot break the Content-Length."""
     try:
-        path = state.jobs.log_path(job_id)
+        path, size = state.jobs.log_snapshot(job_id)
     except JobNotFound as exc:
         raise _not_found(exc) from None
-    if not path.exists():
+    if size is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id!r}: no log written yet")
-    return FileResponse(path, media_type="application/octet-stream", filename=f"{job_id}.mcap")
+    headers = {"Content-Disposition": f'attachment; filename="{job_id}.mcap"'}
+    return StreamingResponse(
+        _read_prefix(path, size), media_type="application/octet-stream",
+        headers={**headers, "Content-Length": str(size)},
+    )  # fmt: skip
+
+
+def _read_prefix(path: Path, size: int, block: int = 1 << 20) -> Iterator[bytes]:
+    with open(path, "rb") as f:
+        left = size
+        while left > 0:
+            data = f.read(min(block, left))
+            if not data:
+                return
+            left -= len(data)
+            yield data

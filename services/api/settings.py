@@ -19,7 +19,8 @@ def token_from_env() -> str | None:
 @dataclass(frozen=True)
 class ApiSettings:
     """``connect``: HAL node / router endpoints (``tcp/127.0.0.1:7447``); ``runs_dir``: where
-    job logs and the job store live; ``token``: bearer token, None = no auth."""
+    job logs and the job store live — the data directory, the only place a spec's file paths
+    may point into; ``token``: bearer token, None = no auth."""
 
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
@@ -28,3 +29,10 @@ class ApiSettings:
     lease_ms: int = DEFAULT_LEASE_MS
     sse_poll_s: float = 0.5
     hal_timeout_s: float = 30.0
+    # request bodies above this are refused with 413 from the Content-Length alone (or once
+    # that many bytes have streamed in), before parsing or authentication
+    max_body_bytes: int = 1_000_000
+    # state-changing requests without a token must name one of these hosts (plus loopback) in
+    # Host: a page from elsewhere cannot reach us through a rebound DNS name
+    allowed_hosts: tuple[str, ...] = ()
+    max_live_jobs: int = 16

@@ -1,4 +1,6 @@
-"""``settle bench [--json] [--only sim,hal,optimizer,service]``: the speed figures of the README."""
+"""``settle bench [--json] [--only sim,hal,optimizer,service,clients]``: the speed figures of the
+README (``clients``: 16 pollers + 4 SSE readers against a flat-out job,
+:mod:`services.bench.clients`)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "optimizer", "service")
+SECTIONS = ("sim", "hal", "optimizer", "service", "clients")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +31,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "service":
         from services.bench.service import measure
+
+        return measure()
+    if name == "clients":
+        from services.bench.clients import measure
 
         return measure()
     from services.bench.optimizer import measure

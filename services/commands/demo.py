@@ -2,7 +2,8 @@
 
 A simulated axis node as a separate process on loopback Zenoh, then one job: FRF, FBA, LS and ESC
 for PID + low-pass; prints the comparison table, writes ``runs/<job>/job.mcap`` and PNG plots
-(:mod:`services.plots`). ``--json`` ends the output with one line
+(:mod:`services.plots`). ``--json`` prints exactly one JSON document on stdout (the table and
+the file names go to stderr), the line
 ``{"controllers": {"ESC": {"worst_settling_ms", "experiments"}, "FBA": .., "LS": ..},
 "reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}``: settling times in ms, reductions in
 percent of the baseline's settling time, ``experiments`` = tuning experiments (FBA and LS tune on
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -72,16 +74,17 @@ def _main(args: argparse.Namespace) -> int:
     finally:
         mgr.close()  # also stops the embedded node
     if rec["state"] != "done":
-        print(f"settle demo: job {job_id} {rec['state']}: {rec['error']}")
-        return 1
+        raise UserError(f"job {job_id} {rec['state']}: {rec['error']}", code=1)
     result = rec["result"]
-    print(format_table(result))
-    print(f"log: {log}")
+    # with --json, stdout carries exactly one JSON document: the rest goes to stderr
+    out = sys.stderr if args.json else sys.stdout
+    print(format_table(result), file=out)
+    print(f"log: {log}", file=out)
     if not args.no_plots:
         from services.plots import write_plots
 
         for p in write_plots(log, result, modulus_margin_db=spec.feasibility.modulus_margin_db):
-            print(f"plot: {p}")
+            print(f"plot: {p}", file=out)
     if args.json:
         line = {
             "controllers": {

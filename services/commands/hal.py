@@ -1,5 +1,7 @@
 """``settle hal sim|sim-driver ...``: serve one axis over Zenoh (see :mod:`hal.node`), and
-``settle hal replay --log LOG [--machine M --axis A] --listen tcp/...``: serve a job's log.
+``settle hal replay --log LOG [--machine M --axis A] --listen tcp/...``: serve a job's log, and
+``settle hal ping --machine M --axis A --connect tcp/...``: exit 0 when the axis's liveliness
+token is seen within ``--timeout`` s, 1 otherwise (the container healthcheck of a node).
 
 The replay node is an ordinary :class:`hal.node.AxisNode` whose backend is a
 :class:`hal.backends.replay.ReplayAxis` built from the log (:mod:`services.replay_axis`): it
@@ -36,9 +38,12 @@ def _run(args: argparse.Namespace) -> int:
 
         print(build_parser().format_help().replace("python -m hal.node", "settle hal"))
         print(build_replay_parser().format_help())
+        print(build_ping_parser().format_help())
         return 0
     if args.rest[:1] == ["replay"]:
         return replay_main(args.rest[1:])
+    if args.rest[:1] == ["ping"]:
+        return ping_main(args.rest[1:])
     from hal.node import main
 
     return main(args.rest)
@@ -84,3 +89,32 @@ def replay_main(argv: list[str]) -> int:
         axis, info.machine_id, info.axis, args.listen, args.connect, args.lease_ms, args.shm,
         args.cache, banner,
     )  # fmt: skip
+
+
+def build_ping_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="settle hal ping", description="Exit 0 if the axis's node is alive (liveliness)"
+    )
+    p.add_argument("--machine", required=True, help="machine id, e.g. wb-001")
+    p.add_argument("--axis", default="x")
+    p.add_argument("--connect", action="append", required=True, help="node or router endpoint")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the token")
+    return p
+
+
+def ping_main(argv: list[str]) -> int:
+    from hal.client import HalClient
+    from services.cli import UserError
+
+    args = build_ping_parser().parse_args(argv)
+    try:
+        client = HalClient(args.connect)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    with client:
+        if client.wait_for_axis(args.machine, args.axis, args.timeout):
+            print(f"{args.machine}/{args.axis}: alive")
+            return 0
+    where = ", ".join(args.connect)
+    print(f"{args.machine}/{args.axis}: no liveliness token at {where} within {args.timeout:g} s")
+    return 1

@@ -4,14 +4,16 @@ Connects to the spec's (or ``--endpoint``'s) Zenoh endpoint, or starts an embedd
 node when the endpoint is ``embedded``; shows a progress bar on a terminal, prints the comparison
 table, and with ``--json`` ends with the result as one JSON line. The log is
 ``<runs-dir>/<job_id>/job.mcap``; ``--resume <runs-dir>/<job_id>`` continues a killed job from its
-log without repeating any experiment. Exit code 0 = done, 1 = the job failed, 2 = a user error.
+log without repeating any experiment. ``--json``: stdout carries exactly one JSON document (the
+result, or ``{"error": ...}``); the table goes to stderr. Exit code 0 = done, 1 = the job failed,
+2 = a user error (bad spec, no node at the endpoint), 3 = the axis is busy (another job holds
+its lease), 130 = interrupted by SIGINT / SIGTERM (the job is resumable).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -31,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--endpoint", help="Zenoh endpoint of the axis node, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--resume", metavar="DIR", help="resume the job logged in DIR (runs/<job>)")
     p.add_argument("--runs-dir", default="runs", help="where logs and jobs.sqlite live")
-    p.add_argument("--json", action="store_true", help="end with the result as one JSON line")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON document")
     p.set_defaults(func=_main)
 
 
@@ -59,38 +61,51 @@ def format_table(result: dict[str, Any]) -> str:
 def run_job(
     mgr: Any, spec: Any = None, resume: str | None = None, label: str = "job"
 ) -> tuple[str, dict[str, Any]]:
-    """Create (or resume) a job on ``mgr``, show progress until it is final; (job_id, record)."""
+    """Create (or resume) a job on ``mgr``, show progress until it is final; (job_id, record).
+
+    A busy axis is a :class:`UserError` with exit code 3; SIGINT / SIGTERM interrupt the job
+    (:meth:`JobManager.close`: resumable, log closed, embedded node stopped) and raise
+    :class:`UserError` with exit code 130 naming the resume command."""
     from services.cli import UserError
-    from services.jobs.errors import JobConflict, JobNotFound
+    from services.embedded import EmbeddedAxisError
+    from services.jobs.errors import (
+        AxisBusy,
+        AxisUnavailable,
+        JobConflict,
+        JobNotFound,
+        QueueFull,
+    )
     from services.jobs.spec import SpecError
     from services.progress import Progress
+    from services.signals import stop_signals
 
-    try:
-        job_id = mgr.resume_from_log(resume) if resume else mgr.create(spec)
-    except (JobConflict, JobNotFound, SpecError) as exc:
-        raise UserError(str(exc)) from None
-    print(f"{label} {job_id}: log {mgr.log_path(job_id)}", file=sys.stderr, flush=True)
-    try:
-        total = mgr.get(job_id)["progress"].get("max_experiments", 1)
-        with Progress(total, "ESC") as bar:
-            while mgr.wait(job_id, 0.2) not in ("done", "failed", "cancelled"):
-                rec = mgr.get(job_id)
-                p = rec["progress"]
-                best = p.get("best_settling_ms")
-                note = f"{rec['state']} {p.get('phase', '')}" + (
-                    f" best {best:.2f} ms" if best is not None else ""
-                )
-                bar.update(p.get("experiments", 0), note)
-    except KeyboardInterrupt:
-        # Leave the job resumable: mark it, stop an embedded node, and go without a cancel.
-        mgr.store.update(job_id, state="interrupted")
-        mgr.connector.close()
-        print(
-            f"settle run: interrupted; resume with --resume {mgr.log_path(job_id).parent}",
-            file=sys.stderr,
-            flush=True,
-        )
-        os._exit(130)
+    job_id = None
+    with stop_signals():
+        try:
+            try:
+                job_id = mgr.resume_from_log(resume) if resume else mgr.create(spec)
+            except AxisBusy as exc:
+                raise UserError(str(exc), code=3) from None
+            except (JobConflict, JobNotFound, SpecError, AxisUnavailable, QueueFull,
+                    EmbeddedAxisError) as exc:  # fmt: skip
+                raise UserError(str(exc)) from None
+            print(f"{label} {job_id}: log {mgr.log_path(job_id)}", file=sys.stderr, flush=True)
+            total = mgr.get(job_id)["progress"].get("max_experiments", 1)
+            with Progress(total, "ESC") as bar:
+                while mgr.wait(job_id, 0.2) not in ("done", "failed", "cancelled"):
+                    rec = mgr.get(job_id)
+                    p = rec["progress"]
+                    best = p.get("best_settling_ms")
+                    note = f"{rec['state']} {p.get('phase', '')}" + (
+                        f" best {best:.2f} ms" if best is not None else ""
+                    )
+                    bar.update(p.get("experiments", 0), note)
+        except KeyboardInterrupt:
+            where = (
+                "" if job_id is None else f"; resume with --resume {mgr.log_path(job_id).parent}"
+            )
+            mgr.close()  # the job ends interrupted, its log closed, an embedded node stopped
+            raise UserError(f"interrupted{where}", code=130) from None
     return job_id, mgr.get(job_id)
 
 
@@ -123,10 +138,15 @@ def _main(args: argparse.Namespace) -> int:
         job_id, rec = run_job(mgr, spec, args.resume)
     finally:
         mgr.close()
+    # with --json, stdout carries exactly one JSON document: the table goes to stderr
+    table_to = sys.stderr if args.json else sys.stdout
     if rec["state"] != "done":
-        print(f"settle run: job {job_id} {rec['state']}: {rec['error']}", file=sys.stderr)
+        message = f"job {job_id} {rec['state']}: {rec['error']}"
+        print(f"settle run: {message}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"error": message, "job_id": job_id, "state": rec["state"]}))
         return 1
-    print(format_table(rec["result"]))
+    print(format_table(rec["result"]), file=table_to)
     if args.json:
         print(json.dumps({"job_id": job_id, "state": rec["state"], **rec["result"]}))
     return 0

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from hal.zenoh_config import check_endpoint
 from services.cli import UserError
+from services.signals import stop_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,7 +33,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--embedded-axis", action="append", default=[], metavar="MACHINE",
         help="start a simulated axis node for MACHINE (e.g. wb-ref) as a subprocess (repeatable)",
     )  # fmt: skip
-    p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="job logs and store")
+    p.add_argument(
+        "--runs-dir",
+        type=Path,
+        default=Path("runs"),
+        help="the data directory: job logs and store; specs' file paths must lie in it",
+    )
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a Host name (besides loopback) that may change state without SETTLE_API_TOKEN",
+    )
+    p.add_argument("--max-live-jobs", type=int, default=16, help="cap on jobs alive at once")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info"])
     p.set_defaults(func=_run)
 
@@ -56,7 +70,7 @@ def _run(args: argparse.Namespace) -> int:
         args.runs_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--runs-dir: {exc.strerror or exc}") from None
-    with contextlib.ExitStack() as stack:
+    with stop_signals(), contextlib.ExitStack() as stack:
         endpoints = list(args.endpoint)
         for machine in machines:
             emb = EmbeddedAxis(machine)
@@ -69,15 +83,23 @@ def _run(args: argparse.Namespace) -> int:
             emb.client = None
             endpoints.append(emb.endpoint)
             print(f"settle serve: embedded axis {machine}/x on {emb.endpoint}", file=sys.stderr)
-        settings = ApiSettings(connect=tuple(endpoints), runs_dir=args.runs_dir)
+        settings = ApiSettings(
+            connect=tuple(endpoints), runs_dir=args.runs_dir,
+            allowed_hosts=tuple(args.allowed_host), max_live_jobs=args.max_live_jobs,
+        )  # fmt: skip
         if args.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
             print(
                 f"settle serve: WARNING bound to {args.host} without SETTLE_API_TOKEN",
                 file=sys.stderr,
             )
         # one worker: each worker would get its own Zenoh session and job registry
-        uvicorn.run(
-            create_app(settings), host=args.host, port=args.port, workers=1,
-            log_level=args.log_level, timeout_graceful_shutdown=5,
-        )  # fmt: skip
+        try:
+            uvicorn.run(
+                create_app(settings), host=args.host, port=args.port, workers=1,
+                log_level=args.log_level, timeout_graceful_shutdown=5,
+            )  # fmt: skip
+        except KeyboardInterrupt:
+            # uvicorn re-raises the SIGINT/SIGTERM it shut down for: a requested, clean stop
+            # (the lifespan interrupted the jobs); the embedded nodes stop on the way out
+            pass
     return 0

@@ -5,24 +5,44 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
+from hal.lease import LeaseReply, LeaseRequest, LeaseTable
 from optimizer.experiment_client import ExperimentClient
-from services.jobs.errors import JobFailed
+from services.jobs.errors import AxisUnavailable, JobFailed
 from services.jobs.spec import AxisSpec
 
-__all__ = ["AxisLink", "HalConnector", "LocalConnector"]
+__all__ = ["AxisLink", "HalConnector", "LocalConnector", "hal_link"]
 
 
 @dataclass
+@dataclass
 class AxisLink:
     """One axis as the runner needs it: the experiment client, how to abort the running
-    experiment (``abort(experiment_id) -> bool``) and how to wait until a lost axis is back
-    (``wait_for(timeout_s) -> bool``); either may be None (an in-process axis is never lost)."""
+    experiment (``abort(experiment_id) -> bool``), how to wait until a lost axis is back
+    (``wait_for(timeout_s) -> bool``; None: an in-process axis is never lost), the axis lease
+    (``lease(LeaseRequest) -> LeaseReply``) and where the axis is (``endpoint``, for messages)."""
 
     client: ExperimentClient
+    lease: Callable[[LeaseRequest], LeaseReply]
     abort: Callable[[str | None], bool] | None = None
     wait_for: Callable[[float], bool] | None = None
+    endpoint: str = "in process"
+
+
+def hal_link(hal: Any, axis: AxisSpec, timeout_s: float, endpoint: str) -> AxisLink:
+    """The link to ``axis`` over the :class:`hal.client.HalClient` ``hal``."""
+    from optimizer.experiment_client import HalAxisClient
+
+    m, a = axis.machine, axis.axis
+    return AxisLink(
+        client=HalAxisClient(hal, m, a, timeout_s=timeout_s),
+        lease=lambda req: hal.lease(m, a, req),
+        abort=lambda eid: hal.abort(m, a, eid),
+        wait_for=lambda t: hal.wait_for_axis(m, a, t),
+        endpoint=endpoint,
+    )
 
 
 class HalConnector:
@@ -33,9 +53,12 @@ class HalConnector:
     stopped by :meth:`close`. ``timeout_s``: per experiment call (s).
     """
 
-    def __init__(self, endpoint: str | None = None, timeout_s: float = 30.0) -> None:
+    def __init__(
+        self, endpoint: str | None = None, timeout_s: float = 30.0, find_timeout_s: float = 10.0
+    ) -> None:
         self.endpoint = endpoint
         self.timeout_s = float(timeout_s)
+        self.find_timeout_s = float(find_timeout_s)
         self._clients: dict[str, Any] = {}
         self._embedded: dict[tuple[str, str], Any] = {}
         self._lock = threading.Lock()
@@ -55,20 +78,22 @@ class HalConnector:
             return emb.endpoint
 
     def link(self, axis: AxisSpec) -> AxisLink:
+        """The link once the axis's node is seen; :class:`AxisUnavailable` naming the endpoint
+        when it is not within ``find_timeout_s`` (an embedded node that exits at start-up
+        raises :class:`services.embedded.EmbeddedAxisError` with its message at once)."""
         from hal.client import HalClient
-        from optimizer.experiment_client import HalAxisClient
 
         endpoint = self.resolve(axis)
         with self._lock:
             hal = self._clients.get(endpoint)
             if hal is None:
                 hal = self._clients[endpoint] = HalClient(endpoint)
-        m, a = axis.machine, axis.axis
-        return AxisLink(
-            client=HalAxisClient(hal, m, a, timeout_s=self.timeout_s),
-            abort=lambda eid: hal.abort(m, a, eid),
-            wait_for=lambda t: hal.wait_for_axis(m, a, t),
-        )
+        if not hal.wait_for_axis(axis.machine, axis.axis, self.find_timeout_s):
+            raise AxisUnavailable(
+                f"axis {axis.machine}/{axis.axis}: no node answers at {endpoint} (no liveliness "
+                f"token within {self.find_timeout_s:g} s)"
+            )
+        return hal_link(hal, axis, self.timeout_s, endpoint)
 
     def close(self) -> None:
         with self._lock:
@@ -85,6 +110,7 @@ class LocalConnector:
 
     def __init__(self, clients: dict[tuple[str, str], Any]) -> None:
         self.clients = clients
+        self._leases: dict[tuple[str, str], LeaseTable] = {}
 
     def link(self, axis: AxisSpec) -> AxisLink:
         try:
@@ -96,7 +122,8 @@ class LocalConnector:
             client.axis.abort()
             return True
 
-        return AxisLink(client=client, abort=abort)
+        table = self._leases.setdefault((axis.machine, axis.axis), LeaseTable())
+        return AxisLink(client=client, lease=table.handle, abort=abort)
 
     def close(self) -> None:
         return None

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-__all__ = ["JobNotFound", "JobConflict", "JobCancelled", "JobFailed"]
+__all__ = [
+    "JobNotFound", "JobConflict", "AxisBusy", "AxisUnavailable", "QueueFull", "JobCancelled",
+    "JobFailed",
+]  # fmt: skip
 
 
 class JobNotFound(LookupError):
@@ -19,3 +22,16 @@ class JobCancelled(Exception):
 
 class JobFailed(Exception):
     """Raised inside a job's thread: the job fails with this message (field: reason)."""
+
+
+class AxisBusy(JobConflict):
+    """Another owner holds the axis lease: ``axis M/A is busy: job <id> since <time>`` (HTTP
+    409, ``settle run`` exit code 3)."""
+
+
+class AxisUnavailable(RuntimeError):
+    """No node serves the axis at the endpoint (HTTP 404 / ``settle run`` exit code 2)."""
+
+
+class QueueFull(RuntimeError):
+    """The manager already runs its maximum number of live jobs (HTTP 429)."""

@@ -8,9 +8,27 @@ import numpy as np
 
 from hal.messages import FrfResult
 from services.jobs.errors import JobFailed
+from services.jobs.spec import JobSpec, SpecError
 from services.mcap_log import read_log
 
-__all__ = ["frf_from_file"]
+__all__ = ["frf_from_file", "confine_frf_file"]
+
+
+def confine_frf_file(spec: JobSpec, data_dir: Path) -> JobSpec:
+    """``spec`` with ``frf.file`` resolved against ``data_dir`` (relative paths are relative to
+    it); :class:`SpecError` on ``frf.file`` when the resolved path (symlinks followed) lies
+    outside it. The message does not say whether such a file exists: a service must not let
+    its callers probe its file system."""
+    if spec.frf.file is None:
+        return spec
+    root = Path(data_dir).resolve()
+    path = (root / spec.frf.file).resolve()
+    if not path.is_relative_to(root) or path == root:
+        raise SpecError(
+            [("frf.file", "must name a file inside the service's data directory (a path "
+              "relative to it)")]
+        )  # fmt: skip
+    return spec.model_copy(update={"frf": spec.frf.model_copy(update={"file": str(path)})})
 
 
 def frf_from_file(path: str, experiment_id: str) -> FrfResult:

@@ -1,4 +1,5 @@
-"""The job manager: creates, runs and controls jobs; each executes a :class:`~services.jobs.spec.JobSpec` against one axis.
+"""The job manager: creates, runs and controls jobs; each executes a
+:class:`~services.jobs.spec.JobSpec` against one axis.
 
 Pipeline of one job, every step logged to ``runs/<job_id>/job.mcap``
 (:class:`services.mcap_log.JobLog`): spec → FRF (measured, or read from a file) → moving mass
@@ -8,13 +9,14 @@ checks) → baselines (FBA, LS: FRF only, one validation experiment each) → ca
 controller → result.
 
 ``controller.family = "higs"`` (seed 001): the searched family is
-:func:`~optimizer.studies.higs_comparison.higs_family` (by default with the parallel lag, in loop-shape
-coordinates), the tuner's feasibility check the robust FRF circle certificate
+:func:`~optimizer.studies.higs_comparison.higs_family` (by default with the parallel lag, in
+loop-shape coordinates), the tuner's feasibility check the robust FRF circle certificate
 (:func:`~optimizer.feasibility.checkers.higs_checker` with the spec's ``plant_uncertainty``;
 every candidate's verdict — certified / uncertified / rejected, and why — goes to the
 feasibility channel, ``details = {"certificate": status}``), the baselines are FBA-linear and
-FBA-HIGS (:func:`~optimizer.studies.higs_comparison.fba_baselines`; FBA-HIGS runs only if it passes the
-same certificate), and the controllers are named ``ESC-HIGS``, ``FBA-linear``, ``FBA-HIGS``.
+FBA-HIGS (:func:`~optimizer.studies.higs_comparison.fba_baselines`; FBA-HIGS runs only if it
+passes the same certificate), and the controllers are named ``ESC-HIGS``, ``FBA-linear``,
+``FBA-HIGS``.
 
 Public API (used by ``settle run``, ``settle demo`` and the REST service)::
 
@@ -23,7 +25,8 @@ Public API (used by ``settle run``, ``settle demo`` and the REST service)::
     mgr.get(job_id) -> dict            # id, state, spec, progress, result, error, log_path, ...
     mgr.list() -> list[dict]           # every job in the store (this process's and earlier ones)
     mgr.pause(job_id); mgr.resume(job_id); mgr.cancel(job_id)
-    mgr.subscribe(job_id) -> queue.Queue[dict]   # events from now on; unsubscribe(job_id, q)
+    mgr.subscribe(job_id) -> Subscription        # events from now on (bounded, coalescing);
+                                                 # unsubscribe(job_id, sub)
     mgr.add_listener(callback)         # callback(event) for every job (called on the job thread)
     mgr.experiments(job_id) -> list[dict]        # summaries of the logged experiments
     mgr.trace(job_id, experiment_id) -> dict     # one experiment's traces (lists of floats)
@@ -36,12 +39,24 @@ Errors: :class:`JobNotFound` (unknown job or experiment id → 404), :class:`Job
 (state conflict, e.g. resuming a finished job → 409), :class:`services.jobs.spec.SpecError`
 (invalid spec → 422).
 
-States: ``queued`` (waiting for its axis: one job per ``(machine, axis)`` at a time), ``running``,
+Axis ownership: :meth:`create` (and the resumes) take the axis's lease at its node
+(:mod:`hal.lease`) before the job exists, so a second owner anywhere — another process, another
+host — gets :class:`AxisBusy` ``axis M/A is busy: job <id> since <time>`` at once; the job's
+thread renews the lease every third of ``lease_ttl_s`` and releases it when the job ends. A
+crashed owner stops renewing and the axis is free after ``lease_ttl_s``. ``max_live_jobs`` caps
+the jobs alive in this process (:class:`QueueFull`).
+
+Stopping the process: :meth:`close` (SIGTERM / SIGINT of ``settle serve`` and ``settle run``)
+*interrupts* live jobs: the log is shut first (nothing more is written but the ``interrupted``
+event), the experiment in flight is aborted at the axis — the node does not cache an aborted
+result, so a resume runs it again — and the job ends ``interrupted``, resumable.
+
+States: ``queued`` (created, its thread not yet started), ``running``,
 ``paused`` (between two experiments), ``waiting_for_axis`` (the axis went away: AxisLost /
 AxisNotFound / AxisTimeout; the same request is retried when it is back, for at most
 ``spec.axis.lost_timeout_s`` s, then ``failed`` with the reason), ``done``, ``failed``,
-``cancelled`` (cancel aborts the running experiment on the axis), ``interrupted`` (found live in
-the store at startup: its process died; resumable).
+``cancelled`` (cancel aborts the running experiment on the axis), ``interrupted`` (stopped by
+:meth:`close`, or found live in the store at startup: its process died; resumable).
 
 Event (dict): ``{"job_id", "seq", "time", "kind", "data"}``; kinds ``state`` (data: state,
 error), ``phase``, ``frf``, ``baseline``, ``experiment`` (index, experiment_id, status,
@@ -62,7 +77,6 @@ after the last flushed experiment before a crash may appear twice).
 
 from __future__ import annotations
 
-import queue
 import secrets
 import threading
 import time
@@ -70,11 +84,21 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hal.lease import DEFAULT_TTL_S, LeaseRequest, busy_message
 from services.jobs.connectors import AxisLink, HalConnector, LocalConnector
-from services.jobs.errors import JobCancelled, JobConflict, JobFailed, JobNotFound
+from services.jobs.errors import (
+    AxisBusy,
+    AxisUnavailable,
+    JobCancelled,
+    JobConflict,
+    JobFailed,
+    JobNotFound,
+    QueueFull,
+)
 from services.jobs.runner import JobRun
-from services.jobs.spec import AxisSpec, JobSpec, parse_spec
+from services.jobs.spec import JobSpec, parse_spec
 from services.jobs.store import JobStore, json_safe
+from services.jobs.subscription import Subscription
 from services.mcap_log import JobLog, LogContents, read_log
 
 __all__ = ["JobManager", "FINAL_STATES", "RESUMABLE_STATES", "new_job_id"]
@@ -106,11 +130,45 @@ class _Job:
         self.cond = threading.Condition()
         self.pause_requested = False
         self.cancel_requested = False
+        self.interrupt_requested = False
+        self.lease_lost: str | None = None
+        self.log: _GatedLog | None = None
         self.running_experiment: str | None = None
         self.link: AxisLink | None = None
         self.thread: threading.Thread | None = None
         self.seq = 0
-        self.subscribers: list[queue.Queue] = []
+        self.subscribers: list[Subscription] = []
+
+
+class _GatedLog:
+    """The job's log as the pipeline sees it: after :meth:`shut` every ``write_*`` is dropped,
+    so an experiment aborted by an interrupt is not logged as if it had run (a resume must run
+    it again). A write in progress finishes before :meth:`shut` returns."""
+
+    def __init__(self, log: JobLog) -> None:
+        self._log = log
+        self._open = True
+        self._gate = threading.Lock()
+
+    def shut(self) -> None:
+        with self._gate:
+            self._open = False
+
+    def size(self, path: Path) -> int | None:
+        """``path``'s size now, between two writes."""
+        with self._gate:
+            return path.stat().st_size if path.exists() else None
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._log, name)
+        if not (name.startswith("write_") and callable(attr)):
+            return attr
+
+        def gated(*args: Any, **kwargs: Any) -> Any:
+            with self._gate:
+                return attr(*args, **kwargs) if self._open else None
+
+        return gated
 
 
 class JobManager:
@@ -122,14 +180,18 @@ class JobManager:
         connector: HalConnector | LocalConnector | None = None,
         store: JobStore | None = None,
         progress_every_s: float = 0.5,
+        lease_ttl_s: float = DEFAULT_TTL_S,
+        max_live_jobs: int = 16,
     ) -> None:
         self.runs_dir = Path(runs_dir)
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.store = store or JobStore(self.runs_dir / "jobs.sqlite")
         self.connector = connector or HalConnector()
         self.progress_every_s = float(progress_every_s)
+        self.lease_ttl_s = float(lease_ttl_s)
+        self.max_live_jobs = int(max_live_jobs)
+        self._closed = False
         self._jobs: dict[str, _Job] = {}
-        self._axis_locks: dict[tuple[str, str], threading.Lock] = {}
         self._listeners: list[Callable[[dict], None]] = []
         self._lock = threading.Lock()
         self._read: tuple[Path, tuple[int, int], LogContents] | None = None
@@ -150,15 +212,21 @@ class JobManager:
 
     # ------------------------------------------------------------------ public API
     def create(self, spec: JobSpec | dict, job_id: str | None = None) -> str:
-        """Start a job (its thread waits in ``queued`` while the axis is busy); its id."""
+        """Take the axis and start a job; its id. Raises :class:`AxisBusy` (another owner holds
+        the axis), :class:`AxisUnavailable` (no node), :class:`QueueFull`."""
         if not isinstance(spec, JobSpec):
             spec = parse_spec(spec)
         job_id = job_id or new_job_id(spec.axis.machine)
         log_path = self.runs_dir / job_id / "job.mcap"
         if log_path.exists():
             raise JobConflict(f"id: {job_id!r} already has a log at {log_path}")
-        self.store.add(job_id, spec.model_dump(mode="json"), str(log_path))
         job = _Job(job_id, spec, log_path)
+        self._take_axis(job)
+        try:
+            self.store.add(job_id, spec.model_dump(mode="json"), str(log_path))
+        except BaseException:
+            self._release_axis(job)
+            raise
         self._start(job, resume=False)
         return job_id
 
@@ -206,7 +274,9 @@ class JobManager:
         if not Path(rec.log_path).exists():
             raise JobConflict(f"log: {rec.log_path} is missing; cannot resume {job_id!r}")
         spec = parse_spec(read_log(rec.log_path).spec or rec.spec)
-        self._start(_Job(job_id, spec, Path(rec.log_path)), resume=True)
+        job = _Job(job_id, spec, Path(rec.log_path))
+        self._take_axis(job)
+        self._start(job, resume=True)
 
     def cancel(self, job_id: str) -> None:
         """Stop the job; a running experiment is aborted on the axis."""
@@ -217,21 +287,26 @@ class JobManager:
             job.cancel_requested = True
             eid, link = job.running_experiment, job.link
             job.cond.notify_all()
+        self._abort_at_axis(eid, link)
+
+    @staticmethod
+    def _abort_at_axis(eid: str | None, link: AxisLink | None) -> None:
         if eid is not None and link is not None and link.abort is not None:
             try:
                 link.abort(eid)
-            except Exception:  # the axis may be gone; cancel still wins at the next checkpoint
+            except Exception:  # the axis may be gone; the stop still wins at the next checkpoint
                 pass
 
-    def subscribe(self, job_id: str) -> queue.Queue:
-        """A queue receiving this job's events from now on (thread-safe)."""
+    def subscribe(self, job_id: str, on_ready: Callable[[], None] | None = None) -> Subscription:
+        """This job's events from now on, bounded and coalescing, so a slow reader costs the
+        job nothing (:mod:`services.jobs.subscription`); ``on_ready`` as there."""
         job = self._live(job_id)
-        q: queue.Queue = queue.Queue()
+        q = Subscription(on_ready=on_ready)
         with job.cond:
             job.subscribers.append(q)
         return q
 
-    def unsubscribe(self, job_id: str, q: queue.Queue) -> None:
+    def unsubscribe(self, job_id: str, q: Subscription) -> None:
         job = self._jobs.get(job_id)
         if job is not None:
             with job.cond:
@@ -247,6 +322,17 @@ class JobManager:
         if rec is None:
             raise JobNotFound(f"job_id: no job {job_id!r}")
         return Path(rec.log_path)
+
+    def log_snapshot(self, job_id: str) -> tuple[Path, int | None]:
+        """The log's path and a size to read it up to (None: no log yet). For a live job the
+        size is taken between two writes of its log, so the prefix holds no half-written
+        record the writer has not finished."""
+        path = self.log_path(job_id)
+        job = self._jobs.get(job_id)
+        gate = None if job is None or job.log is None else job.log
+        if gate is not None:
+            return path, gate.size(path)
+        return path, path.stat().st_size if path.exists() else None
 
     def experiments(self, job_id: str) -> list[dict[str, Any]]:
         """The logged experiments: index, id, status, reason, metrics, theta (no traces)."""
@@ -312,24 +398,40 @@ class JobManager:
         spec = parse_spec(contents.spec)
         job_id = contents.job_id
         rec = self.store.get(job_id)
+        if rec is not None and rec.state not in RESUMABLE_STATES:
+            raise JobConflict(f"state: job {job_id!r} is {rec.state}")
+        job = _Job(job_id, spec, log)
+        self._take_axis(job)
         if rec is None:
             self.store.add(job_id, spec.model_dump(mode="json"), str(log), state="interrupted")
-        elif rec.state not in RESUMABLE_STATES:
-            raise JobConflict(f"state: job {job_id!r} is {rec.state}")
-        self._start(_Job(job_id, spec, log), resume=True)
+        self._start(job, resume=True)
         return job_id
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """Cancel live jobs, wait for their threads, close the connector and the store."""
-        for job in list(self._jobs.values()):
-            if job.thread is not None and job.thread.is_alive():
-                try:
-                    self.cancel(job.id)
-                except JobConflict:
-                    pass
-                job.thread.join(timeout_s)
+        """Interrupt live jobs (resumable; see the module docstring), wait for their threads,
+        close the connector (stopping embedded nodes) and the store. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        live = [
+            j for j in list(self._jobs.values()) if j.thread is not None and j.thread.is_alive()
+        ]
+        for job in live:
+            self._interrupt(job)
+        deadline = time.monotonic() + timeout_s
+        for job in live:
+            job.thread.join(max(deadline - time.monotonic(), 0.1))
         self.connector.close()
         self.store.close()
+
+    def _interrupt(self, job: _Job) -> None:
+        with job.cond:
+            job.interrupt_requested = job.cancel_requested = True
+            eid, link, log = job.running_experiment, job.link, job.log
+            job.cond.notify_all()
+        if log is not None:
+            log.shut()
+        self._abort_at_axis(eid, link)
 
     # ------------------------------------------------------------------ internals
     def _live(self, job_id: str) -> _Job:
@@ -340,11 +442,61 @@ class JobManager:
             raise JobConflict(f"state: job {job_id!r} is not running in this process")
         return job
 
-    def _start(self, job: _Job, resume: bool) -> None:
+    def _take_axis(self, job: _Job) -> None:
+        """Link to the job's axis and acquire its lease for ``job.id``; or raise."""
+        from hal.client import HalError
+
         with self._lock:
             old = self._jobs.get(job.id)
             if old is not None and old.thread is not None and old.thread.is_alive():
                 raise JobConflict(f"state: job {job.id!r} is already running")
+        axis = job.spec.axis
+        link = self.connector.link(axis)
+        try:
+            reply = link.lease(LeaseRequest(op="acquire", owner=job.id, ttl_s=self.lease_ttl_s))
+        except HalError as exc:
+            where = f"axis {axis.machine}/{axis.axis} at {link.endpoint}"
+            raise AxisUnavailable(f"{where}: {exc}") from None
+        if not reply.granted:
+            raise AxisBusy(busy_message(axis.machine, axis.axis, reply))
+        job.link = link
+        with self._lock:
+            live = sum(1 for j in self._jobs.values() if j.thread and j.thread.is_alive())
+        if live >= self.max_live_jobs:
+            self._release_axis(job)
+            raise QueueFull(f"jobs: {live} jobs are live, the limit is {self.max_live_jobs}")
+
+    def _release_axis(self, job: _Job) -> None:
+        if job.link is None:
+            return
+        try:
+            job.link.lease(LeaseRequest(op="release", owner=job.id))
+        except Exception:  # the node is gone: its lease went with it, or lapses
+            pass
+
+    def _hold_axis(self, job: _Job, done: threading.Event) -> None:
+        """Renew the job's lease until ``done``; a lease taken by another owner meanwhile (ours
+        lapsed: this process or its link was frozen) stops the job."""
+        from hal.client import HalError
+
+        axis = job.spec.axis
+        req = LeaseRequest(op="acquire", owner=job.id, ttl_s=self.lease_ttl_s)
+        while not done.wait(self.lease_ttl_s / 3):
+            try:
+                reply = job.link.lease(req)
+            except HalError:  # the node is away: the pipeline waits for it; renew when back
+                continue
+            if not reply.granted:
+                with job.cond:
+                    job.lease_lost = "lease lost: " + busy_message(axis.machine, axis.axis, reply)
+                    job.cancel_requested = True
+                    eid = job.running_experiment
+                    job.cond.notify_all()
+                self._abort_at_axis(eid, job.link)
+                return
+
+    def _start(self, job: _Job, resume: bool) -> None:
+        with self._lock:
             self._jobs[job.id] = job
         job.thread = threading.Thread(
             target=self._run, args=(job, resume), name=f"job-{job.id}", daemon=True
@@ -370,6 +522,8 @@ class JobManager:
         with job.cond:
             if job.state == state and error is None:
                 return
+            if job.state == "waiting_for_axis" and state == "running" and error is None:
+                error = ""  # the axis is back: its "lost" message is history (it is in the log)
             job.state = state
             if error is not None:
                 job.error = error
@@ -378,56 +532,72 @@ class JobManager:
         self.store.update(job.id, state=state, error=error, progress=progress)
         self.emit(job, "state", {"state": state, "error": job.error})
 
-    def _axis_lock(self, axis: AxisSpec) -> threading.Lock:
-        with self._lock:
-            return self._axis_locks.setdefault((axis.machine, axis.axis), threading.Lock())
-
     def _run(self, job: _Job, resume: bool) -> None:
-        lock = self._axis_lock(job.spec.axis)
+        done = threading.Event()
+        holder = threading.Thread(
+            target=self._hold_axis, args=(job, done), name=f"lease-{job.id}", daemon=True
+        )
+        holder.start()
+        try:
+            state, error = self._execute(job, resume)
+        finally:
+            done.set()
+            holder.join()
+            self._release_axis(job)
+        # final only once the axis is free: whoever waits for it may take the axis at once
+        self.set_state(job, state, error)
+
+    def _execute(self, job: _Job, resume: bool) -> tuple[str, str | None]:
+        """The pipeline with its log; the final state and error (the log closed)."""
         log: JobLog | None = None
         try:
-            self.set_state(job, "queued")
-            while not lock.acquire(timeout=0.2):
-                if job.cancel_requested:
-                    raise JobCancelled()
-            try:
-                self.set_state(job, "running")
-                if resume:
-                    log = JobLog.resume(job.log_path)
-                    cache: dict[str, Any] = {
-                        x.result.experiment_id: x.result for x in log.previous.frfs
-                    }
-                    cache.update(
-                        {x.request.experiment_id: (x.request, x.result)
-                         for x in log.previous.experiments}
-                    )  # fmt: skip
-                    log.write_event("resumed", f"{len(cache)} logged experiments to replay")
-                else:
-                    job.log_path.parent.mkdir(parents=True, exist_ok=True)
-                    log = JobLog(job.log_path, job.id)
-                    log.write_spec(job.spec)
-                    cache = {}
-                job.link = self.connector.link(job.spec.axis)
-                result = JobRun(self, job, job.link, log, cache).run()
-                log.write_result(result)
-                log.close()
-                with job.cond:
-                    job.result = result
-                self.store.update(job.id, result=result)
-                self.emit(job, "result", result)
-                self.set_state(job, "done")
-            finally:
-                lock.release()
+            self.set_state(job, "running")
+            if resume:
+                log = JobLog.resume(job.log_path)
+                cache: dict[str, Any] = {
+                    x.result.experiment_id: x.result for x in log.previous.frfs
+                }
+                cache.update(
+                    {x.request.experiment_id: (x.request, x.result)
+                     for x in log.previous.experiments}
+                )  # fmt: skip
+                log.write_event("resumed", f"{len(cache)} logged experiments to replay")
+            else:
+                job.log_path.parent.mkdir(parents=True, exist_ok=True)
+                log = JobLog(job.log_path, job.id)
+                log.write_spec(job.spec)
+                cache = {}
+            gated = _GatedLog(log)
+            with job.cond:
+                job.log = gated
+                stopping = job.interrupt_requested
+            if stopping:  # close() came while the log was opening
+                gated.shut()
+                raise JobCancelled()
+            result = JobRun(self, job, job.link, gated, cache).run()
+            log.write_result(result)
+            log.close()
+            with job.cond:
+                job.result = result
+            self.store.update(job.id, result=result)
+            self.emit(job, "result", result)
+            return "done", None
         except JobCancelled:
+            if job.interrupt_requested:
+                self._close_log(log, "interrupted", "the process is stopping; resumable")
+                return "interrupted", None
+            if job.lease_lost is not None:
+                self._close_log(log, "failed", job.lease_lost)
+                return "failed", job.lease_lost
             self._close_log(log, "cancelled", "cancelled by request")
-            self.set_state(job, "cancelled")
+            return "cancelled", None
         except JobFailed as exc:
             self._close_log(log, "failed", str(exc))
-            self.set_state(job, "failed", str(exc))
+            return "failed", str(exc)
         except Exception as exc:  # a bug or an unexpected axis answer: the job fails, with why
             reason = f"{type(exc).__name__}: {exc}"
             self._close_log(log, "failed", reason)
-            self.set_state(job, "failed", reason)
+            return "failed", reason
 
     @staticmethod
     def _close_log(log: JobLog | None, kind: str, message: str) -> None:

@@ -31,9 +31,16 @@ import json
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    model_validator,
+)
 
 from hal.zenoh_config import check_endpoint
 from optimizer.families.higs_tuning import HIGS_TUNING_BOUND_RATIO
@@ -56,6 +63,26 @@ __all__ = [
 ]
 
 
+# the longest experiment a task may ask for (s): 2 moves x repetitions x (move + dwell); longer
+# ones only fill memory (a 1e6 s dwell at 10 kHz is 10^10 samples) and trip the axis anyway
+MAX_EXPERIMENT_S = 60.0
+
+
+def at_most(limit: float, unit: str) -> AfterValidator:
+    """An upper bound whose message names the unit: ``at most 10 s, got 1e+06``."""
+
+    def check(value: Any) -> Any:
+        if value is not None and value > limit:
+            raise ValueError(f"at most {limit:g} {unit}, got {value:g}")
+        return value
+
+    return AfterValidator(check)
+
+
+Seconds = Annotated[float, at_most(3600.0, "s")]
+Hz = Annotated[float, at_most(100_000.0, "Hz")]
+
+
 class _Strict(BaseModel):
     # A misspelt key must be an error, not a silently ignored default.
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -65,10 +92,12 @@ class AxisSpec(_Strict):
     """Which axis: ``machine`` id, ``axis`` name, and the Zenoh ``endpoint`` of its node (or
     ``"embedded"``: start a simulated ``machine`` node on loopback for this job)."""
 
-    machine: str = Field(default="wb-ref", min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
-    axis: str = Field(default="x", min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
-    endpoint: str = Field(default="embedded", min_length=1)
-    lost_timeout_s: float = Field(default=30.0, gt=0, allow_inf_nan=False)
+    machine: str = Field(
+        default="wb-ref", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$"
+    )
+    axis: str = Field(default="x", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    endpoint: str = Field(default="embedded", min_length=1, max_length=256)
+    lost_timeout_s: Seconds = Field(default=30.0, gt=0, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _endpoint(self) -> AxisSpec:
@@ -157,21 +186,36 @@ class TaskSpec(_Strict):
     ``e_b`` later. Every final controller is validated once with ``validation_dwell_s``."""
 
     kind: Literal["forward_back"] = "forward_back"
-    distance_m: float = Field(default=2e-3, gt=0, allow_inf_nan=False)
-    move_time_s: float = Field(default=0.010, gt=0, allow_inf_nan=False)
-    dwell_s: float = Field(default=0.1, gt=0, allow_inf_nan=False)
-    validation_dwell_s: float = Field(default=0.2, gt=0, allow_inf_nan=False)
-    repetitions: int = Field(default=1, ge=1, le=100)
-    e_b_m: float = Field(default=1e-6, gt=0, allow_inf_nan=False)
+    distance_m: Annotated[float, at_most(0.5, "m")] = Field(default=2e-3, gt=0, allow_inf_nan=False)
+    move_time_s: Annotated[float, at_most(10.0, "s")] = Field(
+        default=0.010, gt=0, allow_inf_nan=False
+    )
+    dwell_s: Annotated[float, at_most(10.0, "s")] = Field(default=0.1, gt=0, allow_inf_nan=False)
+    validation_dwell_s: Annotated[float, at_most(10.0, "s")] = Field(
+        default=0.2, gt=0, allow_inf_nan=False
+    )
+    repetitions: Annotated[int, at_most(100, "repetitions")] = Field(default=1, ge=1)
+    e_b_m: Annotated[float, at_most(1e-2, "m")] = Field(default=1e-6, gt=0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _length(self) -> TaskSpec:
+        dwell = max(self.dwell_s, self.validation_dwell_s)
+        t = 2 * self.repetitions * (self.move_time_s + dwell)
+        if t > MAX_EXPERIMENT_S:
+            raise ValueError(
+                f"repetitions: an experiment (2 moves x repetitions x (move_time_s + dwell)) "
+                f"would last {t:g} s, at most {MAX_EXPERIMENT_S:g} s"
+            )
+        return self
 
 
 class TauSpec(_Strict):
     """Bisection interval of the settling time ``tau`` (samples after the end of motion);
     ``hi = None`` = the last sample of the dwell."""
 
-    lo: int = Field(default=0, ge=0)
-    hi: int | None = Field(default=None, ge=1)
-    tol: int = Field(default=1, ge=1)
+    lo: Annotated[int, at_most(1_000_000, "samples")] = Field(default=0, ge=0)
+    hi: Annotated[int | None, at_most(1_000_000, "samples")] = Field(default=None, ge=1)
+    tol: Annotated[int, at_most(100_000, "samples")] = Field(default=1, ge=1)
 
     @model_validator(mode="after")
     def _order(self) -> TauSpec:
@@ -183,9 +227,13 @@ class TauSpec(_Strict):
 class BudgetSpec(_Strict):
     """Experiments in total and per ``tau``; wall time (s) of the tuner (None = unlimited)."""
 
-    max_experiments: int = Field(default=300, ge=1, le=1_000_000)
-    max_experiments_per_tau: int = Field(default=150, ge=1, le=1_000_000)
-    max_wall_s: float | None = Field(default=None, gt=0, allow_inf_nan=False)
+    max_experiments: Annotated[int, at_most(1_000_000, "experiments")] = Field(default=300, ge=1)
+    max_experiments_per_tau: Annotated[int, at_most(1_000_000, "experiments")] = Field(
+        default=150, ge=1
+    )
+    max_wall_s: Annotated[float | None, at_most(7 * 86400.0, "s")] = Field(
+        default=None, gt=0, allow_inf_nan=False
+    )
 
 
 class GainLimit(_Strict):
@@ -206,17 +254,25 @@ class FeasibilitySettings(_Strict):
     """FRF checks before any experiment: modulus margin (dB, ``max |S|``) and open-loop gain
     limits."""
 
-    modulus_margin_db: float = Field(default=6.02, gt=0, le=40, allow_inf_nan=False)
-    gain_limits: list[GainLimit] = Field(default_factory=list)
+    modulus_margin_db: Annotated[float, at_most(40.0, "dB")] = Field(
+        default=6.02, gt=0, allow_inf_nan=False
+    )
+    gain_limits: list[GainLimit] = Field(default_factory=list, max_length=64)
 
 
 class LimitsSpec(_Strict):
     """Trip limits of every tuning and validation experiment: ``|e|`` (m), ``|u|`` command (N),
     experiment length (s). The node clips them to the axis's hard limits."""
 
-    max_abs_e_m: float = Field(default=1e-3, gt=0, allow_inf_nan=False)
-    max_abs_u_n: float = Field(default=300.0, gt=0, allow_inf_nan=False)
-    max_duration_s: float = Field(default=60.0, gt=0, allow_inf_nan=False)
+    max_abs_e_m: Annotated[float, at_most(0.1, "m")] = Field(
+        default=1e-3, gt=0, allow_inf_nan=False
+    )
+    max_abs_u_n: Annotated[float, at_most(10_000.0, "N")] = Field(
+        default=300.0, gt=0, allow_inf_nan=False
+    )
+    max_duration_s: Annotated[float, at_most(600.0, "s")] = Field(
+        default=60.0, gt=0, allow_inf_nan=False
+    )
 
 
 class FrfSpec(_Strict):
@@ -224,14 +280,16 @@ class FrfSpec(_Strict):
     identification PID at ``id_crossover_hz`` for a ``id_mass_guess_kg`` mass) or read it from
     ``file`` (a job log ``.mcap`` or an ``.npz`` with ``frequencies_hz``, ``response``)."""
 
-    file: str | None = None
-    f_min_hz: float = Field(default=10.0, gt=0, allow_inf_nan=False)
-    f_max_hz: float = Field(default=4000.0, gt=0, allow_inf_nan=False)
-    lines: int = Field(default=300, ge=10, le=100_000)
-    rms_n: float = Field(default=40.0, gt=0, allow_inf_nan=False)
-    id_crossover_hz: float = Field(default=100.0, gt=0, allow_inf_nan=False)
-    id_mass_guess_kg: float = Field(default=1.5, gt=0, allow_inf_nan=False)
-    mass_band_hz: tuple[float, float] = (40.0, 200.0)
+    file: str | None = Field(default=None, min_length=1, max_length=1024)
+    f_min_hz: Hz = Field(default=10.0, gt=0, allow_inf_nan=False)
+    f_max_hz: Hz = Field(default=4000.0, gt=0, allow_inf_nan=False)
+    lines: Annotated[int, at_most(100_000, "lines")] = Field(default=300, ge=10)
+    rms_n: Annotated[float, at_most(1000.0, "N")] = Field(default=40.0, gt=0, allow_inf_nan=False)
+    id_crossover_hz: Hz = Field(default=100.0, gt=0, allow_inf_nan=False)
+    id_mass_guess_kg: Annotated[float, at_most(10_000.0, "kg")] = Field(
+        default=1.5, gt=0, allow_inf_nan=False
+    )
+    mass_band_hz: tuple[Hz, Hz] = (40.0, 200.0)
 
     @model_validator(mode="after")
     def _band(self) -> FrfSpec:
