@@ -17,7 +17,6 @@ __all__ = ["AxisLink", "HalConnector", "LocalConnector", "hal_link"]
 
 
 @dataclass
-@dataclass
 class AxisLink:
     """One axis as the runner needs it: the experiment client, how to abort the running
     experiment (``abort(experiment_id) -> bool``), how to wait until a lost axis is back
