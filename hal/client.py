@@ -96,6 +96,8 @@ class HalClient:
         shm: bool = False,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
+        # named in every "not found" / "went away" message: which node the caller meant
+        self.where = ", ".join(endpoints) or "(no endpoint: listening only)"
         self.session = zenoh.open(session_config(listen, endpoints, lease_ms, shm))
         self._alive: set[AxisId] = set()
         self._cond = threading.Condition()
@@ -182,7 +184,9 @@ class HalClient:
         inbox: queue.SimpleQueue = queue.SimpleQueue()
         with self._cond:
             if ident not in self._alive:
-                raise AxisNotFound(f"{machine}/{axis}: no node is up (no liveliness token)")
+                raise AxisNotFound(
+                    f"{machine}/{axis} at {self.where}: no node is up (no liveliness token)"
+                )
             self._pending.setdefault(ident, set()).add(inbox)
         try:
             handler = zenoh.handlers.Callback(inbox.put, lambda: inbox.put(_DONE))
@@ -196,11 +200,15 @@ class HalClient:
                 except queue.Empty:
                     raise AxisTimeout(f"{key}: no answer within {timeout:.3g} s") from None
                 if item is _LOST:
-                    raise AxisLost(f"{machine}/{axis}: node went away during {leaf}")
+                    raise AxisLost(
+                        f"{machine}/{axis} at {self.where}: node went away during {leaf}"
+                    )
                 if item is _DONE:
                     # a lost link ends the query and deletes the token, in either order
                     if self._lost_soon(ident, inbox):
-                        raise AxisLost(f"{machine}/{axis}: node went away during {leaf}")
+                        raise AxisLost(
+                            f"{machine}/{axis} at {self.where}: node went away during {leaf}"
+                        )
                     raise AxisNotFound(f"{key}: no queryable answered")
                 return self._reply_bytes(key, item, timeout)
         finally:
@@ -280,7 +288,9 @@ class HalClient:
 
     def _await(self, machine: str, axis: str, timeout: float) -> None:
         if not self.wait_for_axis(machine, axis, min(timeout, 5.0)):
-            raise AxisNotFound(f"{machine}/{axis}: no node is up (no liveliness token)")
+            raise AxisNotFound(
+                f"{machine}/{axis} at {self.where}: no node is up (no liveliness token)"
+            )
 
     def _call(
         self, machine, axis, leaf, req, result_type: type[M], timeout, retries, raise_on_trip

@@ -10,6 +10,7 @@ experiments as for an uninterrupted run, and the result is that run's.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import httpx
@@ -83,12 +84,21 @@ def frf_npz(tmp_path_factory) -> str:
     return str(path)
 
 
+def _in_data_dir(frf_npz: str, runs: Path) -> str:
+    """The FRF file copied into the service's data directory (the only place a spec's paths
+    may point into); its path relative to it."""
+    runs.mkdir(parents=True, exist_ok=True)
+    shutil.copy(frf_npz, runs / "frf.npz")
+    return "frf.npz"
+
+
 def test_node_killed_mid_job_then_back_on_the_same_port(frf_npz, tmp_path):
     n = 20
     node = EmbeddedAxis(MACHINE, pace=PACE).start()
+    frf = _in_data_dir(frf_npz, tmp_path / "runs")
     svc = Service(node.endpoint, tmp_path / "runs").wait_ready()
     try:
-        r = svc.http.post("/jobs", json=_spec(n, frf_npz, lost_timeout_s=60.0))
+        r = svc.http.post("/jobs", json=_spec(n, frf, lost_timeout_s=60.0))
         assert r.status_code == 201, r.text
         job_id = r.json()["id"]
         until(lambda: svc.job(job_id)["progress"]["executed"] >= 3, 60, "3 experiments")
@@ -98,10 +108,12 @@ def test_node_killed_mid_job_then_back_on_the_same_port(frf_npz, tmp_path):
             "waiting_for_axis",
         )  # fmt: skip
         assert job["state"] == "waiting_for_axis" and job["result"] is None
+        assert node.endpoint in job["error"]  # the error names where the axis was
         node.stop()
         node = EmbeddedAxis(MACHINE, port=node.port, pace=PACE).start()
         job = until(lambda: (j := svc.job(job_id))["state"] == "done" and j, 60, "done", 0.2)
         assert job["result"]["tuner"]["experiments"] == n, job
+        assert job["error"] == ""  # recovered: the "went away" message is history (in the log)
         log = read_log(tmp_path / "runs" / job_id / "job.mcap")
         ids = [x.request.experiment_id for x in log.experiments]
         assert log.complete and len(ids) == len(set(ids)) == job["experiments"]
@@ -125,6 +137,7 @@ def test_service_killed_mid_job_then_resumed_matches_an_uninterrupted_run(frf_np
         mgr.close()
 
     runs = tmp_path / "runs"
+    spec = _spec(n, _in_data_dir(frf_npz, runs))
     with EmbeddedAxis(MACHINE, pace=PACE) as node:
         svc = Service(node.endpoint, runs).wait_ready()
         try:

@@ -10,7 +10,7 @@ const DEFAULT_SPEC = {
   baselines: ["fba"],
 };
 // the runner's event kinds, sent as named SSE events (EventSource's onmessage sees none of them)
-const EVENT_KINDS = ["snapshot", "state", "phase", "frf", "baseline", "experiment", "iteration", "tau_step", "result"];
+const EVENT_KINDS = ["snapshot", "state", "phase", "frf", "baseline", "experiment", "iteration", "tau_step", "result", "dropped"];
 let currentJob = null;
 let stream = null;
 
@@ -82,14 +82,18 @@ function logEvent(text) {
 function follow(jobId) {
   if (stream) stream.close();
   const url = `/jobs/${encodeURIComponent(jobId)}/events`;
+  // a reader that is behind gets progress events coalesced (data.coalesced of them in one):
+  // refresh the experiment list every ten experiments by index, not on index % 10
+  let listed = -1;
   const onData = (data) => {
     const ev = JSON.parse(data);
     const d = ev.data || ev;
-    const what = ev.kind === "experiment" ? `#${d.index} ${d.status} t_s ${d.settling_ms == null ? "—" : d.settling_ms.toFixed(2) + " ms"}`
+    const more = d.coalesced > 1 ? ` (+${d.coalesced - 1} more)` : "";
+    const what = ev.kind === "experiment" ? `#${d.index} ${d.status} t_s ${d.settling_ms == null ? "—" : d.settling_ms.toFixed(2) + " ms"}${more}`
       : ev.kind === "phase" ? d.phase : ev.kind === "state" ? d.state + (d.error ? " " + d.error : "")
       : ev.kind ? JSON.stringify(d).slice(0, 120) : "state " + ev.state;
     logEvent(`${ev.kind || "snapshot"}: ${what}`);
-    if (ev.kind === "experiment" && d.index % 10 === 0) loadExperiments(currentJob);
+    if (ev.kind === "experiment" && d.index - listed >= 10) { listed = d.index; loadExperiments(currentJob); }
   };
   const onEnd = () => { logEvent("— end of stream —"); refreshJobs(); loadExperiments(jobId); };
   if (!token()) {
