@@ -15,18 +15,9 @@ import pytest
 
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
+from tests.job_specs import fast_job
 
-JOB = {
-    "axis": {"machine": "wb-ref", "axis": "x"},
-    "controller": {
-        "search": "pid",
-        "lower": [5.7e3, 1e3, 34.7, 100.0],
-        "upper": [2.0e6, 3.3e8, 2866.0, 4500.0],
-    },  # fmt: skip
-    "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
-    "baselines": [],
-    "budget": {"max_experiments": 4000, "max_experiments_per_tau": 1000},
-}
+JOB = fast_job("wb-ref", 4000)
 
 
 @pytest.fixture(scope="module")

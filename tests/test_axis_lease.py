@@ -19,6 +19,7 @@ from services.jobs.connectors import LocalConnector
 from services.jobs.errors import AxisBusy, QueueFull
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
+from tests.job_specs import fast_job
 from tests.process_helpers import until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,9 +66,7 @@ def test_manager_caps_live_jobs_and_refuses_a_second_owner(tmp_path):
         clients[(m, "x")] = AxisClient(axis)
     mgr = JobManager(tmp_path, LocalConnector(clients), max_live_jobs=1)
     try:
-        spec = {"axis": {"machine": "wb-001"}, "baselines": [],
-                "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
-                "budget": {"max_experiments": 100000, "max_experiments_per_tau": 1000}}  # fmt: skip
+        spec = fast_job("wb-001", 100_000)
         j1 = mgr.create(spec)
         with pytest.raises(AxisBusy, match=f"axis wb-001/x is busy: job {j1} since "):
             mgr.create({**spec, "budget": {"max_experiments": 1}})
@@ -88,17 +87,7 @@ def _run(args: list[str]) -> subprocess.Popen:
 
 
 def test_two_settle_runs_on_one_axis_and_a_crashed_owner(tmp_path):
-    spec = {
-        "axis": {"machine": MACHINE, "endpoint": "embedded"},
-        "controller": {
-            "search": "pid",
-            "lower": [5.7e3, 1e3, 34.7, 100.0],
-            "upper": [2.0e6, 3.3e8, 2866.0, 4500.0],
-        },  # fmt: skip
-        "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
-        "baselines": [],
-        "budget": {"max_experiments": 2000, "max_experiments_per_tau": 500},
-    }
+    spec = fast_job(MACHINE, 2000, "embedded")
     job = tmp_path / "job.json"
     job.write_text(json.dumps(spec))
     with EmbeddedAxis(MACHINE, pace=1.0) as node:

@@ -23,6 +23,7 @@ import pytest
 from services.embedded import free_port
 from services.jobs.store import JobStore
 from services.mcap_log import read_log
+from tests.job_specs import fast_job
 from tests.process_helpers import alive, descendants, until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,17 +32,7 @@ MACHINE = "wb-002"
 
 
 def _spec(n: int = 400) -> dict:
-    return {
-        "axis": {"machine": MACHINE, "endpoint": "embedded"},
-        "controller": {
-            "search": "pid",
-            "lower": [5.7e3, 1e3, 34.7, 100.0],
-            "upper": [2.0e6, 3.3e8, 2866.0, 4500.0],
-        },  # fmt: skip
-        "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
-        "baselines": [],
-        "budget": {"max_experiments": n, "max_experiments_per_tau": n},
-    }
+    return fast_job(MACHINE, n, "embedded")
 
 
 def _popen(args: list[str]) -> subprocess.Popen:

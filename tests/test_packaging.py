@@ -22,12 +22,10 @@ import httpx
 import pytest
 
 from services.embedded import free_port
+from tests.job_specs import PID_LOWER, PID_UPPER, fast_job
 from tests.process_helpers import alive, descendants, until
 
 REPO = Path(__file__).resolve().parents[1]
-# a box around the feasible PID set of the wb stages: skips the random box estimate (speed)
-PID_LOWER = [5.7e3, 1e3, 34.7, 100.0]
-PID_UPPER = [2.0e6, 3.3e8, 2866.0, 4500.0]
 
 
 @pytest.fixture(scope="module")
@@ -129,10 +127,7 @@ def test_serve_and_run_from_the_installed_wheel(fresh):
             assert "dashboard.js" in http.get("/").text
             assert http.get("/static/dashboard.js").status_code == 200
             assert http.get("/docs").status_code == 200
-            spec = {"axis": {"machine": "wb-ref"}, "baselines": [],
-                    "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
-                    "controller": {"search": "pid", "lower": PID_LOWER, "upper": PID_UPPER},
-                    "budget": {"max_experiments": 4, "max_experiments_per_tau": 4}}  # fmt: skip
+            spec = fast_job("wb-ref", 4)
             r = http.post("/jobs", json=spec)
             assert r.status_code == 201, r.text
             job_id = r.json()["id"]

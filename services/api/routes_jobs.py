@@ -90,12 +90,8 @@ def create_job(spec: JobSpec, state: State) -> JobCreated:
     require_alive(state, spec.axis.machine, spec.axis.axis)
     try:
         job_id = state.jobs.create(spec)
-    except JobConflict as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
-    except QueueFull as exc:
-        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, str(exc)) from None
-    except AxisUnavailable as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from None
+    except Exception as exc:
+        raise _refused(exc) from None
     rec = state.jobs.get(job_id)
     return JobCreated(
         id=job_id, state=rec["state"], url=f"/jobs/{job_id}", events=f"/jobs/{job_id}/events"
@@ -117,9 +113,20 @@ def _control(state: State, job_id: str, action: str) -> JobOut:
         getattr(state.jobs, action)(job_id)
     except JobNotFound as exc:
         raise _not_found(exc) from None
-    except JobConflict as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    except Exception as exc:
+        raise _refused(exc) from None
     return _job_out(_get(state, job_id))
+
+
+def _refused(exc: Exception) -> Exception:
+    """The HTTP answer to the manager refusing a job (create, resume); else ``exc`` itself."""
+    if isinstance(exc, JobConflict):  # a state conflict, or AxisBusy
+        return HTTPException(status.HTTP_409_CONFLICT, str(exc))
+    if isinstance(exc, QueueFull):
+        return HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, str(exc))
+    if isinstance(exc, AxisUnavailable):
+        return HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc))
+    return exc
 
 
 @router.post("/{job_id}/pause", response_model=JobOut, responses=_ERRORS,

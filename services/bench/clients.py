@@ -7,6 +7,9 @@ dashboard does) and ``sse`` clients reading ``/jobs/{id}/events``. ``measure()``
 - ``experiments_per_s_alone`` / ``experiments_per_s_loaded``: ESC experiments per second between
   the first and the last logged ESC experiment (log times), so the FRF and the start-up do not
   count; ``throughput_loss``: ``1 - loaded / alone`` (goal <= 0.10);
+- ``service_cpu_ms_per_experiment_alone`` / ``_loaded``: CPU time (user + system, from /proc)
+  of the service process per ESC experiment over the whole job: what the clients cost the
+  service, independent of what else the machine runs (the wall-clock rates above are not);
 - ``sse_delay_p50_s`` / ``sse_delay_p99_s``: how long after the job emitted an event the SSE
   readers had it (same machine, same clock; goal p99 <= 1 s); ``sse_events`` received in total;
   ``poll_p99_s``: the pollers' response time.
@@ -53,6 +56,12 @@ def _esc_rate(http: Any, job_id: str) -> float:
     return float((t.size - 1) / (t[-1] - t[0])) if t.size > 2 else float("nan")
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _poller(url: str, job_id: str, stop: threading.Event, out: list[float]) -> None:
     import httpx
 
@@ -81,9 +90,10 @@ def _reader(url: str, job_id: str, out: list[float]) -> None:
                     return
 
 
-def _one_job(url: str, n: int, pollers: int, sse: int) -> dict[str, Any]:
+def _one_job(url: str, n: int, pollers: int, sse: int, pid: int) -> dict[str, Any]:
     import httpx
 
+    cpu0 = _cpu_s(pid)
     with httpx.Client(base_url=url, timeout=60) as http:
         r = http.post("/jobs", json=_spec(n))
         r.raise_for_status()
@@ -105,7 +115,9 @@ def _one_job(url: str, n: int, pollers: int, sse: int) -> dict[str, Any]:
         stop.set()
         for t in threads:
             t.join(30)
-        return {"rate": _esc_rate(http, job_id), "polls": polls, "delays": delays}
+        cpu = _cpu_s(pid) - cpu0
+        rate = _esc_rate(http, job_id)
+        return {"rate": rate, "cpu_ms": 1e3 * cpu / n, "polls": polls, "delays": delays}
 
 
 def measure(n: int = 600, pollers: int = 16, sse: int = 4) -> dict[str, Any]:
@@ -136,8 +148,8 @@ def measure(n: int = 600, pollers: int = 16, sse: int = 4) -> dict[str, Any]:
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError("settle serve did not come up for the clients bench")
                 time.sleep(0.2)
-            alone = _one_job(url, n, 0, 0)
-            loaded = _one_job(url, n, pollers, sse)
+            alone = _one_job(url, n, 0, 0, proc.pid)
+            loaded = _one_job(url, n, pollers, sse, proc.pid)
         finally:
             proc.terminate()
             proc.wait(30)
@@ -148,6 +160,8 @@ def measure(n: int = 600, pollers: int = 16, sse: int = 4) -> dict[str, Any]:
         "experiments_per_s_alone": round(alone["rate"], 1),
         "experiments_per_s_loaded": round(loaded["rate"], 1),
         "throughput_loss": round(1.0 - loaded["rate"] / alone["rate"], 3),
+        "service_cpu_ms_per_experiment_alone": round(alone["cpu_ms"], 2),
+        "service_cpu_ms_per_experiment_loaded": round(loaded["cpu_ms"], 2),
         "sse_events": int(len(loaded["delays"])),
         "sse_delay_p50_s": round(float(np.percentile(d, 50)), 3),
         "sse_delay_p99_s": round(float(np.percentile(d, 99)), 3),

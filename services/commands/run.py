@@ -75,6 +75,7 @@ def run_job(
         JobNotFound,
         QueueFull,
     )
+    from services.jobs.manager import FINAL_STATES
     from services.jobs.spec import SpecError
     from services.progress import Progress
     from services.signals import stop_signals
@@ -92,7 +93,7 @@ def run_job(
             print(f"{label} {job_id}: log {mgr.log_path(job_id)}", file=sys.stderr, flush=True)
             total = mgr.get(job_id)["progress"].get("max_experiments", 1)
             with Progress(total, "ESC") as bar:
-                while mgr.wait(job_id, 0.2) not in ("done", "failed", "cancelled"):
+                while mgr.wait(job_id, 0.2) not in FINAL_STATES:
                     rec = mgr.get(job_id)
                     p = rec["progress"]
                     best = p.get("best_settling_ms")

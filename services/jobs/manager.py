@@ -103,7 +103,8 @@ from services.mcap_log import JobLog, LogContents, read_log
 
 __all__ = ["JobManager", "FINAL_STATES", "RESUMABLE_STATES", "new_job_id"]
 
-FINAL_STATES = frozenset({"done", "failed", "cancelled"})
+# final for this process: an interrupted job is over here, and resumable (by this or another)
+FINAL_STATES = frozenset({"done", "failed", "cancelled", "interrupted"})
 RESUMABLE_STATES = frozenset({"interrupted", "failed"})
 
 
@@ -477,14 +478,12 @@ class JobManager:
     def _hold_axis(self, job: _Job, done: threading.Event) -> None:
         """Renew the job's lease until ``done``; a lease taken by another owner meanwhile (ours
         lapsed: this process or its link was frozen) stops the job."""
-        from hal.client import HalError
-
         axis = job.spec.axis
         req = LeaseRequest(op="acquire", owner=job.id, ttl_s=self.lease_ttl_s)
         while not done.wait(self.lease_ttl_s / 3):
             try:
                 reply = job.link.lease(req)
-            except HalError:  # the node is away: the pipeline waits for it; renew when back
+            except Exception:  # the node is away (the pipeline waits for it): renew when back
                 continue
             if not reply.granted:
                 with job.cond:
