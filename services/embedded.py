@@ -20,10 +20,11 @@ import tempfile
 import time
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from hal.client import HalClient
 
-__all__ = ["EmbeddedAxis", "EmbeddedAxisError", "free_port"]
+__all__ = ["EmbeddedAxis", "EmbeddedAxisError", "free_port", "node_command", "spawn_node"]
 
 # the directory holding our packages (the checkout, or site-packages of an installed wheel)
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +39,40 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def node_command(backend: str, machine: str, port: int, axis: str = "x", *extra: str) -> list[str]:
+    """``python -m hal.node <backend>`` for ``machine``/``axis`` on ``tcp/127.0.0.1:<port>``."""
+    return [
+        sys.executable, "-m", "hal.node", backend, "--machine", machine, "--axis", axis,
+        "--listen", f"tcp/127.0.0.1:{port}", *extra,
+    ]  # fmt: skip
+
+
+def spawn_node(cmd: list[str], stderr: Any = subprocess.DEVNULL) -> tuple[subprocess.Popen, int]:
+    """Start the node command ``cmd`` (:func:`node_command`) tied to this process: the process
+    and the write end of its parent pipe (close it, or die, and the node stops).
+
+    The node runs in its own process group (a Ctrl-C in the terminal reaches us, and we stop
+    it cleanly) and holds the pipe's read end; it stops when it reads EOF, i.e. when this
+    process is gone however it died (SIGKILL included). The write end is not inheritable, so no
+    other child keeps the node alive."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(
+        p for p in (str(PACKAGE_ROOT), env.get("PYTHONPATH", "")) if p
+    )
+    read_end, write_end = os.pipe()
+    try:
+        proc = subprocess.Popen(
+            [*cmd, "--parent-fd", str(read_end)], env=env, stdout=subprocess.DEVNULL,
+            stderr=stderr, start_new_session=True, pass_fds=(read_end,),
+        )  # fmt: skip
+    except BaseException:
+        os.close(write_end)
+        raise
+    finally:
+        os.close(read_end)
+    return proc, write_end
 
 
 class EmbeddedAxis:
@@ -56,6 +91,7 @@ class EmbeddedAxis:
         pace: float = 0.0,
         start_timeout_s: float = 60.0,
         extra_args: tuple[str, ...] = (),
+        backend: str = "sim",
     ) -> None:
         self.machine = machine
         self.axis = axis
@@ -64,40 +100,22 @@ class EmbeddedAxis:
         self.pace = float(pace)
         self.start_timeout_s = float(start_timeout_s)
         self.extra_args = tuple(extra_args)
+        self.backend = backend
         self.proc: subprocess.Popen | None = None
         self.client: HalClient | None = None
         self._stderr = None
         self._parent_pipe: int | None = None
 
     def command(self) -> list[str]:
-        return [
-            sys.executable, "-m", "hal.node", "sim", "--machine", self.machine,
-            "--axis", self.axis, "--listen", self.endpoint, "--pace", str(self.pace),
-            *self.extra_args,
-        ]  # fmt: skip
+        return node_command(self.backend, self.machine, self.port, self.axis, "--pace",
+                            str(self.pace), *self.extra_args)  # fmt: skip
 
     def start(self) -> EmbeddedAxis:
         """Spawn the node and block until it is discoverable; raises EmbeddedAxisError at once
         (with the node's own message) when it exits during start-up."""
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (str(PACKAGE_ROOT), env.get("PYTHONPATH", "")) if p
-        )
-        # Own process group: a Ctrl-C in the terminal reaches us, and we stop the node cleanly.
         # stderr to a file, not a pipe: a chatty node must never block on a full pipe.
         self._stderr = tempfile.TemporaryFile()
-        # The parent pipe: the node holds the read end and stops when it reads EOF, i.e. when
-        # this process is gone however it died (SIGKILL included). Our write end is not
-        # inheritable, so no other child keeps the node alive.
-        read_end, self._parent_pipe = os.pipe()
-        try:
-            self.proc = subprocess.Popen(
-                [*self.command(), "--parent-fd", str(read_end)], env=env,
-                stdout=subprocess.DEVNULL, stderr=self._stderr, start_new_session=True,
-                pass_fds=(read_end,),
-            )  # fmt: skip
-        finally:
-            os.close(read_end)
+        self.proc, self._parent_pipe = spawn_node(self.command(), stderr=self._stderr)
         try:
             self.client = HalClient(self.endpoint)
             self._wait_up()

@@ -11,20 +11,17 @@ and the same ``n`` on a :class:`~hal.backends.sim.SimAxis` in this process.
 from __future__ import annotations
 
 import json
-import os
 import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy import signal
 
 from hal.messages import ControllerMsg, ExperimentRequest, MoveMsg, TrajectoryMsg
+from services import embedded
 from services.embedded import free_port
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def pid_lowpass(fs_hz: float, mass_kg: float, crossover_hz: float = 100.0) -> ControllerMsg:
@@ -52,11 +49,13 @@ def reference_request(experiment_id: str, fs_hz: float, mass_kg: float) -> Exper
 
 
 def spawn_node(machine: str, port: int, *extra: str, backend: str = "sim") -> subprocess.Popen:
-    """Start ``python -m hal.node <backend>`` on ``tcp/127.0.0.1:<port>``."""
-    cmd = [sys.executable, "-m", "hal.node", backend, "--machine", machine, "--axis", "x",
-           "--listen", f"tcp/127.0.0.1:{port}", *extra]  # fmt: skip
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    return subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL)
+    """Start ``python -m hal.node <backend>`` on ``tcp/127.0.0.1:<port>``, tied to this process
+    (:func:`services.embedded.spawn_node`: it stops when this process is gone; its parent pipe
+    stays open until then)."""
+    proc, _parent_pipe = embedded.spawn_node(
+        embedded.node_command(backend, machine, port, "x", *extra)
+    )
+    return proc
 
 
 def measure(

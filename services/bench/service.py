@@ -36,7 +36,7 @@ from typing import Any
 
 __all__ = ["measure", "run_job_once", "die_after", "resume_once"]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _peak_rss_mb() -> float:
