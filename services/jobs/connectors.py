@@ -14,6 +14,7 @@ from services.jobs.spec import AxisSpec
 __all__ = ["AxisLink", "HalConnector", "LocalConnector"]
 
 
+@dataclass
 class AxisLink:
     """One axis as the runner needs it: the experiment client, how to abort the running
     experiment (``abort(experiment_id) -> bool``) and how to wait until a lost axis is back
