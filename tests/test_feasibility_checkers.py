@@ -11,7 +11,9 @@ from optimizer.families.higs import HigsFamily
 from optimizer.families.pid import PidFamily
 from optimizer.feasibility.checkers import Verdicts, higs_checker, lti_checker
 from optimizer.feasibility.circle import CERTIFIED, certify_family
+from optimizer.feasibility.low_frequency import low_grid
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig
 from optimizer.studies.headline import HeadlineConfig, forward_back
@@ -33,8 +35,13 @@ def test_lti_checker_is_check_lti(axis_plant) -> None:
     fam = PidFamily(FS)
     theta = fam.from_unit(np.random.default_rng(1).random((300, fam.dim)))
     v = lti_checker()(plant, fam, theta)
-    rep = check_lti(plant, Frd(GRID, fam.frequency_response(theta, GRID)), FeasibilitySpec())
+    fl = low_grid(float(GRID[0]))
+    rep = check_lti(
+        plant, Frd(GRID, fam.frequency_response(theta, GRID)), FeasibilitySpec(),
+        plants=plant_set(plant), controller_low=Frd(fl, fam.frequency_response(theta, fl)),
+    )  # fmt: skip
     np.testing.assert_array_equal(v.feasible, rep.feasible)
+    assert v.reasons == rep.reasons
     assert 0 < v.feasible.sum() < theta.shape[0]  # the sample is informative
     assert v.status is None
     assert all(bool(r) != bool(ok) for r, ok in zip(v.reasons, v.feasible, strict=True))

@@ -16,8 +16,7 @@ from optimizer.experiment_client import (
     ReplayMismatch,
 )
 from optimizer.families.pid import PidFamily
-from optimizer.feasibility.robustness import check_lti
-from optimizer.frf_data import Frd
+from optimizer.feasibility.checkers import check_family
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, TunerConfig, estimate_search_box
 from optimizer.studies.headline import (
     WIDE_LOWER,
@@ -119,10 +118,8 @@ def test_infeasible_candidates_never_reach_the_axis(setup):
     assert len(measured) == len(rec.requests) == res.experiments
     assert all(verdicts[SettlingTuner.key(t)] for t in measured)
     # independent re-check of what reached the axis
-    f = setup["plant"].frequencies_hz
     fam = setup["family"]
-    rep = check_lti(setup["plant"], Frd(f, fam.frequency_response(np.array(measured), f)),
-                    setup["cfg"].spec)  # fmt: skip
+    rep = check_family(setup["plant"], fam, np.array(measured), setup["cfg"].spec)
     assert rep.feasible.all()
     # and asking for an infeasible point directly is refused before it reaches the axis
     bad = next(k for k, ok in verdicts.items() if not ok)

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import qmc
 
-from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.feasibility.checkers import check_family
+from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 
 __all__ = ["FbaResult", "fba_tune"]
@@ -53,9 +54,10 @@ def _score(
     f = plant.frequencies_hz
     out = np.empty(theta.shape[0])
     for i in range(0, theta.shape[0], batch):
-        c = family.frequency_response(theta[i : i + batch], f)
-        rep = check_lti(plant, Frd(f, c), spec, family.integrators)
-        out[i : i + batch] = np.where(rep.feasible, np.abs(c[:, 0]), -np.inf)
+        th = theta[i : i + batch]
+        rep = check_family(plant, family, th, spec)  # the tuner's certificate
+        c0 = family.frequency_response(th, f[:1])[:, 0]
+        out[i : i + batch] = np.where(rep.feasible, np.abs(c0), -np.inf)
     return out
 
 

@@ -28,7 +28,8 @@ import numpy as np
 
 from optimizer.families.base import ControllerError, ControllerFamily, tustin_sos
 from optimizer.families.pid import pid_continuous
-from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.feasibility.checkers import check_family
+from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd, sos_frequency_response
 
 __all__ = [
@@ -110,7 +111,7 @@ def loop_shaping_tune(
     theta = _in_box(family, theta)
     c = family.frequency_response(theta, f)
     loop = plant.response[None, :] * c
-    rep = check_lti(plant, Frd(f, c), spec, family.integrators)
+    rep = check_family(plant, family, theta, spec)  # the tuner's certificate
     pm = phase_margin_deg(loop)
     ok = rep.feasible & (pm >= min_phase_margin_deg)
     if not np.any(ok):

@@ -23,10 +23,12 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from optimizer.feasibility.circle import CERTIFIED, CircleOptions, certify_family
-from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.feasibility.low_frequency import LowFrequencyOptions, low_grid
+from optimizer.feasibility.robustness import FeasibilityReport, FeasibilitySpec, check_lti
+from optimizer.feasibility.uncertainty import PlantSet, UncertaintyOptions, plant_set
 from optimizer.frf_data import Frd
 
-__all__ = ["Verdicts", "Checker", "lti_checker", "higs_checker"]
+__all__ = ["Verdicts", "Checker", "lti_checker", "check_family", "higs_checker"]
 
 
 class Verdicts(NamedTuple):
@@ -42,17 +44,45 @@ class Verdicts(NamedTuple):
 Checker = Callable[[Frd, Any, np.ndarray], Verdicts]
 
 
-def lti_checker(spec: FeasibilitySpec | None = None) -> Checker:
-    """Nyquist + robustness of ``P C`` with ``C = family.frequency_response``."""
+def lti_checker(
+    spec: FeasibilitySpec | None = None,
+    second: Frd | None = None,
+    uncertainty: UncertaintyOptions | None = None,
+    low: LowFrequencyOptions | None = None,
+) -> Checker:
+    """Nyquist + robustness of ``P C`` with ``C = family.frequency_response``, certified for
+    every plant of :func:`~optimizer.feasibility.uncertainty.plant_set` (``second``: the axis
+    identified at another amplitude, on the plant's grid; ``None``: the variance and a 10 %
+    floor only), the controller evaluated below the lowest line too."""
     spec = spec or FeasibilitySpec()
+    sets: dict[int, PlantSet] = {}
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
-        f = plant.frequencies_hz
-        ctrl = Frd(f, family.frequency_response(thetas, f))
-        rep = check_lti(plant, ctrl, spec, family.integrators)
+        pset = sets.get(id(plant))
+        if pset is None or pset.plant is not plant:
+            sets.clear()  # one plant per job: keep only the latest
+            pset = sets[id(plant)] = plant_set(plant, second, uncertainty, low)
+        rep = check_family(plant, family, thetas, spec, pset)
         return Verdicts(rep.feasible.copy(), [list(r) for r in rep.reasons])
 
     return check
+
+
+def check_family(
+    plant: Frd,
+    family: Any,
+    thetas: np.ndarray,
+    spec: FeasibilitySpec,
+    plants: PlantSet | None = None,
+) -> FeasibilityReport:
+    """:func:`check_lti` of ``family(thetas)`` with the controller also on the low grid (the
+    certificate; see :func:`check_lti`)."""
+    pset = plants if plants is not None else plant_set(plant)
+    f = plant.frequencies_hz
+    fl = low_grid(float(f[0]), pset.low.options)
+    ctrl = Frd(f, family.frequency_response(thetas, f))
+    ctrl_low = Frd(fl, family.frequency_response(thetas, fl))
+    return check_lti(plant, ctrl, spec, family.integrators, plants=pset, controller_low=ctrl_low)
 
 
 def higs_checker(

@@ -162,6 +162,7 @@ def nyquist_test(
     n_unstable_poles: int = 0,
     options: NyquistOptions | None = None,
     dc_gain_sign: int = 1,
+    radius: np.ndarray | None = None,
 ) -> NyquistResult:
     """Nyquist verdicts for a stack of loops.
 
@@ -171,6 +172,11 @@ def nyquist_test(
     n_unstable_poles: ``P``, open-loop poles strictly outside the unit circle.
     dc_gain_sign: sign of ``K`` in the low-frequency asymptote ``K / (j w)^n0`` (+1 for a
         motion plant with positive mass and a controller with positive gains).
+    radius: absolute uncertainty radius of ``L`` per point (``|C| r`` for a plant disk of
+        radius ``r``), broadcastable to the response; when given it replaces the relative
+        allowance and the variance term, and the curve must clear ``-1`` by it on every segment
+        (robust zero exclusion) except where both ends stay outside the unit circle by more
+        than their radius.
     """
     opt = options or NyquistOptions()
     if int(n_integrators) != n_integrators or n_integrators < 0:
@@ -231,14 +237,23 @@ def nyquist_test(
     )
     dist = segment_distance(L, -1.0)
     unc = opt.uncertainty_factor * interpolation_uncertainty(L) + opt.min_distance
-    # systematic errors of a measured FRF (friction, position dependence) are not in its
-    # variance: treat them as a multiplicative uncertainty, so 'stable' needs |T| < 1 / rel
-    unc = unc + opt.relative_uncertainty * np.maximum(mag[:, 1:], mag[:, :-1])
-    if loop.variance is not None:
-        var = np.atleast_2d(np.broadcast_to(loop.variance, loop.response.shape))
-        sig = np.sqrt(np.maximum(var[:, 1:], var[:, :-1]))
-        unc = unc + opt.variance_sigmas * sig
-    flag(np.any((dist <= unc) & ~far, axis=1), Reason.NEAR_CRITICAL_POINT)
+    if radius is None:
+        # systematic errors of a measured FRF (friction, position dependence) are not in its
+        # variance: treat them as a multiplicative uncertainty, so 'stable' needs |T| < 1 / rel
+        unc = unc + opt.relative_uncertainty * np.maximum(mag[:, 1:], mag[:, :-1])
+        if loop.variance is not None:
+            var = np.atleast_2d(np.broadcast_to(loop.variance, loop.response.shape))
+            sig = np.sqrt(np.maximum(var[:, 1:], var[:, :-1]))
+            unc = unc + opt.variance_sigmas * sig
+        flag(np.any((dist <= unc) & ~far, axis=1), Reason.NEAR_CRITICAL_POINT)
+    else:
+        rad = np.atleast_2d(np.broadcast_to(radius, L.shape))
+        rad_seg = np.maximum(rad[:, 1:], rad[:, :-1])
+        clear = np.minimum(mag[:, 1:] - rad[:, 1:], mag[:, :-1] - rad[:, :-1]) > 1 / opt.near_unity
+        flag(
+            np.any(((dist <= unc) & ~far) | ((dist <= unc + rad_seg) & ~clear), axis=1),
+            Reason.NEAR_CRITICAL_POINT,
+        )
 
     # (c) winding number of L + 1 around the closed contour
     finite = np.all(np.isfinite(L), axis=1)

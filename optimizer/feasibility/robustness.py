@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from optimizer.feasibility.low_frequency import low_end_sensitivity, nominal_response
 from optimizer.feasibility.nyquist import (
     NyquistOptions,
     NyquistResult,
@@ -25,6 +26,7 @@ from optimizer.feasibility.nyquist import (
     nyquist_test,
     segment_distance,
 )
+from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd, FrdError
 
 SIX_DB = 20.0 * np.log10(2.0)
@@ -73,13 +75,15 @@ def sensitivity_peak(
     f_from_hz: float = 0.0,
     f_to_hz: float = np.inf,
     uncertainty_factor: float = 0.0,
+    radius: np.ndarray | None = None,
 ) -> np.ndarray:
     """``max |1/(1+L)|`` over the interpolated loop in a band, per candidate ``(n,)`` (linear).
 
     uncertainty_factor: each segment's distance to ``-1`` is reduced by this multiple of its
     interpolation uncertainty (see :func:`interpolation_uncertainty`), so a peak between grid
-    points is not missed; 0 = the seed's plain interpolation. ``inf`` when the reduced distance
-    is <= 0, ``nan`` when the band misses the grid.
+    points is not missed; 0 = the seed's plain interpolation. radius: absolute uncertainty
+    radius of ``L`` per grid point (``|C| r``), subtracted too: the peak over every loop in the
+    disks. ``inf`` when the reduced distance is <= 0, ``nan`` when the band misses the grid.
     """
     fb, pts = band_curve(loop, f_from_hz, f_to_hz)
     if pts.shape[1] == 0:
@@ -90,11 +94,14 @@ def sensitivity_peak(
     else:
         d = segment_distance(pts, -1.0)
         seg_f = 0.5 * (fb[1:] + fb[:-1])
+    f = loop.frequencies_hz
+    k = np.clip(np.searchsorted(f, seg_f, side="right") - 1, 0, f.size - 2)
     if uncertainty_factor > 0.0:
-        f = loop.frequencies_hz
         unc = interpolation_uncertainty(np.atleast_2d(loop.response))
-        k = np.clip(np.searchsorted(f, seg_f, side="right") - 1, 0, f.size - 2)
         d = d - uncertainty_factor * unc[:, k]
+    if radius is not None:
+        rad = np.atleast_2d(np.broadcast_to(radius, np.atleast_2d(loop.response).shape))
+        d = d - np.maximum(rad[:, 1:], rad[:, :-1])[:, k]
     dmin = np.min(d, axis=1)
     with np.errstate(divide="ignore"):
         return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
@@ -111,18 +118,24 @@ def loop_gain_peak(loop: Frd, f_from_hz: float, f_to_hz: float) -> np.ndarray:
     return np.max(np.abs(pts), axis=1)
 
 
-def weighted_sensitivity_peak(loop: Frd, weight: Frd) -> np.ndarray:
+def weighted_sensitivity_peak(
+    loop: Frd, weight: Frd, radius: np.ndarray | None = None
+) -> np.ndarray:
     """``max |W_p S|`` per candidate (conservative).
 
-    Per segment: ``max(|W_k|, |W_k+1|) / distance(segment, -1)``.
+    Per segment: ``max(|W_k|, |W_k+1|) / (distance(segment, -1) - radius)``, radius the
+    absolute uncertainty of ``L`` per point (``inf`` where that is <= 0).
     """
     if not np.array_equal(weight.frequencies_hz, loop.frequencies_hz):
         raise FrdError("weight.frequencies_hz", "must be the loop's grid")
     wabs = np.abs(np.atleast_2d(weight.response))
     wseg = np.maximum(wabs[:, 1:], wabs[:, :-1])
     d = segment_distance(np.atleast_2d(loop.response), -1.0)
+    if radius is not None:
+        rad = np.atleast_2d(np.broadcast_to(radius, np.atleast_2d(loop.response).shape))
+        d = d - np.maximum(rad[:, 1:], rad[:, :-1])
     with np.errstate(divide="ignore"):
-        return np.max(wseg / d, axis=1)
+        return np.max(np.where(d > 0, wseg / np.maximum(d, 1e-300), np.inf), axis=1)
 
 
 @dataclass(frozen=True)
@@ -134,7 +147,15 @@ class FeasibilitySpec:
         the resonance, -25 dB near Nyquist).
     sensitivity_bounds: ``(f_from_hz, f_to_hz, max_db)`` bounds on ``|S|``.
     weight: optional ``W_p`` on the loop's grid: ``|W_p S| < 1`` everywhere.
-    plant_integrators: pure integrators of the plant (2 for a motion stage).
+    plant_integrators: pure integrators of the plant, used only when :func:`check_lti` is not
+        given the controller below the lowest line (then the low end is closed by the ray rule
+        of :func:`~optimizer.feasibility.nyquist.nyquist_test`, which needs ``|L(f_1)|`` beyond
+        its radius by ``fallback_low_gain``); with it, the count comes from the data
+        (:mod:`optimizer.feasibility.low_frequency`) and this field is ignored.
+    fallback_low_gain: see ``plant_integrators``; the unstable loops the ray rule alone
+        accepted had ``|L(f_1)|`` = 1.06..1.66 (issue 15).
+    low_end_max_db: robust ``|S|`` below the lowest line above which 'stable' is not claimed
+        (the box test is gridded: a grazing contact between grid points is not resolved).
     plant_unstable_poles: open-loop plant poles outside the unit circle.
     s_uncertainty_factor: ``|S|`` constraints use each segment's distance to ``-1`` minus this
         multiple of its interpolation uncertainty (0 = plain interpolation as seed 000). On the
@@ -151,6 +172,8 @@ class FeasibilitySpec:
     plant_unstable_poles: int = 0
     s_uncertainty_factor: float = 0.5
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
+    fallback_low_gain: float = 10.0
+    low_end_max_db: float = 40.0
 
     def __post_init__(self) -> None:
         if self.modulus_margin_db is not None and not np.isfinite(self.modulus_margin_db):
@@ -169,13 +192,16 @@ class FeasibilitySpec:
 class FeasibilityReport:
     """Per-candidate result of :func:`check_lti`; arrays have shape ``(n,)``.
 
-    s_peak_db: ``max |S|`` over the grid in dB; reasons: short strings, empty when feasible.
+    s_peak_db: ``max |S|`` in dB over every plant of the set (measured lines and, when
+    checked, the band below them); reasons: short strings, empty when feasible;
+    plants: the plant set the verdict holds for (``None``: the measured FRF only).
     """
 
     feasible: np.ndarray
     reasons: list[list[str]]
     s_peak_db: np.ndarray
     nyquist: NyquistResult
+    plants: PlantSet | None = None
 
     def __len__(self) -> int:
         return int(self.feasible.size)
@@ -187,29 +213,95 @@ def _db(x: np.ndarray) -> np.ndarray:
 
 
 def check_lti(
-    plant: Frd, controller: Frd, spec: FeasibilitySpec, controller_integrators: int = 1
+    plant: Frd,
+    controller: Frd,
+    spec: FeasibilitySpec,
+    controller_integrators: int = 1,
+    plants: PlantSet | None = None,
+    controller_low: Frd | None = None,
 ) -> FeasibilityReport:
-    """Nyquist stability plus robustness of ``L = plant · controller`` for a stack of controllers.
+    """Nyquist stability plus robustness of ``L = plant · controller`` for a stack of controllers,
+    for every plant of the set the measurement could have come from.
 
     plant: measured FRF ``u -> y`` (m/N), ``(n_freq,)``. controller: ``(n, n_freq)`` or
     ``(n_freq,)`` on the same grid (N/m), e.g. ``family.frequency_response``.
-    controller_integrators: the family's ``integrators`` (see :func:`nyquist_test` for what a
-    wrong count does).
+    controller_integrators: the family's ``integrators``.
+    plants: the plant set (:func:`~optimizer.feasibility.uncertainty.plant_set`, e.g. with a
+        second FRF at another amplitude); default: from ``plant`` alone (variance + 10 %) when
+        ``controller_low`` is given, else the measured FRF with the Nyquist test's allowances
+        (the call signature from before issue 15, kept for the baselines).
+    controller_low: the controller on :func:`~optimizer.feasibility.low_frequency.low_grid`
+        below the lowest line. With it the verdict is a certificate (module docstrings of
+        :mod:`~optimizer.feasibility.low_frequency`, :mod:`~optimizer.feasibility.uncertainty`):
+        the nominal Nyquist curve runs on down through the box centre's response, the count of
+        plant integrators is the data's, and every plant of the low-frequency box must keep
+        ``|S|`` finite (and within the bounds). Without it the low end is closed by the ray rule
+        with ``spec.plant_integrators`` and ``|L(f_1)|`` must exceed ``spec.fallback_low_gain``
+        beyond its radius (a heuristic, not a proof).
     """
     if plant.response.ndim != 1:
         raise FrdError("plant.response", f"expected one FRF (n_freq,), got {plant.response.shape}")
+    legacy = plants is None and controller_low is None
+    pset = plants if plants is not None else plant_set(plant)
+    if not np.array_equal(pset.plant.frequencies_hz, plant.frequencies_hz):
+        raise FrdError("plants.plant.frequencies_hz", "must be the plant's grid")
     loop = plant * controller
     if loop.response.ndim == 1:
         loop = Frd(loop.frequencies_hz, loop.response[None, :], loop.variance)
-    n0 = spec.plant_integrators + int(controller_integrators)
-    ny = nyquist_test(loop, n0, spec.plant_unstable_poles, spec.nyquist)
-    n = ny.stable.size
+    c_resp = controller.response if isinstance(controller, Frd) else np.asarray(controller)
+    c_abs = np.abs(np.atleast_2d(np.broadcast_to(c_resp, loop.response.shape)))
+    # neither given (the baselines' call): the measured FRF with the Nyquist test's own
+    # allowances, as before issue 15, plus the low-end gain guard
+    rad = None if legacy else c_abs * pset.radius[None, :]
+    n = loop.response.shape[0]
+    f1 = plant.frequencies_hz[0]
+    low_s = None
+    if controller_low is not None:
+        fl = controller_low.frequencies_hz
+        if fl[-1] >= f1:
+            raise FrdError("controller_low.frequencies_hz", f"must lie below {f1:g} Hz")
+        cl = np.atleast_2d(np.broadcast_to(controller_low.response, (n, fl.size)))
+        low_s = low_end_sensitivity(pset.low, fl, cl)
+        ext = Frd(
+            np.concatenate([fl, plant.frequencies_hz]),
+            np.concatenate([cl * nominal_response(pset.low, fl)[None, :], loop.response], 1),
+        )
+        radius = np.concatenate([np.zeros((n, fl.size)), rad], axis=1)
+        n0 = pset.low.integrators + int(controller_integrators)
+        ny = nyquist_test(ext, n0, spec.plant_unstable_poles, spec.nyquist, radius=radius)
+    else:
+        n0 = spec.plant_integrators + int(controller_integrators)
+        ny = nyquist_test(loop, n0, spec.plant_unstable_poles, spec.nyquist, radius=rad)
     reasons: list[list[str]] = [[] for _ in range(n)]
     ok = ny.stable.copy()
     for i in np.flatnonzero(~ny.stable):
         reasons[i].append(ny.describe(int(i)))
+    if low_s is None:
+        r0 = 0.0 if rad is None else rad[:, 0]
+        weak = np.abs(loop.response[:, 0]) - r0 < spec.fallback_low_gain
+        for i in np.flatnonzero(weak & ok):
+            reasons[i].append(
+                f"low end: |L({f1:g} Hz)| within its radius of < {spec.fallback_low_gain:g} "
+                "(no controller response below the lowest line to certify it)"
+            )
+        ok &= ~weak
+    else:
+        low_peak_db = _db(np.max(low_s, axis=1))
+        bad = ~(low_peak_db < spec.low_end_max_db)
+        for i in np.flatnonzero(bad & ok):
+            if not pset.low.consistent:
+                reasons[i].append(f"below {f1:g} Hz: {pset.low.reason}")
+            else:
+                j = int(np.argmax(low_s[i]))
+                reasons[i].append(
+                    f"below {f1:g} Hz: a plant consistent with the lowest lines "
+                    f"({pset.low.plant_type()}) gives |S| {low_peak_db[i]:.1f} dB at "
+                    f"{controller_low.frequencies_hz[j]:.3g} Hz"
+                )
+        ok &= ~bad
 
-    s_peak_db = _db(sensitivity_peak(loop, uncertainty_factor=spec.s_uncertainty_factor))
+    s_meas = sensitivity_peak(loop, uncertainty_factor=spec.s_uncertainty_factor, radius=rad)
+    s_peak_db = _db(s_meas if low_s is None else np.maximum(s_meas, np.max(low_s, axis=1)))
     if spec.modulus_margin_db is not None:
         bad = ~(s_peak_db < spec.modulus_margin_db)
         for i in np.flatnonzero(bad):
@@ -224,15 +316,26 @@ def check_lti(
             reasons[i].append(f"|L| {peak[i]:.1f} dB > {max_db:.1f} dB in [{lo:g}, {hi:g}] Hz")
         ok &= ~bad
     for lo, hi, max_db in spec.sensitivity_bounds:
-        peak = _db(sensitivity_peak(loop, lo, hi, spec.s_uncertainty_factor))
+        lin = sensitivity_peak(loop, lo, hi, spec.s_uncertainty_factor, radius=rad)
+        if low_s is not None:
+            sel = (controller_low.frequencies_hz >= lo) & (controller_low.frequencies_hz <= hi)
+            if np.any(sel):
+                lin = np.fmax(lin, np.max(low_s[:, sel], axis=1))
+        peak = _db(lin)
         bad = peak >= max_db
         for i in np.flatnonzero(bad):
             reasons[i].append(f"|S| {peak[i]:.1f} dB > {max_db:.1f} dB in [{lo:g}, {hi:g}] Hz")
         ok &= ~bad
     if spec.weight is not None:
-        wpeak = weighted_sensitivity_peak(loop, spec.weight)
+        wpeak = weighted_sensitivity_peak(loop, spec.weight, rad)
         bad = ~(wpeak < 1.0)
         for i in np.flatnonzero(bad):
             reasons[i].append(f"|W_p S| peak {wpeak[i]:.3g} >= 1")
         ok &= ~bad
-    return FeasibilityReport(feasible=ok, reasons=reasons, s_peak_db=s_peak_db, nyquist=ny)
+    return FeasibilityReport(
+        feasible=ok,
+        reasons=reasons,
+        s_peak_db=s_peak_db,
+        nyquist=ny,
+        plants=None if legacy else pset,
+    )

@@ -14,7 +14,9 @@ import numpy as np
 
 from hal.messages import ControllerMsg
 from optimizer.families.base import ControllerFamily
-from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.feasibility.checkers import check_family
+from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.feasibility.uncertainty import PlantSet
 from optimizer.frf_data import Frd
 
 
@@ -67,16 +69,18 @@ def validate_family(
     theta: np.ndarray,
     truth: Callable[[ControllerMsg], bool],
     spec: FeasibilitySpec | None = None,
+    plants: PlantSet | None = None,
 ) -> tuple[ConfusionMatrix, np.ndarray, np.ndarray]:
-    """Nyquist verdict of ``plant · family(theta)`` vs ``truth(description)`` per candidate.
+    """Certificate verdict (:func:`~optimizer.feasibility.checkers.check_family`) of
+    ``plant · family(theta)`` vs ``truth(description)`` per candidate.
 
     spec: default checks stability only (no robustness constraints), which is what the
-    eigenvalues can confirm. Returns ``(matrix, judged_stable (n,), truly_stable (n,))``.
+    eigenvalues can confirm. plants: the plant set (default: from ``plant`` alone).
+    Returns ``(matrix, judged_stable (n,), truly_stable (n,))``.
     """
     spec = spec or FeasibilitySpec(modulus_margin_db=None)
     t = family.validate_theta(theta)
-    c = family.frequency_response(t, plant.frequencies_hz)
-    report = check_lti(plant, c, spec, family.integrators)
+    report = check_family(plant, family, t, spec, plants)
     judged = report.feasible  # starts from the Nyquist verdict (check_lti)
     truly = np.array([bool(truth(family.to_description(row))) for row in t])
     return confusion_matrix(judged, truly), judged, truly
