@@ -246,13 +246,15 @@ def test_low_end_extrapolation_accepts_the_lag_and_keeps_the_old_rule_otherwise(
     base = HigsFamily(FS)
     th = base.from_unit(np.random.default_rng(4).random((300, 6)))
     p = base.linear_parts(th, f)
-    old = higs_certificate(plant, p, FS)
-    new = higs_certificate(plant, p, FS, sections=base.higs_sections(th))
+    # the low-end rule alone: the saturation screen (issue 15) looks below f_1 only with sections
+    opt = CircleOptions(saturation_sector=0.0)
+    old = higs_certificate(plant, p, FS, options=opt)
+    new = higs_certificate(plant, p, FS, sections=base.higs_sections(th), options=opt)
     assert np.sum(old.certified) > 5
     np.testing.assert_array_equal(old.certified, new.certified)
     fam = HigsFamily(FS, parallel_lag=True)
     th_p = np.array([[8.7e5, 71.0, 1400.0, 100.0, 22.4, 46.6, 92.8]])
-    cert = certify_family(fam, th_p, plant)
+    cert = certify_family(fam, th_p, plant, opt)
     pp = fam.linear_parts(th_p, f)
     g0 = pp.pre[0, 0] * plant.response[0] * pp.post[0, 0] / (1 + plant.response[0] * pp.par[0, 0])
     assert abs(np.degrees(np.angle(g0)) + 90.0) > 45.0

@@ -21,6 +21,7 @@ from scipy.stats import qmc
 
 from optimizer.feasibility.checkers import check_family
 from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd
 
 __all__ = ["FbaResult", "fba_tune"]
@@ -46,7 +47,12 @@ def _unit_to_theta(family: Any, u: np.ndarray) -> np.ndarray:
 
 
 def _score(
-    family: Any, plant: Frd, spec: FeasibilitySpec, theta: np.ndarray, batch: int = 1024
+    family: Any,
+    plant: Frd,
+    spec: FeasibilitySpec,
+    theta: np.ndarray,
+    batch: int = 1024,
+    plants: PlantSet | None = None,
 ) -> np.ndarray:
     """``|C(j 2 pi f_low)|`` (N/m) of each feasible candidate, ``-inf`` if infeasible."""
     # In batches: one check of all 8192 random candidates held ~330 MB of
@@ -55,7 +61,7 @@ def _score(
     out = np.empty(theta.shape[0])
     for i in range(0, theta.shape[0], batch):
         th = theta[i : i + batch]
-        rep = check_family(plant, family, th, spec)  # the tuner's certificate
+        rep = check_family(plant, family, th, spec, plants)  # the tuner's certificate
         c0 = family.frequency_response(th, f[:1])[:, 0]
         out[i : i + batch] = np.where(rep.feasible, np.abs(c0), -np.inf)
     return out
@@ -69,16 +75,19 @@ def fba_tune(
     rounds: int = 6,
     n_local: int = 1024,
     seed: int = 0,
+    plants: PlantSet | None = None,
 ) -> FbaResult:
     """The FBA controller of ``family`` on the measured ``plant`` (m/N); see the module doc.
 
+    plants: the plant set the certificate covers (default: from ``plant`` alone).
     Raises ``ValueError`` if no candidate in the box is feasible.
     """
     spec = spec or FeasibilitySpec()
+    plants = plants if plants is not None else plant_set(plant)
     d = family.dim
     sob = qmc.Sobol(d, scramble=True, seed=seed)
     u = sob.random(n_random)
-    score = _score(family, plant, spec, _unit_to_theta(family, u))
+    score = _score(family, plant, spec, _unit_to_theta(family, u), plants=plants)
     checks = n_random
     if not np.isfinite(score.max()):
         raise ValueError("family: no feasible controller in the box for the FBA baseline")
@@ -88,7 +97,7 @@ def fba_tune(
     for r in range(rounds):
         local = qmc.Sobol(d, scramble=True, seed=seed + 1 + r).random(n_local)
         cand = np.clip(best_u + (2.0 * local - 1.0) * half, 0.0, 1.0)
-        s = _score(family, plant, spec, _unit_to_theta(family, cand))
+        s = _score(family, plant, spec, _unit_to_theta(family, cand), plants=plants)
         checks += n_local
         i = int(np.argmax(s))
         if s[i] > best_s:

@@ -30,6 +30,7 @@ from optimizer.families.base import ControllerError, ControllerFamily, tustin_so
 from optimizer.families.pid import pid_continuous
 from optimizer.feasibility.checkers import check_family
 from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.feasibility.uncertainty import PlantSet
 from optimizer.frf_data import Frd, sos_frequency_response
 
 __all__ = [
@@ -88,8 +89,10 @@ def loop_shaping_tune(
     min_phase_margin_deg: float = 35.0,
     f_min_hz: float = 20.0,
     f_max_hz: float = 1000.0,
+    plants: PlantSet | None = None,
 ) -> LsResult:
     """The LS controller on the measured ``plant`` (m/N); see the module docstring.
+    ``plants``: the plant set the certificate covers (default: from ``plant`` alone).
 
     ``family`` is the PID + low-pass family (parameters ``[kp, ki, kd, f]``); candidates outside
     its box are clipped into it. Raises ``ValueError`` if no crossover is accepted.
@@ -111,7 +114,7 @@ def loop_shaping_tune(
     theta = _in_box(family, theta)
     c = family.frequency_response(theta, f)
     loop = plant.response[None, :] * c
-    rep = check_family(plant, family, theta, spec)  # the tuner's certificate
+    rep = check_family(plant, family, theta, spec, plants)  # the tuner's certificate
     pm = phase_margin_deg(loop)
     ok = rep.feasible & (pm >= min_phase_margin_deg)
     if not np.any(ok):

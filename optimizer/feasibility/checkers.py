@@ -86,17 +86,25 @@ def check_family(
 
 
 def higs_checker(
-    df_spec: FeasibilitySpec | None = None, options: CircleOptions | None = None
+    df_spec: FeasibilitySpec | None = None,
+    options: CircleOptions | None = None,
+    second: Frd | None = None,
 ) -> Checker:
     """Circle certificate (+ ``df_spec`` on the describing-function loop when given) of a
-    :class:`~optimizer.families.higs.HigsFamily`; see the module docstring.
+    :class:`~optimizer.families.higs.HigsFamily`; see the module docstring. second: the axis
+    identified at another amplitude (the plant set of the saturation screen below ``f_1``).
 
     Reasons are prefixed by the certificate status (``"uncertified: circle: ..."``,
     ``"rejected: necessary: ..."``) or by ``"describing function: "`` for the robustness spec.
     """
+    sets: dict[int, PlantSet] = {}
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
-        cert = certify_family(family, thetas, plant, options)
+        pset = sets.get(id(plant))
+        if pset is None or pset.plant is not plant:
+            sets.clear()
+            pset = sets[id(plant)] = plant_set(plant, second)
+        cert = certify_family(family, thetas, plant, options, plants=pset)
         ok = cert.certified.copy()
         reasons = [
             [] if s == CERTIFIED else [f"{s}: {r}" for r in rs]

@@ -46,6 +46,21 @@ margin on the describing-function loop: it is a guarantee (for the plants in the
 is an approximation; and ``rho = 1/3`` is exactly what every LTI loop meeting the 6 dB modulus
 margin tolerates (``|S| <= 2`` gives ``|T| <= 3``), the robustness the linear competitors have.
 
+Saturation (issue 15): the amplifier clips the force at ``u_max``; ``sat(u) / u`` lies in the
+sector ``[eps, 1]`` while ``|u| <= u_max / eps``, and the describing function of the saturation,
+``-1/N(A)``, runs along the real axis from ``-1`` (no clipping) to ``-1/eps``. A loop whose
+Nyquist curve crosses that interval has a predicted limit cycle there: the low-frequency phase
+crossover of a conditionally stable loop (a soft loop behind a large lag boost) is where wind-up
+starts. The loops ``P C_par`` (HIGS output 0) and ``P (C_par + C_pre D C_post)`` with the
+HIGS's describing function ``D`` must stay off ``[-1/eps, -1]`` on every measured segment (beyond its interpolation uncertainty
+and ``rho``) and, below ``f_1``, for every plant of the low-frequency box
+(:func:`~optimizer.feasibility.low_frequency.segment_meets_box`). This is a describing-function
+screen, not a proof: the off-axis circle criterion for the sector (the disk with that
+diameter) would be one for the LTI loops, but it rejected ~95 % of the certified candidates of
+the jobs' box on wb-001 at ``eps = 0.2``, and with the HIGS frozen in its gain or integrator
+mode instead of its describing function the screen rejected stiff, tuned loops that cross
+the interval near their crossover in those modes only.
+
 Necessary conditions (their failure means the controller is known to be unstable, 'rejected'):
 the LTI loops with the HIGS replaced by ``k_h`` (gain mode) and by the runtime's integrator
 ``omega_h Ts / (1 - z^-1)`` (integrator mode) must both pass the Nyquist test. A candidate that
@@ -58,14 +73,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from optimizer.families.higs import HigsParts, HigsSections
+from optimizer.families.higs import HigsParts, HigsSections, higs_df_stack
+from optimizer.feasibility.low_frequency import low_grid, segment_meets_box
 from optimizer.feasibility.nyquist import (
     NyquistOptions,
     NyquistResult,
     Reason,
     interpolation_uncertainty,
     nyquist_test,
+    segment_distance,
 )
+from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd, FrdError, sos_frequency_response
 
 CERTIFIED, UNCERTIFIED, REJECTED = "certified", "uncertified", "rejected"
@@ -79,7 +97,10 @@ class CircleOptions:
     the sections are not given); plant_uncertainty: ``rho``, certify every plant
     ``P (1 + Delta)`` with ``|Delta(j w)| <= rho`` (module docstring, "robust variant"; 0 = the
     measured plant only); low_decades: how far below ``f_1`` the low-end extrapolation reaches
-    (decades); nyquist: options of the Nyquist tests of the linear loops."""
+    (decades); nyquist: options of the Nyquist tests of the linear loops;
+    saturation_sector: ``eps`` of the actuator saturation as a sector ``[eps, 1]``
+    nonlinearity (module docstring, "saturation"; 0 = not checked): no loop may cross the
+    saturation's describing function for demands up to ``1/eps`` times the force limit."""
 
     margin: float = 0.0
     uncertainty_factor: float = 2.0
@@ -91,6 +112,7 @@ class CircleOptions:
     plant_uncertainty: float = 0.0
     low_decades: float = 3.0
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
+    saturation_sector: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("margin", "uncertainty_factor", "variance_sigmas"):
@@ -101,6 +123,8 @@ class CircleOptions:
             raise ValueError(f"plant_uncertainty: must be in [0, 1), got {self.plant_uncertainty}")
         if not (np.isfinite(self.low_decades) and self.low_decades > 0):
             raise ValueError(f"low_decades: must be finite and > 0, got {self.low_decades}")
+        if not (0 <= self.saturation_sector < 1):
+            raise ValueError(f"saturation_sector: must be in [0, 1), got {self.saturation_sector}")
         if not (0 < self.asymptote_tol_deg < 90):
             raise ValueError(f"asymptote_tol_deg: must be in (0, 90), got {self.asymptote_tol_deg}")
 
@@ -188,6 +212,7 @@ def higs_certificate(
     post_integrators: int = 1,
     n_unstable_poles: int = 0,
     options: CircleOptions | None = None,
+    plants: PlantSet | None = None,
 ) -> HigsCertificate:
     """Certify a stack of HIGS controllers on the plant FRF (see the module docstring).
 
@@ -196,7 +221,9 @@ def higs_certificate(
     fs: axis sample rate (Hz). sections: the discrete sections, to check the poles of
     ``C_pre`` / ``C_post`` (when omitted they are assumed stable, as every family box ensures).
     plant_integrators: pure integrators of ``P``; post_integrators: poles of ``C_post`` at
-    ``z = 1``; n_unstable_poles: open-loop unstable plant poles.
+    ``z = 1``; n_unstable_poles: open-loop unstable plant poles. plants: the plant set whose
+    low-frequency box the saturation check uses below ``f_1`` (default: from ``plant`` alone;
+    only with ``sections``).
     """
     opt = options or CircleOptions()
     f = plant.frequencies_hz
@@ -249,6 +276,38 @@ def higs_certificate(
             sections.post, post_integrators
         )
 
+    sat_min = np.full(n, np.inf)
+    sat_f = np.zeros(n)
+    if opt.saturation_sector > 0:
+        eps = opt.saturation_sector
+        df = higs_df_stack(2 * np.pi * f, parts.omega_h, parts.k_h)
+        l_df = np.asarray(plant.response) * (parts.par + parts.pre * df * parts.post)
+        for lp in (loops["L_par"], l_df):
+            lm = np.abs(lp)
+            margin = (
+                distance_to_interval(lp, -1.0 / eps, -1.0)
+                - opt.uncertainty_factor * interpolation_uncertainty(lp)
+                - rho * np.maximum(lm[:, 1:], lm[:, :-1])
+            )
+            k = np.argmin(margin, axis=1)
+            worse = margin[np.arange(n), k] < sat_min
+            sat_min = np.where(worse, margin[np.arange(n), k], sat_min)
+            sat_f = np.where(worse, f[k], sat_f)
+        if sections is not None:
+            pset = plants if plants is not None else plant_set(plant)
+            fl = low_grid(float(f[0]), pset.low.options)
+            pre_low = sos_frequency_response(sections.pre, fl, fs)
+            post_low = sos_frequency_response(sections.post, fl, fs)
+            par_low = sos_frequency_response(sections.par, fl, fs)
+            df_low = higs_df_stack(2 * np.pi * fl, parts.omega_h, parts.k_h)
+            for cx in (par_low, par_low + pre_low * df_low * post_low):
+                # L = C P real in [-1/eps, -1]  <=>  1/P = C / L on the segment -eps C .. -C
+                hit = segment_meets_box(pset.low, fl, -eps * cx, -cx)
+                bad = np.any(hit, axis=1)
+                k = np.argmax(hit, axis=1)
+                sat_f = np.where(bad & (sat_min > 0), fl[k], sat_f)
+                sat_min = np.where(bad, np.minimum(sat_min, 0.0), sat_min)
+
     status = np.full(n, CERTIFIED, dtype=object)
     reasons: list[tuple[str, ...]] = []
     for i in range(n):
@@ -287,6 +346,13 @@ def higs_certificate(
             r.append(
                 f"circle: 1/k_h + Re G = {circle_min[i]:.3g} at {f[worst[i]]:.4g} Hz"
                 + (f" (margin {opt.margin:g})" if opt.margin > 0 else "")
+            )
+        if not sat_min[i] > 0:
+            r.append(
+                f"saturation: a loop crosses [-{1 / opt.saturation_sector:g}, -1] near "
+                f"{sat_f[i]:.3g} Hz (limit cycle under the force limit predicted by the "
+                f"saturation's describing function for demands up to "
+                f"{1 / opt.saturation_sector:g} x the limit)"
             )
         reasons.append(tuple(r))
         if nec:
@@ -331,10 +397,32 @@ def _low_end(
     return np.min(np.where(np.isfinite(val), val, -np.inf), axis=1)
 
 
+def distance_to_interval(points: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Distance from each straight segment ``points[..., k] -> points[..., k+1]`` to the real
+    interval ``[lo, hi]``, ``(..., m - 1)``; 0 where the segment crosses it."""
+    a, b = points[..., :-1], points[..., 1:]
+
+    def to_interval(z: np.ndarray) -> np.ndarray:
+        return np.hypot(np.maximum(np.maximum(lo - z.real, 0.0), z.real - hi), z.imag)
+
+    d = np.minimum(to_interval(a), to_interval(b))
+    d = np.minimum(d, np.minimum(segment_distance(points, lo), segment_distance(points, hi)))
+    dy = b.imag - a.imag
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = a.real - a.imag * (b.real - a.real) / np.where(dy != 0, dy, 1.0)
+    cross = (a.imag * b.imag <= 0) & (dy != 0) & (x >= lo) & (x <= hi)
+    return np.where(cross, 0.0, d)
+
+
 def certify_family(
-    family, theta: np.ndarray, plant: Frd, options: CircleOptions | None = None
+    family,
+    theta: np.ndarray,
+    plant: Frd,
+    options: CircleOptions | None = None,
+    plants: PlantSet | None = None,
 ) -> HigsCertificate:
-    """:func:`higs_certificate` for ``theta (n, d)`` of a :class:`HigsFamily` on ``plant``."""
+    """:func:`higs_certificate` for ``theta (n, d)`` of a :class:`HigsFamily` on ``plant``
+    (``plants``: the plant set for the saturation check below ``f_1``)."""
     f = plant.frequencies_hz
     secs = family.higs_sections(theta)
     parts = HigsParts(
@@ -344,4 +432,4 @@ def certify_family(
         omega_h=secs.omega_h,
         k_h=secs.k_h,
     )
-    return higs_certificate(plant, parts, family.fs, sections=secs, options=options)
+    return higs_certificate(plant, parts, family.fs, sections=secs, options=options, plants=plants)

@@ -140,12 +140,17 @@ def low_grid(f1_hz: float, options: LowFrequencyOptions | None = None) -> np.nda
 
 
 def fit_low_frequency(
-    plant: Frd, radius: np.ndarray, options: LowFrequencyOptions | None = None
+    plant: Frd,
+    radius: np.ndarray,
+    options: LowFrequencyOptions | None = None,
+    estimate_from: np.ndarray | None = None,
 ) -> LowFrequencyModel:
     """Bound ``(m, c, k)`` from the lines in the fit band (see the module docstring).
 
     plant: measured ``P`` (m/N), ``(n_freq,)``; radius: its uncertainty radius per line (m/N),
-    ``(n_freq,)``.
+    ``(n_freq,)``; estimate_from: the response (m/N, on the plant's grid) the reported
+    least-squares estimate is fitted to (default ``plant``; e.g. the FRF extrapolated to
+    infinite amplitude, whose friction bias is smaller).
     """
     opt = options or LowFrequencyOptions()
     f = plant.frequencies_hz
@@ -188,6 +193,8 @@ def fit_low_frequency(
     k_lo = 0.0
     ok = c_lo <= c_hi and np.all(np.isfinite(ext))
     # least squares estimate (reported): Re x = k - m w^2, Im x = c w
+    if estimate_from is not None:
+        x = 1.0 / np.asarray(estimate_from)[sel]
     a_ls = np.stack([-(w**2), np.ones_like(w)], 1) / np.abs(x)[:, None]
     mk, *_ = np.linalg.lstsq(a_ls, x.real / np.abs(x), rcond=None)
     c_ls = float(np.sum(x.imag * w / np.abs(x) ** 2) / np.sum(w**2 / np.abs(x) ** 2))
@@ -250,18 +257,7 @@ def low_end_sensitivity(model: LowFrequencyModel, f_hz: np.ndarray, controller: 
     cc = np.atleast_2d(np.asarray(controller, complex))
     if not model.consistent:
         return np.full(cc.shape, np.inf)
-    opt = model.options
-    w = 2 * np.pi * np.asarray(f_hz, float)
-    (m_lo, m_hi), (c_lo, c_hi), (k_lo, k_hi) = (
-        model.mass_kg, model.damping_n_s_per_m, model.stiffness_n_per_m
-    )  # fmt: skip
-    re_lo, re_hi = k_lo - m_hi * w**2, k_hi - m_lo * w**2
-    im_lo, im_hi = c_lo * w, c_hi * w
-    # grow by the model error relative to the largest |1/P| of the rectangle
-    eps = w * opt.tau_max_s + opt.model_floor
-    big = np.hypot(np.maximum(np.abs(re_lo), np.abs(re_hi)), im_hi)
-    grow = eps * big
-    re_lo, re_hi, im_lo, im_hi = re_lo - grow, re_hi + grow, im_lo - grow, im_hi + grow
+    re_lo, re_hi, im_lo, im_hi = _box(model, 2 * np.pi * np.asarray(f_hz, float))
     corners = [re_lo + 1j * im_lo, re_hi + 1j * im_lo, re_hi + 1j * im_hi, re_lo + 1j * im_hi]
     worst = np.zeros(cc.shape)
     for i in range(4):
@@ -269,3 +265,42 @@ def low_end_sensitivity(model: LowFrequencyModel, f_hz: np.ndarray, controller: 
         worst = np.maximum(worst, _edge_max_ratio(a[None, :], (b - a)[None, :], cc))
     inside = (-cc.real >= re_lo) & (-cc.real <= re_hi) & (-cc.imag >= im_lo) & (-cc.imag <= im_hi)
     return np.where(inside, np.inf, worst)
+
+
+def _box(model: LowFrequencyModel, w: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The rectangle of ``1/P`` at ``w`` (rad/s), grown by the model error:
+    ``(re_lo, re_hi, im_lo, im_hi)``."""
+    (m_lo, m_hi), (c_lo, c_hi), (k_lo, k_hi) = (
+        model.mass_kg, model.damping_n_s_per_m, model.stiffness_n_per_m
+    )  # fmt: skip
+    re_lo, re_hi = k_lo - m_hi * w**2, k_hi - m_lo * w**2
+    im_lo, im_hi = c_lo * w, c_hi * w
+    eps = w * model.options.tau_max_s + model.options.model_floor
+    grow = eps * np.hypot(np.maximum(np.abs(re_lo), np.abs(re_hi)), im_hi)
+    return re_lo - grow, re_hi + grow, im_lo - grow, im_hi + grow
+
+
+def segment_meets_box(
+    model: LowFrequencyModel, f_hz: np.ndarray, start: np.ndarray, end: np.ndarray
+) -> np.ndarray:
+    """Does the straight segment ``start -> end`` in the ``1/P`` plane (``(n, n_low)`` each)
+    meet the rectangle of the box at ``f_hz``? Liang-Barsky clipping; ``True`` everywhere when
+    the model is not consistent."""
+    a = np.atleast_2d(np.asarray(start, complex))
+    b = np.atleast_2d(np.asarray(end, complex))
+    if not model.consistent:
+        return np.ones(np.broadcast_shapes(a.shape, b.shape), bool)
+    re_lo, re_hi, im_lo, im_hi = _box(model, 2 * np.pi * np.asarray(f_hz, float))
+    d = b - a
+    t0 = np.zeros(np.broadcast_shapes(a.shape, b.shape))
+    t1 = np.ones_like(t0)
+    meets = np.ones_like(t0, bool)
+    for p, q in ((-d.real, a.real - re_lo), (d.real, re_hi - a.real),
+                 (-d.imag, a.imag - im_lo), (d.imag, im_hi - a.imag)):  # fmt: skip
+        # inside where p t <= q; parallel (p == 0) and outside (q < 0): never
+        meets &= ~((p == 0) & (q < 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(p != 0, q / np.where(p != 0, p, 1.0), 0.0)
+        t0 = np.where(p < 0, np.maximum(t0, r), t0)
+        t1 = np.where(p > 0, np.minimum(t1, r), t1)
+    return meets & (t0 <= t1)

@@ -256,7 +256,12 @@ def check_lti(
     n = loop.response.shape[0]
     f1 = plant.frequencies_hz[0]
     low_s = None
-    if controller_low is not None:
+    if controller_low is not None and not pset.low.consistent:
+        # no plant of the model class fits the lowest lines: nothing below f1 is certified
+        low_s = np.full((n, controller_low.frequencies_hz.size), np.inf)
+        n0 = spec.plant_integrators + int(controller_integrators)
+        ny = nyquist_test(loop, n0, spec.plant_unstable_poles, spec.nyquist, radius=rad)
+    elif controller_low is not None:
         fl = controller_low.frequencies_hz
         if fl[-1] >= f1:
             raise FrdError("controller_low.frequencies_hz", f"must lie below {f1:g} Hz")

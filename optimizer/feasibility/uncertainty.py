@@ -107,6 +107,9 @@ def plant_set(
     options: UncertaintyOptions | None = None,
     low_options: LowFrequencyOptions | None = None,
 ) -> PlantSet:
-    """:class:`PlantSet` of a measured FRF (``second``: the other-amplitude FRF, optional)."""
+    """:class:`PlantSet` of a measured FRF (``second``: the FRF at half the amplitude, optional;
+    the reported low-frequency estimate is then fitted to ``2 P - P2``)."""
     r = plant_radius(plant, second, options)
-    return PlantSet(plant, r, fit_low_frequency(plant, r, low_options))
+    # a bias falling like 1/A, with the second FRF at half the amplitude, is gone in 2 P - P2
+    est = None if second is None else 2.0 * plant.response - np.asarray(second.response)
+    return PlantSet(plant, r, fit_low_frequency(plant, r, low_options, est))

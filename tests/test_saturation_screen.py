@@ -1,0 +1,40 @@
+"""The saturation screen of the HIGS certificate (issue 15): its geometry has known answers and
+it is what separates the wind-up candidates."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from optimizer.feasibility.circle import distance_to_interval
+from optimizer.feasibility.low_frequency import fit_low_frequency, segment_meets_box
+from optimizer.feasibility.uncertainty import plant_radius
+from optimizer.frf_data import Frd
+
+
+def test_distance_to_interval_known_answers() -> None:
+    pts = np.array([[-3 + 1j, -3 - 1j], [-0.5 + 1j, -0.5 - 1j], [-12 + 0j, -11 + 0j],
+                    [-2 + 2j, -1 + 2j]])  # fmt: skip
+    d = distance_to_interval(pts, -10.0, -1.0)[:, 0]
+    np.testing.assert_allclose(d, [0.0, 0.5, 1.0, 2.0])
+
+
+def test_segment_meets_box_known_answers() -> None:
+    f = np.geomspace(10.0, 40.0, 30)
+    w = 2 * np.pi * f
+    p = 1.0 / (-1.5 * w**2)
+    model = fit_low_frequency(Frd(f, p), 0.01 * np.abs(p))
+    w0 = 2 * np.pi * np.array([1.0])
+    x = -1.5 * w0**2  # a point of the rectangle at 1 Hz (1/P of the mass)
+    inside = segment_meets_box(model, [1.0], np.array([[x - 1j]]), np.array([[x + 1j]]))
+    away = segment_meets_box(model, [1.0], np.array([[x + 1e3]]), np.array([[x + 1e3 + 5j]]))
+    assert inside[0, 0] and not away[0, 0]
+
+
+def test_plant_radius_terms() -> None:
+    f = np.array([10.0, 20.0])
+    p = Frd(f, np.array([1.0 + 0j, 2.0]), np.array([0.01, 0.04]))
+    q = Frd(f, np.array([1.1 + 0j, 2.0]))
+    np.testing.assert_allclose(plant_radius(p), 0.1 * np.abs(p.response) + 3 * np.array([0.1, 0.2]))
+    np.testing.assert_allclose(
+        plant_radius(p, q), 0.02 * np.abs(p.response) + 3 * np.array([0.1, 0.2]) + [0.2, 0.0]
+    )
