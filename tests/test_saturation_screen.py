@@ -38,3 +38,36 @@ def test_plant_radius_terms() -> None:
     np.testing.assert_allclose(
         plant_radius(p, q), 0.02 * np.abs(p.response) + 3 * np.array([0.1, 0.2]) + [0.2, 0.0]
     )
+
+
+def test_the_wind_up_candidate_is_rejected_and_does_wind_up() -> None:
+    """The parallel-lag candidate that the nominal certificate accepts on wb-001 and wb-002
+    (found by 500 certified samples per machine, raw box) winds up under the 300 N clip after
+    a 1 mm move; the saturation screen rejects it, and keeps the jobs'-box controllers."""
+    from hal.backends.sim import SimAxis
+    from hal.messages import ExperimentRequest, MoveMsg, SafetyLimits, TrajectoryMsg
+    from optimizer.families.higs import HigsFamily
+    from optimizer.feasibility.circle import CircleOptions, certify_family
+
+    fam = HigsFamily(10_000.0, parallel_lag=True)
+    theta = np.array([[1.45067e5, 31.5, 751.5, 13.7, 45.2, 50.4, 71.8]])
+    axis = SimAxis("wb-001")
+    axis.configure()
+    axis.activate()
+    try:
+        f = np.geomspace(0.5, 4900.0, 1500)
+        plant = Frd(f, axis.stage.true_frf(f))
+        assert certify_family(fam, theta, plant, CircleOptions(saturation_sector=0.0)).certified[0]
+        cert = certify_family(fam, theta, plant)
+        assert not cert.certified[0]
+        assert any(r.startswith("saturation") for r in cert.reasons[0])
+        traj = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=2.0)])
+        res = axis.run_experiment(ExperimentRequest(
+            experiment_id="windup", controller=fam.to_description(theta[0]), trajectory=traj,
+            channels=["e"], noise=False, limits=SafetyLimits(max_abs_u_n=1e5, max_abs_e_m=5e-2),
+        ))  # fmt: skip
+    finally:
+        axis.shutdown()
+    assert res.status == "ok"
+    # still oscillating by millimetres 2 s after the move (a stable loop rests at nanometres)
+    assert np.max(np.abs(res.e[-5000:])) > 1e-3

@@ -44,6 +44,23 @@ class Verdicts(NamedTuple):
 Checker = Callable[[Frd, Any, np.ndarray], Verdicts]
 
 
+def _plant_sets(
+    second: Frd | None,
+    uncertainty: UncertaintyOptions | None = None,
+    low: LowFrequencyOptions | None = None,
+) -> Callable[[Frd], PlantSet]:
+    """``plant -> plant_set(plant, second, ...)``, built once per plant object (a checker is
+    called many times on the job's one FRF)."""
+    last: list[PlantSet] = []
+
+    def of(plant: Frd) -> PlantSet:
+        if not last or last[0].plant is not plant:
+            last[:] = [plant_set(plant, second, uncertainty, low)]
+        return last[0]
+
+    return of
+
+
 def lti_checker(
     spec: FeasibilitySpec | None = None,
     second: Frd | None = None,
@@ -55,14 +72,10 @@ def lti_checker(
     identified at another amplitude, on the plant's grid; ``None``: the variance and a 10 %
     floor only), the controller evaluated below the lowest line too."""
     spec = spec or FeasibilitySpec()
-    sets: dict[int, PlantSet] = {}
+    plants_of = _plant_sets(second, uncertainty, low)
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
-        pset = sets.get(id(plant))
-        if pset is None or pset.plant is not plant:
-            sets.clear()  # one plant per job: keep only the latest
-            pset = sets[id(plant)] = plant_set(plant, second, uncertainty, low)
-        rep = check_family(plant, family, thetas, spec, pset)
+        rep = check_family(plant, family, thetas, spec, plants_of(plant))
         return Verdicts(rep.feasible.copy(), [list(r) for r in rep.reasons])
 
     return check
@@ -97,14 +110,10 @@ def higs_checker(
     Reasons are prefixed by the certificate status (``"uncertified: circle: ..."``,
     ``"rejected: necessary: ..."``) or by ``"describing function: "`` for the robustness spec.
     """
-    sets: dict[int, PlantSet] = {}
+    plants_of = _plant_sets(second)
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
-        pset = sets.get(id(plant))
-        if pset is None or pset.plant is not plant:
-            sets.clear()
-            pset = sets[id(plant)] = plant_set(plant, second)
-        cert = certify_family(family, thetas, plant, options, plants=pset)
+        cert = certify_family(family, thetas, plant, options, plants=plants_of(plant))
         ok = cert.certified.copy()
         reasons = [
             [] if s == CERTIFIED else [f"{s}: {r}" for r in rs]

@@ -112,7 +112,7 @@ class CircleOptions:
     plant_uncertainty: float = 0.0
     low_decades: float = 3.0
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
-    saturation_sector: float = 0.1
+    saturation_sector: float = 0.2
 
     def __post_init__(self) -> None:
         for name in ("margin", "uncertainty_factor", "variance_sigmas"):

@@ -161,8 +161,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--plant-uncertainty", type=float, default=0.0, help="rho of the certificate (0: nominal)"
     )
+    ap.add_argument(
+        "--saturation-sector", type=float, default=CircleOptions().saturation_sector,
+        help="eps of the saturation screen (0: off, the certificate before issue 15)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
-    options = CircleOptions(plant_uncertainty=args.plant_uncertainty)
+    options = CircleOptions(
+        plant_uncertainty=args.plant_uncertainty, saturation_sector=args.saturation_sector
+    )
     traj = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=args.dwell)])
     f = np.geomspace(0.5, 4900.0, 1500)
     limits = SafetyLimits(max_abs_u_n=args.max_force, max_abs_e_m=1e-2)
