@@ -52,8 +52,9 @@ sector ``[eps, 1]`` while ``|u| <= u_max / eps``, and the describing function of
 Nyquist curve crosses that interval has a predicted limit cycle there: the low-frequency phase
 crossover of a conditionally stable loop (a soft loop behind a large lag boost) is where wind-up
 starts. The loops ``P C_par`` (HIGS output 0) and ``P (C_par + C_pre D C_post)`` with the
-HIGS's describing function ``D`` must stay off ``[-1/eps, -1]`` on every measured segment (beyond its interpolation uncertainty
-and ``rho``) and, below ``f_1``, for every plant of the low-frequency box
+HIGS's describing function ``D`` must stay off ``[-1/eps, -1]`` on every measured segment
+(beyond its interpolation uncertainty and ``rho``) and, below ``f_1``, for every plant of the
+low-frequency box
 (:func:`~optimizer.feasibility.low_frequency.segment_meets_box`). This is a describing-function
 screen, not a proof: the off-axis circle criterion for the sector (the disk with that
 diameter) would be one for the LTI loops, but it rejected ~95 % of the certified candidates of

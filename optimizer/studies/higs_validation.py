@@ -140,6 +140,25 @@ def sample_until_certified(
     raise RuntimeError(f"n_certified: only {got} certified in {max_batches} x {batch} samples")
 
 
+def windup_rows(
+    family: HigsFamily,
+    plant: Frd,
+    theta: np.ndarray,
+    winds_up: Callable[[ControllerMsg], bool],
+    sectors: tuple[float, ...] = (0.1, 0.2, 0.3, 0.5),
+) -> dict:
+    """The saturation screen on nominally certified ``theta``: which of them ``winds_up`` (a
+    simulation with the force clip), and how many of all / of those the certificate keeps at
+    each ``saturation_sector``."""
+    bad = np.array([bool(winds_up(family.to_description(row))) for row in theta])
+    out: dict = {"nominally_certified": int(theta.shape[0]), "wind_up": int(bad.sum()),
+                 "wind_up_theta": theta[bad].tolist(), "kept": {}}  # fmt: skip
+    for eps in sectors:
+        ok = certify_family(family, theta, plant, CircleOptions(saturation_sector=eps)).certified
+        out["kept"][str(eps)] = {"all": int(ok.sum()), "wind_up": int(np.sum(ok & bad))}
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     """Bench: the validation on simulated axes over the HAL (true FRF of each stage)."""
     from hal.backends.sim import SimAxis  # the entry point wires a simulated axis, like headline
@@ -164,6 +183,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--saturation-sector", type=float, default=CircleOptions().saturation_sector,
         help="eps of the saturation screen (0: off, the certificate before issue 15)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--windup", action="store_true",
+        help="instead: nominally certified candidates, 1 mm move, 2 s dwell; which wind up "
+        "(|e| > 1 mm at the end) and what the saturation screen keeps",
     )  # fmt: skip
     args = ap.parse_args(argv)
     options = CircleOptions(
@@ -198,6 +222,24 @@ def main(argv: list[str] | None = None) -> None:
             return decays(res.e, int(end_motion), int(end_dwell), floor_m=1e-9)
 
         t0 = time.perf_counter()
+        if args.windup:
+            nominal = CircleOptions(plant_uncertainty=args.plant_uncertainty, saturation_sector=0)
+            th = sample_until_certified(fam, plant, args.certified, seed=args.seed, options=nominal)
+            th = th[certify_family(fam, th, plant, nominal).certified]
+            short = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=2.0)])
+
+            def winds_up(ctrl: ControllerMsg, _axis=axis, _c=counter, _t=short) -> bool:
+                req = ExperimentRequest(
+                    experiment_id=f"windup-{next(_c)}", controller=ctrl, trajectory=_t,
+                    channels=["e"], noise=False, limits=limits,
+                )  # fmt: skip
+                res = _axis.run_experiment(req)
+                return res.status != "ok" or float(np.max(np.abs(res.e[-5000:]))) > 1e-3
+
+            row = {"plant": machine, **windup_rows(fam, plant, th, winds_up)}
+            row["seconds"] = round(time.perf_counter() - t0, 1)
+            print(json.dumps(row))
+            continue
         theta = sample_until_certified(fam, plant, args.certified, seed=args.seed, options=options)
         val = validate_certificate(fam, plant, theta, truth, label=machine, options=options)
         row = val.summary()
