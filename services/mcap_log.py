@@ -200,6 +200,10 @@ class EventRecord:
     log_time_ns: int
 
 
+#: experiment id suffix of a job's second identification (another excitation amplitude)
+SECOND_FRF_SUFFIX = "-frf2"
+
+
 @dataclass
 class LogContents:
     """Everything :func:`read_log` recovered from one job log, in write order per channel.
@@ -223,8 +227,16 @@ class LogContents:
 
     @property
     def frf(self) -> LoggedFrf | None:
-        """The latest FRF of the job, or None."""
-        return self.frfs[-1] if self.frfs else None
+        """The job's plant FRF (the latest identification at the job's amplitude), or None."""
+        main = [x for x in self.frfs if not x.result.experiment_id.endswith(SECOND_FRF_SUFFIX)]
+        return main[-1] if main else None
+
+    @property
+    def second_frf(self) -> LoggedFrf | None:
+        """The same axis identified at the second amplitude (the certificate's plant set), or
+        None."""
+        second = [x for x in self.frfs if x.result.experiment_id.endswith(SECOND_FRF_SUFFIX)]
+        return second[-1] if second else None
 
 
 # ---------------------------------------------------------------------------- raw record scan

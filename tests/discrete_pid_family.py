@@ -14,7 +14,6 @@ from typing import Literal
 import numpy as np
 
 from optimizer.families.base import ControllerFamily
-from optimizer.feasibility.checkers import lti_checker
 from optimizer.settling_tuner import estimate_search_box
 from optimizer.tuning.baselines import FbaMethod
 from optimizer.tuning.esc import EscMethod
@@ -62,7 +61,7 @@ class DiscretePidTuning(FamilyTuning):
     default_baselines = ("fba",)
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
-        cert = lti_checker(ctx.spec)
+        cert = ctx.lti_certificate()
         box = self.spec.box()
         if box is None:
             box = estimate_search_box(

@@ -218,7 +218,7 @@ def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
         logged = [x.request.experiment_id for x in read_log(mgr.log_path(job_id)).experiments]
         node.stop()
         node = EmbeddedAxis(MACHINE, port=node.port, pace=1.0).start()
-        parse = manager.parse_spec
+        parse = manager.parse_logged_spec
 
         def changed(spec):
             s = parse(spec)
@@ -226,7 +226,7 @@ def test_resume_refuses_a_log_whose_requests_the_pipeline_no_longer_makes(
                 update={"limits": s.limits.model_copy(update={"max_abs_u_n": 250.0})}
             )
 
-        monkeypatch.setattr(manager, "parse_spec", changed)
+        monkeypatch.setattr(manager, "parse_logged_spec", changed)
         before = executions(node)
         mgr.resume(job_id)
         assert mgr.wait(job_id, 60) == "failed"

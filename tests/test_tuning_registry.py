@@ -18,7 +18,7 @@ from optimizer.tuning import registry
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
-from services.jobs.spec import JobSpec, SpecError, parse_spec
+from services.jobs.spec import JobSpec, SpecError, parse_logged_spec, parse_spec
 from services.mcap_log import read_log
 from tests.discrete_pid_family import DiscretePidFamily, DiscretePidTuning
 from tests.process_helpers import executions
@@ -82,14 +82,16 @@ def test_a_new_family_runs_a_real_job_over_the_hal(tmp_path) -> None:
     assert esc["pid"] is None  # not a PID + low-pass: tables and loop plots skip it
     # every experiment ran exactly the family's section for its logged theta, and each passed
     # the LTI certificate on the logged FRF (recomputed here, not read back)
-    frf = log.frf.result
-    plant = Frd(frf.frequencies_hz, frf.response, frf.variance if frf.variance.size else None)
+    plant, second = (
+        Frd(x.result.frequencies_hz, x.result.response, x.result.variance)
+        for x in (log.frf, log.second_frf)
+    )
     lo, hi = np.array(result["box"]["lower"]), np.array(result["box"]["upper"])
     fam = DiscretePidFamily(result["fs_hz"], lo, hi)
     tuned = [x for x in log.experiments if x.theta is not None]
     assert len(tuned) >= n // 2
     thetas = np.array([x.theta for x in tuned])
-    verdict = lti_checker(FeasibilitySpec())(plant, fam, thetas)
+    verdict = lti_checker(FeasibilitySpec(), second=second)(plant, fam, thetas)
     assert verdict.feasible.all()
     for x in tuned:
         np.testing.assert_allclose(x.request.controller.c_pre, fam.sections(x.theta[None, :])[0])
@@ -125,36 +127,34 @@ def test_no_family_name_chooses_behaviour_in_services() -> None:
     assert found == [], "\n".join(found)
 
 
-def test_a_log_written_before_the_interface_resumes_to_the_same_result(tmp_path) -> None:
+def test_a_log_of_an_earlier_pipeline_is_read_and_refused_safely_on_resume(tmp_path) -> None:
     """``tests/data/pre_interface_job.mcap``: a job of the release before the tuning-method
-    interface (pid family, the former shared controller keys in its spec), killed with 6
-    experiments logged. Resumed now, it asks the axis only for what is not logged and ends
-    where a fresh job of the same spec ends."""
+    interface (pid family, the former shared controller keys in its spec, one FRF), killed
+    with 6 experiments logged. Its spec still parses, as that release ran it (one
+    identification). Its baselines were certified by the former certificate (issue 15
+    changed it), so the pipeline now asks for other validation requests: the resume must
+    refuse at the first one that differs, run nothing on the axis and leave the log as it
+    was. (Before the certificate change the same log resumed to a fresh job's result.)"""
     log = tmp_path / "runs" / "old" / "job.mcap"
     log.parent.mkdir(parents=True)
     shutil.copy(REPO / "tests" / "data" / "pre_interface_job.mcap", log)
     old = read_log(log)
-    assert old.result is None and len(old.experiments) == 6
+    assert old.result is None and len(old.experiments) == 6 and old.second_frf is None
     assert old.spec["controller"]["parallel_lag"] is True  # the former shared keys
+    spec = parse_logged_spec(old.spec)
+    assert spec.frf.second_amplitude_ratio is None and spec.controller.family == "pid"
+    assert parse_spec(old.spec).frf.second_amplitude_ratio == 0.5  # a new job's default
     with EmbeddedAxis("wb-003") as node:
         mgr = JobManager(tmp_path / "runs", HalConnector(endpoint=node.endpoint))
         try:
             before = executions(node)
             job_id = mgr.resume_from_log(log)
-            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-            resumed, ran = mgr.get(job_id)["result"], executions(node) - before
-            before = executions(node)
-            fresh_id = mgr.create(old.spec)
-            assert mgr.wait(fresh_id, 120) == "done", mgr.get(fresh_id)["error"]
-            fresh, fresh_ran = mgr.get(fresh_id)["result"], executions(node) - before
+            assert mgr.wait(job_id, 120) == "failed"
+            assert "was a different request" in mgr.get(job_id)["error"]
+            assert executions(node) == before
         finally:
             mgr.close()
-    assert ran == fresh_ran - 1 - 6  # the FRF and the 6 experiments came from the log
-    for name, c in fresh["controllers"].items():
-        r = resumed["controllers"][name]
-        assert (r["theta"], r["worst_settling_ms"], r["experiments"]) == (
-            c["theta"],
-            c["worst_settling_ms"],
-            c["experiments"],
-        ), name
-    assert resumed["tuner"] == fresh["tuner"]
+    again = read_log(log)
+    assert [x.request.experiment_id for x in again.experiments] == [
+        x.request.experiment_id for x in old.experiments
+    ]

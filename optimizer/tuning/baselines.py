@@ -25,7 +25,7 @@ class FbaMethod(TuningMethod):
         self.family, self.name, self.key, self.gate = family, name, key, gate
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
-        theta = fba_tune(self.family, ctx.plant, ctx.spec, seed=ctx.seed).theta
+        theta = fba_tune(self.family, ctx.plant, ctx.spec, seed=ctx.seed, plants=ctx.plants).theta
         return Design(self.name, self.family, theta, gate=self.gate)
 
 
@@ -38,5 +38,5 @@ class LoopShapingMethod(TuningMethod):
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         wide = PidFamily.wide(ctx.fs)
-        ls = loop_shaping_tune(wide, ctx.plant, ctx.spec)
+        ls = loop_shaping_tune(wide, ctx.plant, ctx.spec, plants=ctx.plants)
         return Design(self.name, wide, ls.theta, report={"crossover_hz": ls.crossover_hz})

@@ -167,6 +167,7 @@ class HigsTuning(FamilyTuning):
         cert = higs_checker(
             ctx.spec if spec.df_robustness else None,
             CircleOptions(plant_uncertainty=spec.plant_uncertainty),
+            second=ctx.second,
         )
         box = spec.box()
         if box is None:

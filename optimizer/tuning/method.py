@@ -40,8 +40,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from hal.messages import TrajectoryMsg
 from optimizer.experiment_client import ExperimentClient
 from optimizer.families.base import ControllerFamily
-from optimizer.feasibility.checkers import Checker
+from optimizer.feasibility.checkers import Checker, lti_checker
 from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import TunerCallbacks, TunerConfig
 
@@ -60,7 +61,10 @@ __all__ = [
 class TuningContext:
     """What every method starts from: the axis sample rate ``fs`` (Hz), the measured plant FRF
     ``u -> y`` (m/N), the moving mass (kg) read off it, the rigid-body feedforward gains
-    ``a1..a5`` every controller gets (``[0, 0, m, 0, 0]``), the job's robustness spec and seed."""
+    ``a1..a5`` every controller gets (``[0, 0, m, 0, 0]``), the job's robustness spec and seed,
+    and ``second``: the same axis identified at another excitation amplitude (None: not
+    measured). ``plants`` is the set of plants the measurement could have come from
+    (:func:`~optimizer.feasibility.uncertainty.plant_set`): what every certificate covers."""
 
     fs: float
     plant: Frd
@@ -68,6 +72,16 @@ class TuningContext:
     ff: np.ndarray
     spec: FeasibilitySpec
     seed: int
+    second: Frd | None = None
+    plants: PlantSet = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "plants", plant_set(self.plant, self.second))
+
+    def lti_certificate(self) -> Checker:
+        """Nyquist + the job's robustness spec for every plant of :attr:`plants` (the
+        certificate of a linear family)."""
+        return lti_checker(self.spec, second=self.second)
 
 
 @dataclass(frozen=True)

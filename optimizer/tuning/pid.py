@@ -16,7 +16,7 @@ from pydantic import model_validator
 from optimizer.baselines.loop_shaping import SHAPE_LOWER, SHAPE_UPPER, LoopShapePidFamily
 from optimizer.families.base import ControllerFamily
 from optimizer.families.pid import WIDE_LOWER, WIDE_UPPER, PidFamily
-from optimizer.feasibility.checkers import lti_checker
+from optimizer.feasibility.checkers import Checker
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import estimate_search_box
@@ -61,12 +61,14 @@ class PidSpec(ControllerSpecBase):
 
 
 def pid_search_family(
-    plant: Frd, fs: float, mass_kg: float, kind: str, spec: FeasibilitySpec, seed: int = 0
-) -> LoopShapePidFamily | PidFamily:
+    plant: Frd, fs: float, mass_kg: float, kind: str, spec: FeasibilitySpec, seed: int = 0,
+    checker: Checker | None = None,
+) -> LoopShapePidFamily | PidFamily:  # fmt: skip
     """The family and box the ESC tuner (and FBA) search: ``kind`` = ``"shape"``
     (:class:`LoopShapePidFamily`, mass-line anchored) or ``"pid"`` (:class:`PidFamily` in
     ``[kp, ki, kd, f]``), with the box from random feasibility checks
-    (:func:`estimate_search_box`); fs in Hz, mass in kg."""
+    (:func:`estimate_search_box`, with ``checker``, default the LTI check of ``spec``); fs in
+    Hz, mass in kg."""
     if kind == "shape":
 
         def factory(a: Any, b: Any) -> Any:
@@ -81,7 +83,7 @@ def pid_search_family(
         wide = (WIDE_LOWER, WIDE_UPPER)
     else:
         raise ValueError(f"family: expected 'shape' or 'pid', got {kind!r}")
-    lo, hi = estimate_search_box(factory, wide[0], wide[1], plant, spec, seed=seed)
+    lo, hi = estimate_search_box(factory, wide[0], wide[1], plant, spec, seed=seed, checker=checker)
     return factory(lo, hi)
 
 
@@ -97,16 +99,16 @@ class PidTuning(FamilyTuning):
     def setup(self, ctx: TuningContext) -> TuningSetup:
         spec = self.spec
         assert isinstance(spec, PidSpec)
+        cert = ctx.lti_certificate()
         box = spec.box()
         family: ControllerFamily
         if box is None:
             family = pid_search_family(ctx.plant, ctx.fs, ctx.mass_kg, spec.search, ctx.spec,
-                                       seed=ctx.seed)  # fmt: skip
+                                       seed=ctx.seed, checker=cert)  # fmt: skip
         elif spec.search == "shape":
             family = LoopShapePidFamily(ctx.fs, ctx.mass_kg, lower=box[0], upper=box[1])
         else:
             family = PidFamily(ctx.fs, lower=box[0], upper=box[1])
-        cert = lti_checker(ctx.spec)
         return TuningSetup(
             search=family,
             certificate=cert,

@@ -82,7 +82,7 @@ from services.jobs.errors import (
     QueueFull,
 )
 from services.jobs.runner import JobRun
-from services.jobs.spec import JobSpec, parse_spec
+from services.jobs.spec import JobSpec, parse_logged_spec, parse_spec
 from services.jobs.store import JobStore, json_safe
 from services.jobs.subscription import Subscription
 from services.mcap_log import JobLog, LogContents, read_log
@@ -260,7 +260,7 @@ class JobManager:
             )
         if not Path(rec.log_path).exists():
             raise JobConflict(f"log: {rec.log_path} is missing; cannot resume {job_id!r}")
-        spec = parse_spec(read_log(rec.log_path).spec or rec.spec)
+        spec = parse_logged_spec(read_log(rec.log_path).spec or rec.spec)
         job = _Job(job_id, spec, Path(rec.log_path))
         self._take_axis(job)
         self._start(job, resume=True)
@@ -382,7 +382,7 @@ class JobManager:
             raise JobConflict(f"log: {log} has no job id or spec")
         if contents.result is not None:
             raise JobConflict(f"state: job {contents.job_id!r} finished (its log has a result)")
-        spec = parse_spec(contents.spec)
+        spec = parse_logged_spec(contents.spec)
         job_id = contents.job_id
         rec = self.store.get(job_id)
         if rec is not None and rec.state not in RESUMABLE_STATES:

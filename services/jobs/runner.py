@@ -41,6 +41,7 @@ from services.jobs.errors import JobFailed
 from services.jobs.frf_file import frf_from_file
 from services.jobs.job_axis import JobAxis
 from services.jobs.store import json_safe
+from services.mcap_log import SECOND_FRF_SUFFIX
 
 __all__ = ["JobRun"]
 
@@ -105,7 +106,9 @@ class JobRun(JobAxis):
         bands = tuple((g.f_from_hz, g.f_to_hz, g.max_db) for g in fs.gain_limits)
         return FeasibilitySpec(modulus_margin_db=fs.modulus_margin_db, open_loop_limits=bands)
 
-    def plant(self, fs_hz: float) -> Frd:
+    def plant(self, fs_hz: float) -> tuple[Frd, Frd | None]:
+        """The plant FRF (m/N) and, with ``frf.second_amplitude_ratio``, the same axis
+        identified at that fraction of the amplitude (None from a file)."""
         f = self.spec.frf
         eid = f"{self.job.id}-frf"
         if f.file is not None:
@@ -113,15 +116,20 @@ class JobRun(JobAxis):
             if not isinstance(res, FrfResult):
                 res = frf_from_file(f.file, eid)
                 self.log.write_frf(res, None)
-        else:
-            req = identification_request(
-                eid, fs_hz, f.f_min_hz, f.f_max_hz, f.lines, f.rms_n, self.spec.seed,
-                f.id_mass_guess_kg, f.id_crossover_hz,
-            )  # fmt: skip
-            res = self.frf(req)
-        if res.status != "ok":
-            raise JobFailed(f"frf: measurement {res.status}: {res.field} {res.reason}".strip())
-        return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
+            return _frd(res), None
+        plant = _frd(self.frf(self._identification(eid, fs_hz, f.rms_n, self.spec.seed)))
+        if f.second_amplitude_ratio is None:
+            return plant, None
+        rms2 = f.rms_n * f.second_amplitude_ratio
+        req = self._identification(eid + SECOND_FRF_SUFFIX, fs_hz, rms2, self.spec.seed + 1)
+        return plant, _frd(self.frf(req))
+
+    def _identification(self, eid: str, fs_hz: float, rms_n: float, seed: int) -> FrfRequest:
+        f = self.spec.frf
+        return identification_request(
+            eid, fs_hz, f.f_min_hz, f.f_max_hz, f.lines, rms_n, seed, f.id_mass_guess_kg,
+            f.id_crossover_hz,
+        )  # fmt: skip
 
     def _validate(self, design: Design, ff: np.ndarray) -> dict[str, Any]:
         """One validation experiment of ``design`` in the ``validation_dwell_s`` window: its
@@ -238,10 +246,10 @@ class JobRun(JobAxis):
         spec, job = self.spec, self.job
         fs = float(self.info().fs_hz)
         self._phase("frf")
-        plant = self.plant(fs)
+        plant, second = self.plant(fs)
         mass = estimate_mass(plant, spec.frf.mass_band_hz)
         ctx = TuningContext(fs, plant, mass, np.array([0.0, 0.0, mass, 0.0, 0.0]),
-                            self.feasibility_spec(), spec.seed)  # fmt: skip
+                            self.feasibility_spec(), spec.seed, second)  # fmt: skip
         self._phase("box")
         setup = registry.tuning_for(spec.controller).setup(ctx)
         self._observe(setup.search)
@@ -279,6 +287,13 @@ class JobRun(JobAxis):
                 "wall_s": round(time.perf_counter() - self._t0, 3),
             }
         )  # fmt: skip
+
+
+def _frd(res: FrfResult) -> Frd:
+    """The FRF of a measurement (m/N); a failed one fails the job naming why."""
+    if res.status != "ok":
+        raise JobFailed(f"frf: measurement {res.status}: {res.field} {res.reason}".strip())
+    return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
 
 
 def _reduction(controllers: dict[str, dict[str, Any]], base: str, tuned: str) -> float | None:

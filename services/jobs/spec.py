@@ -64,6 +64,7 @@ __all__ = [
     "SpecError",
     "load_spec",
     "parse_spec",
+    "parse_logged_spec",
     "format_errors",
 ]
 
@@ -212,7 +213,12 @@ class LimitsSpec(_Strict):
 class FrfSpec(_Strict):
     """Measure the FRF (multisine ``f_min_hz``..``f_max_hz``, ``lines`` points, ``rms_n`` N,
     identification PID at ``id_crossover_hz`` for a ``id_mass_guess_kg`` mass) or read it from
-    ``file`` (a job log ``.mcap`` or an ``.npz`` with ``frequencies_hz``, ``response``)."""
+    ``file`` (a job log ``.mcap`` or an ``.npz`` with ``frequencies_hz``, ``response``).
+
+    ``second_amplitude_ratio``: a second identification at that fraction of ``rms_n``; friction
+    shows as amplitude dependence, and the certificate then covers every plant the two FRFs
+    could come from with a 2 % floor instead of a flat 10 % (README, certificates). None: one
+    FRF (a file gives one)."""
 
     file: str | None = Field(default=None, min_length=1, max_length=1024)
     f_min_hz: Hz = Field(default=10.0, gt=0, allow_inf_nan=False)
@@ -224,6 +230,7 @@ class FrfSpec(_Strict):
         default=1.5, gt=0, allow_inf_nan=False
     )
     mass_band_hz: tuple[Hz, Hz] = (40.0, 200.0)
+    second_amplitude_ratio: float | None = Field(default=0.5, gt=0.0, lt=1.0)
 
     @model_validator(mode="after")
     def _band(self) -> FrfSpec:
@@ -342,6 +349,25 @@ def parse_spec(data: Any, source: str = "") -> JobSpec:
         return JobSpec.model_validate(data)
     except ValidationError as exc:
         raise SpecError(format_errors(exc), source) from None
+
+
+#: fields added after the first logs were written, with the value that reproduces the pipeline
+#: of a log that lacks them (a resumed job must ask for the same experiments)
+_LOGGED_BEFORE = {("frf", "second_amplitude_ratio"): None}
+
+
+def parse_logged_spec(data: Any, source: str = "") -> JobSpec:
+    """:func:`parse_spec` of a spec read back from a job log (resume): a field the log's
+    release did not have takes the value that release behaved as (:data:`_LOGGED_BEFORE`)."""
+    if isinstance(data, dict):
+        data = {**data}
+        for (section, key), value in _LOGGED_BEFORE.items():
+            part = data.get(section)
+            if isinstance(part, dict) and key not in part:
+                data[section] = {**part, key: value}
+            elif part is None:
+                data[section] = {key: value}
+    return parse_spec(data, source)
 
 
 def load_spec(path: str | Path) -> JobSpec:
