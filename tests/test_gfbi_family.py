@@ -8,7 +8,7 @@ from scipy import signal as sps
 
 from hal.backends.sim import to_description
 from optimizer.describing import hosidf as hs
-from optimizer.describing.gfbi_loop import gfore_hosidf
+from optimizer.describing.hosidf import gfore_hosidf
 from optimizer.families.base import ControllerError
 from optimizer.families.gfbi import GfbiFamily, gfore_discrete, gfore_discrete_frf
 from optimizer.families.industrial import IndustrialFamily

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from optimizer.describing.hosidf import gfore_hosidf
 from optimizer.describing.pseudo_sensitivity import (
     count_zero_crossings,
     error_waveform,
@@ -30,27 +31,6 @@ from optimizer.frf_data import Frd
 
 #: phases per period for the zero-crossing count: 2.5x the finest harmonic kept (n_max = 15)
 N_PHASE_RESETS = 256
-
-
-def gfore_hosidf(
-    omega_r: np.ndarray, gamma: np.ndarray, omega: np.ndarray, n_max: int
-) -> np.ndarray:
-    """Closed-form HOSIDFs of GFOREs ``(A_R, B_R, C_R, D_R, A_rho) = (-w_r, w_r, 1, 0, gamma)``.
-
-    ``omega_r``, ``gamma``: ``(n,)`` (rad/s, -); ``omega``: ``(n_w,)`` input frequencies in
-    rad/s. Returns ``(n, n_max, n_w)``; the scalar case of :func:`hosidf.hosidf`:
-    ``Theta_D = (2 w^2 / pi) (1 - gamma) Delta / (Lambda Delta_r)`` with ``Delta = 1 + E``,
-    ``Delta_r = 1 + gamma E``, ``E = exp(-pi w_r / w)``, ``Lambda = w^2 + w_r^2``.
-    """
-    wr = np.asarray(omega_r, float)[:, None, None]
-    g = np.asarray(gamma, float)[:, None, None]
-    w = np.asarray(omega, float)[None, None, :]
-    e = np.exp(-np.pi * wr / w)
-    th = (2.0 * w * w / np.pi) * (1.0 - g) * (1.0 + e) / ((w * w + wr * wr) * (1.0 + g * e))
-    n = np.arange(1, int(n_max) + 1)[None, :, None]
-    h = np.where(n % 2 == 1, wr / (1j * n * w + wr) * (1j * th), 0.0)
-    h[:, 0] += (wr / (1j * w + wr))[:, 0]
-    return h
 
 
 def plant_at_harmonics(plant: Frd, f_hz: np.ndarray, n_max: int, fs: float) -> np.ndarray:

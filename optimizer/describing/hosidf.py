@@ -190,3 +190,24 @@ def gfbi_hosidf(omega: np.ndarray, omega_c: float, gamma: float, n_max: int) -> 
     h = hosidf(gfore(gfbi_omega_r(omega_c, gamma), gamma), w, n_max)
     s = 1j * np.arange(1, n_max + 1)[:, None] * w[None, :]
     return with_linear_filters(h, post_at_harmonics=(omega_c + s) / (omega_c * s))
+
+
+def gfore_hosidf(
+    omega_r: np.ndarray, gamma: np.ndarray, omega: np.ndarray, n_max: int
+) -> np.ndarray:
+    """Closed-form HOSIDFs of GFOREs ``(A_R, B_R, C_R, D_R, A_rho) = (-w_r, w_r, 1, 0, gamma)``.
+
+    ``omega_r``, ``gamma``: ``(n,)`` (rad/s, -); ``omega``: ``(n_w,)`` input frequencies in
+    rad/s. Returns ``(n, n_max, n_w)``; the scalar case of :func:`hosidf.hosidf`:
+    ``Theta_D = (2 w^2 / pi) (1 - gamma) Delta / (Lambda Delta_r)`` with ``Delta = 1 + E``,
+    ``Delta_r = 1 + gamma E``, ``E = exp(-pi w_r / w)``, ``Lambda = w^2 + w_r^2``.
+    """
+    wr = np.asarray(omega_r, float)[:, None, None]
+    g = np.asarray(gamma, float)[:, None, None]
+    w = np.asarray(omega, float)[None, None, :]
+    e = np.exp(-np.pi * wr / w)
+    th = (2.0 * w * w / np.pi) * (1.0 - g) * (1.0 + e) / ((w * w + wr * wr) * (1.0 + g * e))
+    n = np.arange(1, int(n_max) + 1)[None, :, None]
+    h = np.where(n % 2 == 1, wr / (1j * n * w + wr) * (1j * th), 0.0)
+    h[:, 0] += (wr / (1j * w + wr))[:, 0]
+    return h

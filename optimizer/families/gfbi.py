@@ -47,6 +47,7 @@ from typing import Literal
 import numpy as np
 
 from hal.messages import ControllerMsg, NonlinearElement, ResetParams
+from optimizer.describing.hosidf import gfore_hosidf
 from optimizer.families.base import ControllerError, ControllerFamily, tustin_sos
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.frf_data import sos_frequency_response
@@ -194,6 +195,13 @@ class GfbiFamily(ControllerFamily):
         stability the certificate requires first."""
         p = self.parts_response(theta, f_hz)
         return p["post"] * p["r_bl"] + p["par"]
+
+    def describing_response(self, theta: np.ndarray, f_hz: np.ndarray) -> np.ndarray:
+        """SIDF of the controller, ``C_post H_1 + C_par`` (N/m), ``(n, n_freq)``: the continuous
+        GFORE's first-harmonic describing function with the discrete linear parts."""
+        p = self.parts_response(theta, f_hz)
+        w = 2.0 * np.pi * np.asarray(f_hz, float)
+        return p["post"] * gfore_hosidf(p["omega_r"], p["gamma"], w, 1)[:, 0] + p["par"]
 
     def reference_theta(self, theta: np.ndarray) -> np.ndarray:
         """The reference linear controller's parameters (drop ``gamma``, ``fc``)."""

@@ -1,0 +1,191 @@
+"""FRF stability certificate of reset control loops with one reset state (DESIGN.md §5.2).
+
+Loop (generalised form, seed 002 Fig. 3-5): ``u = C_post R(C_pre e) + C_par e``, ``e = -P u``,
+``R`` a first-order reset element with base system ``(a, b, c, d)`` (discrete, at the axis rate)
+and reset ``x <- gamma x``, ``|gamma| <= 1``, when its input crosses zero.
+
+**Argument (Beker's H_beta condition on FRFs).** Inject ``q`` into the reset state's update. With
+``g = 1/(z - a)`` and ``K = 1 + P C_par + P C_post C_pre d``, eliminating the loop gives the
+transfer to the reset state ``T_x = g K / M1`` and to the error ``T_e = -P C_post c g / M1``,
+``M1 = 1 + P (C_post R_bl C_pre + C_par)`` (the base linear loop's return difference). The
+H_beta condition asks for ``rho > 0`` and a real ``beta`` with ``H_beta = rho T_x + beta T_e``
+strictly positive real and the base linear loop stable; then ``V = x' P x`` with the reset
+state entering only through ``rho x_r^2`` on the reset surface ``e = 0`` (the cross term is
+``beta e x_r``) decreases along flows and does not grow at a reset because ``gamma^2 <= 1``.
+Multiplying by ``b c |M1|^2 > 0`` and using ``g b c = R_bl - d``::
+
+    Re H_beta > 0  <=>  rho Y(w) + beta X(w) > 0,
+    X = Re(conj(M1) M2),  M2 = P C_post c (R_bl - d)
+    Y = Re(conj(M1) M3),  M3 = K (R_bl - d)
+
+so the vectors ``(X, Y)`` at every frequency must lie in one open half-plane whose normal
+``(beta, rho)`` points up: with ``theta_N = atan2(Y, X)`` wrapped to ``[-90, 270)`` degrees, the
+arcs ``(theta_N - 90, theta_N + 90)`` of all frequencies and ``(0, 180)`` must intersect.
+(DESIGN.md §5.2 words this as "all ``theta_N`` in (-90, 180) or all in (0, 270)"; that union is
+not sufficient — angles at -80 and 170 degrees fit it but no half-plane — so the intersection
+is what is tested; ``margin_deg`` is its width.)
+
+The continuous-time theorem is applied to the FRFs the drive executes (discrete linear parts,
+measured plant) with the continuous GFORE ``(a, b, c, d) = (-w_r, w_r, 1, 0)`` as the reset
+element, as seed 002 does for its HOSIDFs (``reset_model="continuous"``, the default). With the
+Tustin GFORE itself (``"discrete"``) the test cannot pass: near Nyquist ``g = 1/(z - a)`` is
+real and negative, so ``Y < 0`` there for every loop (measured on wb-ref: no random candidate
+certified) — a strictly proper discrete ``H_beta`` cannot be positive real at all frequencies.
+Below the lowest measured frequency the plant is continued as the double
+integrator the Nyquist tests assume (``P(f) = P(f_1) (f_1/f)^2``) over ``low_decades``. The
+certificate is validated in simulation (:mod:`optimizer.studies.reset_validation`).
+
+Labels: ``certified`` (base loop stable by the Nyquist test and the angle test passes),
+``uncertified`` (base loop stable, angle test fails, or the Nyquist test undecidable),
+``rejected`` (the base linear loop is unstable by the Nyquist test).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from optimizer.families.gfbi import GfbiFamily, gfore_discrete
+from optimizer.feasibility.checkers import Checker, Verdicts
+from optimizer.feasibility.nyquist import NyquistOptions, nyquist_test
+from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.frf_data import Frd
+
+CERTIFIED, UNCERTIFIED, REJECTED = "certified", "uncertified", "rejected"
+
+
+@dataclass(frozen=True)
+class ResetAngleOptions:
+    """plant_integrators: poles of ``P`` at ``z = 1``; low_decades: continuation below ``f_1``;
+    min_margin_deg: the angle test must leave at least this width of admissible normals;
+    reset_model: ``"continuous"`` or ``"discrete"`` GFORE base system (module docstring)."""
+
+    def __post_init__(self) -> None:
+        if self.reset_model not in ("continuous", "discrete"):
+            raise ValueError(f"reset_model: 'continuous' or 'discrete', got {self.reset_model!r}")
+
+    plant_integrators: int = 2
+    low_decades: float = 3.0
+    min_margin_deg: float = 1.0
+    reset_model: str = "continuous"
+    nyquist: NyquistOptions = field(default_factory=NyquistOptions)
+
+
+@dataclass(frozen=True)
+class ResetCertificate:
+    """Per candidate ``(n,)``: ``status`` label, ``margin_deg`` (width of admissible normals,
+    negative = none), the failed checks in ``reasons``; ``theta_n_deg (n, n_f)`` on the grid."""
+
+    status: np.ndarray
+    margin_deg: np.ndarray
+    reasons: list[list[str]]
+    theta_n_deg: np.ndarray
+
+    @property
+    def certified(self) -> np.ndarray:
+        return self.status == CERTIFIED
+
+
+def stability_angles(
+    plant: np.ndarray,
+    post: np.ndarray,
+    par: np.ndarray,
+    r_bl: np.ndarray,
+    d_r: np.ndarray,
+    c_r: np.ndarray,
+    pre: np.ndarray | complex = 1.0,
+) -> np.ndarray:
+    """``theta_N`` (degrees, in ``[-90, 270)``) from FRFs broadcast to ``(n, n_f)``; ``d_r``,
+    ``c_r`` ``(n,)`` are the reset element's feedthrough and output coefficient."""
+    d = np.asarray(d_r, float)[:, None]
+    c = np.asarray(c_r, float)[:, None]
+    m1 = 1.0 + plant * (post * r_bl * pre + par)
+    k = 1.0 + plant * par + plant * post * pre * d
+    m2 = plant * post * c * (r_bl - d)
+    m3 = k * (r_bl - d)
+    x = np.real(np.conj(m1) * m2)
+    y = np.real(np.conj(m1) * m3)
+    ang = np.degrees(np.arctan2(y, x))
+    return np.where(ang < -90.0, ang + 360.0, ang)
+
+
+def angle_margin(theta_n_deg: np.ndarray) -> np.ndarray:
+    """Width (deg) of the normals ``(beta, rho)``, ``rho > 0``, that separate every
+    ``theta_N`` of a row: ``min(min theta + 90, 180) - max(max theta - 90, 0)``."""
+    hi = np.minimum(np.min(theta_n_deg, axis=-1) + 90.0, 180.0)
+    lo = np.maximum(np.max(theta_n_deg, axis=-1) - 90.0, 0.0)
+    return hi - lo
+
+
+def certify_gfbi(
+    family: GfbiFamily, theta: np.ndarray, plant: Frd, options: ResetAngleOptions | None = None
+) -> ResetCertificate:
+    """The certificate for ``theta (n, d)`` of a :class:`~optimizer.families.gfbi.GfbiFamily`
+    on the measured ``plant`` (m/N)."""
+    opt = options or ResetAngleOptions()
+    t = family.validate_theta(theta)
+    f = plant.frequencies_hz
+    if f[0] <= 0:
+        raise ValueError("plant.frequencies_hz: the lowest frequency must be > 0 Hz")
+    n = t.shape[0]
+    base = Frd(f, plant.response[None, :] * family.frequency_response(t, f), plant.variance)
+    nyq = nyquist_test(base, opt.plant_integrators + family.integrators, 0, opt.nyquist)
+
+    f_low = f[0] * np.logspace(-opt.low_decades, 0.0, int(20 * opt.low_decades) + 1)[:-1]
+    f_all = np.concatenate([f_low, f])
+    p_all = np.concatenate([plant.response[0] * (f[0] / f_low) ** 2, plant.response])
+    p = family.parts_response(t, f_all)
+    wr = p["omega_r"]
+    if opt.reset_model == "discrete":
+        _, _, c_r, d_r = gfore_discrete(wr, family.fs)
+        r_bl = p["r_bl"]
+    else:
+        c_r, d_r = np.ones(n), np.zeros(n)
+        r_bl = wr[:, None] / (2j * np.pi * f_all[None, :] + wr[:, None])
+    ang = stability_angles(p_all[None, :], p["post"], p["par"], r_bl, d_r, c_r)
+    margin = angle_margin(ang)
+
+    status = np.full(n, CERTIFIED, dtype=object)
+    reasons: list[list[str]] = [[] for _ in range(n)]
+    for i in range(n):
+        if not nyq.stable[i]:
+            status[i] = UNCERTIFIED if not nyq.decided[i] else REJECTED
+            reasons[i].append(f"base linear loop: {nyq.describe(i)}")
+        if margin[i] < opt.min_margin_deg:
+            if status[i] == CERTIFIED:
+                status[i] = UNCERTIFIED
+            reasons[i].append(
+                f"stability angle: theta_N spans [{np.min(ang[i]):.1f}, {np.max(ang[i]):.1f}] deg,"
+                f" margin {margin[i]:.1f} deg < {opt.min_margin_deg:g}"
+            )
+    return ResetCertificate(status.astype(str), margin, reasons, ang[:, f_low.size :])
+
+
+def reset_checker(
+    df_spec: FeasibilitySpec | None = None, options: ResetAngleOptions | None = None
+) -> Checker:
+    """The certificate as a :data:`~optimizer.feasibility.checkers.Checker`: only 'certified'
+    is feasible; with ``df_spec`` the loop with the SIDF, ``P (C_post H_1 + C_par)``, must also
+    meet that LTI robustness spec (a requirement on the prediction, not a guarantee).
+
+    Reasons are prefixed by the status (``"uncertified: stability angle: ..."``) or by
+    ``"describing function: "``.
+    """
+
+    def check(plant: Frd, family: GfbiFamily, thetas: np.ndarray) -> Verdicts:
+        cert = certify_gfbi(family, thetas, plant, options)
+        ok = cert.certified.copy()
+        reasons = [
+            [] if s == CERTIFIED else [f"{s}: {r}" for r in rs]
+            for s, rs in zip(cert.status, cert.reasons, strict=True)
+        ]
+        if df_spec is not None:
+            f = plant.frequencies_hz
+            rep = check_lti(plant, Frd(f, family.describing_response(thetas, f)), df_spec, 1)
+            for i in np.flatnonzero(~rep.feasible):
+                reasons[i].extend(f"describing function: {r}" for r in rep.reasons[i])
+            ok &= rep.feasible
+        return Verdicts(ok, reasons, cert.status.copy())
+
+    return check
