@@ -1,4 +1,4 @@
-"""``settle bench [--json] [--only sim,hal,optimizer,service]``: the speed figures of the README."""
+"""``settle bench [--json] [--only sim,hal,optimizer,service,reset]``: the README figures."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "optimizer", "service")
+SECTIONS = ("sim", "hal", "optimizer", "service", "reset")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +29,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "service":
         from services.bench.service import measure
+
+        return measure()
+    if name == "reset":
+        from services.bench.reset import measure
 
         return measure()
     from services.bench.optimizer import measure

@@ -1,0 +1,275 @@
+"""GFBI feedback autotuner (GFA, seed 002 §4) from the plant FRF, and its linear twin.
+
+One cost for a population of candidates, vectorised (seed §4-4): every violated constraint adds
+``1e6 (1 + v)`` with ``v >= 0`` its normalised excess (dB, count or degrees), so several weak
+violations outweigh one strong; a feasible candidate costs only the target ``~1``:
+
+    target = mean over the engineer's bands of  S_inf(f) / |S_lin(f)|
+
+the pseudo-sensitivity relative to the reference linear controller's sensitivity (1 = as good as
+the reference; the seed's weighting by the linear sensitivity). Constraints (seed §4-2):
+
+* stability: the reset certificate (:mod:`optimizer.feasibility.reset_angle`) — only certified
+  candidates are feasible (the seed has none: its §4-4-2 relies on the bounds); for the linear
+  family the Nyquist test of the loop;
+* open-loop limits on the SIDF loop, ``|L_1| <= max_db`` per band (seed: -12 dB after the first
+  resonance, -25 dB near Nyquist);
+* control sensitivity ``|C_1 S_1| <= max_db`` (dB re 1 N/m) near Nyquist;
+* pseudo-sensitivity bound ``S_inf <= 6 dB`` where the prediction is valid (``f >= f_skip``);
+* resets per period: the number of grid frequencies ``>= f_skip`` with ``N_r != 2``;
+* tracking: ``S_inf <= |S_lin|`` in the tracking band (low frequencies).
+
+``f_skip`` follows seed eq. 4-6 from ``S_skip``; ``fc`` is set inside every candidate by the
+bisection (:func:`optimizer.describing.gfbi_loop.tune_fc`). Search: scipy's
+``differential_evolution`` on the unit cube with the whole population per call, then a
+Nelder–Mead polish from its best point (:func:`run_gfa`). The linear baseline runs the same cost,
+optimiser and budget on :class:`~optimizer.families.industrial.IndustrialFamily` (no resets, the
+sensitivity in place of the pseudo-sensitivity).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import differential_evolution, minimize
+
+from optimizer import unit_box
+from optimizer.describing.gfbi_loop import GfbiLoop, resets_of, tune_fc
+from optimizer.describing.pseudo_sensitivity import pseudo_sensitivity
+from optimizer.families.gfbi import GfbiFamily
+from optimizer.families.industrial import IndustrialFamily
+from optimizer.feasibility.nyquist import nyquist_test
+from optimizer.feasibility.reset_angle import CERTIFIED, REJECTED, certify_gfbi
+from optimizer.frf_data import Frd
+
+VIOLATION = 1e6
+Band = tuple[float, float]
+Limit = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class GfaSpec:
+    """Engineer-given bands and constraint values; frequencies in Hz, levels in dB.
+
+    target_bands_hz: where the pseudo-sensitivity is minimised (use case 1 of seed 002: the
+    25 Hz base-frame vibration). open_loop_limits_db: ``(f_from, f_to, max_db)`` on ``|L_1|``.
+    control_sensitivity_limit_db: ``(f_from, f_to, max_db)`` on ``|C_1 S_1|`` (dB re 1 N/m),
+    ``None`` = the reference linear controller's peak there + 3 dB. s_skip_db: seed eq. 4-6.
+    tracking_band_hz: ``S_inf <= |S_lin|`` there. search_factor: the box of the linear
+    parameters ``kp, fi, fd, ft`` is the reference's value ``/ f .. x f``.
+    """
+
+    target_bands_hz: tuple[Band, ...] = ((15.0, 40.0),)
+    pseudo_sensitivity_max_db: float = 6.0
+    open_loop_limits_db: tuple[Limit, ...] = ((800.0, 3000.0, -12.0), (3000.0, 4900.0, -25.0))
+    control_sensitivity_limit_db: Limit | None = None
+    s_skip_db: float = -26.0
+    tracking_band_hz: Band = (2.0, 10.0)
+    search_factor: float = 2.0
+    gamma_hz_box: tuple[float, float] = (-0.6, 0.9)
+    n_freq: int = 100
+
+
+@dataclass
+class GfaProblem:
+    """The cost of one family on one plant; ``reference`` = the reference linear controller's
+    ``[kp, fi, fd, ft, notches...]`` (the notches stay fixed, as the engineer placed them)."""
+
+    family: GfbiFamily | IndustrialFamily
+    plant: Frd
+    reference: np.ndarray
+    spec: GfaSpec = field(default_factory=GfaSpec)
+    evaluations: int = 0
+
+    def __post_init__(self) -> None:
+        fs = self.family.fs
+        lin = self.family.linear if isinstance(self.family, GfbiFamily) else self.family
+        self.f_hz = np.geomspace(2.0, min(4900.0, 0.49 * fs), self.spec.n_freq)
+        gfbi = isinstance(self.family, GfbiFamily)
+        self.loop = GfbiLoop(self.family if gfbi else GfbiFamily(fs, n_notches=lin.n_notches),
+                             self.plant, self.f_hz)  # fmt: skip
+        p1 = self.loop.plant_h[0]
+        self.c_ref = lin.frequency_response(self.reference, self.f_hz)[0]
+        self.s_ref = np.abs(1.0 / (1.0 + p1 * self.c_ref))
+        below = np.flatnonzero(20 * np.log10(self.s_ref) > self.spec.s_skip_db)
+        self.f_skip = float(self.f_hz[below[0]]) if below.size else float(self.f_hz[-1])
+        self.valid = self.f_hz >= self.f_skip
+        self.in_target = np.zeros(self.f_hz.size, bool)
+        for lo, hi in self.spec.target_bands_hz:
+            self.in_target |= (self.f_hz >= lo) & (self.f_hz <= hi)
+        if not np.any(self.in_target):
+            raise ValueError("target_bands_hz: no grid frequency inside the bands")
+        cs = self.spec.control_sensitivity_limit_db
+        if cs is None:
+            band = (self.f_hz >= 3000.0) & (self.f_hz <= 4900.0)
+            peak = np.max(np.abs(self.c_ref * self.s_ref)[band]) if np.any(band) else 1.0
+            cs = (3000.0, 4900.0, float(20 * np.log10(peak) + 3.0))
+        self.cs_limit = cs
+        # search space: kp, fi, fd, ft around the reference (+ gamma for a GFBI)
+        ref4 = np.asarray(self.reference, float)[:4]
+        k = self.spec.search_factor
+        lo, hi = ref4 / k, ref4 * k
+        lo = np.maximum(lo, lin.lower[:4])
+        hi = np.minimum(hi, lin.upper[:4])
+        if gfbi:
+            lo = np.r_[lo, self.spec.gamma_hz_box[0]]
+            hi = np.r_[hi, self.spec.gamma_hz_box[1]]
+        self.lo, self.hi = lo, hi
+        self.log = np.r_[np.ones(4, bool), np.zeros(lo.size - 4, bool)]
+
+    @property
+    def dim(self) -> int:
+        return self.lo.size
+
+    def theta(self, u: np.ndarray) -> np.ndarray:
+        """Unit-cube points ``(n, dim)`` -> full family parameters (``fc`` placeholder)."""
+        x = unit_box.from_unit(np.atleast_2d(u), self.lo, self.hi, self.log)
+        rest = np.broadcast_to(self.reference[4:], (x.shape[0], self.reference.size - 4))
+        th = np.concatenate([x[:, :4], rest], axis=1)
+        if isinstance(self.family, GfbiFamily):
+            th = np.concatenate([th, x[:, 4:5], np.full((x.shape[0], 1), 50.0)], axis=1)
+        return th
+
+    def designs(self, u: np.ndarray) -> np.ndarray:
+        """Full parameters with ``fc`` tuned (GFBI) for unit-cube points ``(n, dim)``."""
+        th = self.theta(u)
+        if isinstance(self.family, GfbiFamily):
+            th, _ = tune_fc(self.loop, th, self.f_skip)
+        return th
+
+    def evaluate(self, theta: np.ndarray) -> dict[str, np.ndarray]:
+        """Prediction and constraint excesses of full parameters ``theta (n, d)``."""
+        fam = self.family
+        p1 = self.loop.plant_h[0]
+        if isinstance(fam, GfbiFamily):
+            s_n = self.loop.sensitivities(theta)
+            s_inf = pseudo_sensitivity(s_n, 1024)
+            n_bad = np.sum((resets_of(s_n) != 2) & self.valid, axis=1).astype(float)
+            c1 = fam.describing_response(theta, self.f_hz)
+            cert = certify_gfbi(fam, theta, self.plant)
+            stab = np.where(
+                cert.status == CERTIFIED, 0.0, 1.0 + np.maximum(0, -cert.margin_deg) / 10
+            )
+            stab = np.where(cert.status == REJECTED, 10.0, stab)
+        else:
+            c1 = fam.frequency_response(theta, self.f_hz)
+            s_inf = np.abs(1.0 / (1.0 + p1 * c1))
+            n_bad = np.zeros(theta.shape[0])
+            f = self.plant.frequencies_hz
+            base = Frd(f, self.plant.response[None, :] * fam.frequency_response(theta, f))
+            stab = np.where(nyquist_test(base, 2 + fam.integrators).stable, 0.0, 10.0)
+        l1 = p1 * c1
+        s1 = 1.0 / (1.0 + l1)
+        db = lambda x: 20.0 * np.log10(np.maximum(np.abs(x), 1e-300))  # noqa: E731
+        s_db = db(s_inf)
+        ex = {
+            "stability": stab,
+            "pseudo_sensitivity": _band_excess(
+                s_db, self.valid, self.spec.pseudo_sensitivity_max_db
+            ),
+            "resets": n_bad,
+        }
+        ol = np.zeros(theta.shape[0])
+        for lo, hi, mx in self.spec.open_loop_limits_db:
+            ol += _band_excess(db(l1), (self.f_hz >= lo) & (self.f_hz <= hi), mx)
+        ex["open_loop"] = ol
+        lo, hi, mx = self.cs_limit
+        ex["control_sensitivity"] = _band_excess(
+            db(c1 * s1), (self.f_hz >= lo) & (self.f_hz <= hi), mx
+        )
+        tb = (self.f_hz >= self.spec.tracking_band_hz[0]) & (
+            self.f_hz <= self.spec.tracking_band_hz[1]
+        )
+        ex["tracking"] = np.max(
+            np.where(tb & self.valid, np.maximum(s_db - db(self.s_ref), 0.0), 0.0), axis=1
+        )
+        target = np.mean((s_inf / self.s_ref)[:, self.in_target], axis=1)
+        return {"target": target, "s_inf": s_inf, **{f"excess_{k}": v for k, v in ex.items()}}
+
+    def cost(self, theta: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        ev = self.evaluate(theta)
+        c = ev["target"].copy()
+        for k, v in ev.items():
+            if k.startswith("excess_"):
+                c += np.where(v > 1e-9, VIOLATION * (1.0 + v), 0.0)
+        self.evaluations += theta.shape[0]
+        return c, ev
+
+    def unit_cost(self, u: np.ndarray) -> np.ndarray:
+        """Cost of unit-cube points ``(n, dim)``."""
+        return self.cost(self.designs(u))[0]
+
+
+def _band_excess(level_db: np.ndarray, mask: np.ndarray, max_db: float) -> np.ndarray:
+    """Largest excess (dB, >= 0) of ``level_db (n, n_f)`` over ``max_db`` where ``mask``."""
+    if not np.any(mask):
+        return np.zeros(level_db.shape[0])
+    return np.maximum(np.max(level_db[:, mask], axis=1) - max_db, 0.0)
+
+
+@dataclass(frozen=True)
+class GfaResult:
+    """Best design ``theta`` (full family parameters), its ``cost`` and prediction, the cost
+    after the global stage, evaluations and wall time (s) per stage."""
+
+    theta: np.ndarray
+    cost: float
+    global_cost: float
+    evaluations: int
+    wall_s: dict[str, float]
+    evaluation: dict[str, np.ndarray]
+
+    @property
+    def feasible(self) -> bool:
+        return self.cost < VIOLATION
+
+
+def run_gfa(
+    problem: GfaProblem, maxiter: int = 25, popsize: int = 12, local_evals: int = 120, seed: int = 0
+) -> GfaResult:
+    """Differential evolution (population ``popsize * dim``, ``maxiter`` generations, whole
+    generations per cost call) then Nelder–Mead (``local_evals`` evaluations) from its best."""
+    t0 = time.perf_counter()
+    de = differential_evolution(
+        lambda x: problem.unit_cost(x.T),
+        [(0.0, 1.0)] * problem.dim,
+        maxiter=maxiter,
+        popsize=popsize,
+        seed=seed,
+        vectorized=True,
+        updating="deferred",
+        polish=False,
+        tol=1e-4,
+        init="sobol",
+    )
+    t1 = time.perf_counter()
+    loc = minimize(
+        lambda x: float(problem.unit_cost(x[None, :])[0]),
+        de.x,
+        method="Nelder-Mead",
+        options={"maxfev": local_evals, "initial_simplex": _simplex(de.x, 0.05), "xatol": 1e-3},
+    )
+    t2 = time.perf_counter()
+    u = loc.x if loc.fun < de.fun else de.x
+    theta = problem.designs(u[None, :])
+    cost, ev = problem.cost(theta)
+    return GfaResult(
+        theta=theta[0],
+        cost=float(cost[0]),
+        global_cost=float(de.fun),
+        evaluations=problem.evaluations,
+        wall_s={"global": round(t1 - t0, 2), "local": round(t2 - t1, 2)},
+        evaluation={k: v[0] for k, v in ev.items()},
+    )
+
+
+def _simplex(x: np.ndarray, step: float) -> np.ndarray:
+    """Nelder–Mead start simplex: ``x`` and one step along every axis, inward from the edges."""
+    pts = [x]
+    for i in range(x.size):
+        y = x.copy()
+        y[i] = y[i] + step if y[i] + step <= 1.0 else y[i] - step
+        pts.append(y)
+    return np.array(pts)

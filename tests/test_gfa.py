@@ -1,0 +1,47 @@
+"""The GFA's cost (seed 002 §4) and a short run of its hybrid search."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hal.backends.sim import SimAxis
+from optimizer.families.gfbi import GfbiFamily
+from optimizer.families.industrial import IndustrialFamily
+from optimizer.feasibility.reset_angle import certify_gfbi
+from optimizer.frf_data import Frd
+from optimizer.gfa import VIOLATION, GfaProblem, run_gfa
+from optimizer.studies.gfbi_prediction import reference_linear
+
+
+@pytest.fixture(scope="module")
+def plant() -> Frd:
+    axis = SimAxis("wb-ref")
+    axis.configure()
+    f = np.geomspace(0.5, 4900.0, 1500)
+    return Frd(f, axis.stage.true_frf(f))
+
+
+def test_cost_of_the_reference_and_of_violations(plant: Frd) -> None:
+    ref = reference_linear(1.5, 150.0, 0.1)
+    prob = GfaProblem(IndustrialFamily(10_000.0, 2), plant, ref)
+    cost, ev = prob.cost(ref[None, :])
+    assert ev["target"][0] == pytest.approx(1.0, rel=1e-12)  # the reference is the unit
+    # its |S| peak exceeds 6 dB by ~0.9 dB: one weak violation, cost 1e6 (1 + 0.9)
+    assert ev["excess_pseudo_sensitivity"][0] == pytest.approx(0.91, abs=0.05)
+    assert cost[0] == pytest.approx(VIOLATION * (1 + ev["excess_pseudo_sensitivity"][0]) + 1.0)
+    bad = ref.copy()
+    bad[2], bad[3] = 10.0, 4000.0  # lead far too low: unstable
+    c_bad, ev_bad = prob.cost(bad[None, :])
+    assert ev_bad["excess_stability"][0] == 10.0 and c_bad[0] > 11 * VIOLATION
+
+
+def test_short_gfa_finds_a_certified_gfbi_meeting_every_constraint(plant: Frd) -> None:
+    ref = reference_linear(1.5, 150.0, 0.1)
+    fam = GfbiFamily(10_000.0, "serial")
+    prob = GfaProblem(fam, plant, ref)
+    res = run_gfa(prob, maxiter=2, popsize=4, local_evals=6, seed=1)
+    assert res.feasible and res.cost < 1.2  # target only (~1): every constraint met
+    assert res.cost <= res.global_cost + 1e-12  # the local step never loses
+    assert certify_gfbi(fam, res.theta[None, :], plant).certified[0]
+    assert res.evaluations >= 2 * 4 * prob.dim
