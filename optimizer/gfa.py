@@ -41,12 +41,21 @@ from optimizer.describing.pseudo_sensitivity import pseudo_sensitivity
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.feasibility.nyquist import nyquist_test
-from optimizer.feasibility.reset_angle import CERTIFIED, REJECTED, certify_gfbi
+from optimizer.feasibility.reset_angle import CERTIFIED, REJECTED, UNCERTIFIED, certify_gfbi
 from optimizer.frf_data import Frd
 
 VIOLATION = 1e6
 Band = tuple[float, float]
 Limit = tuple[float, float, float]
+
+
+def reference_linear(mass_kg: float, bandwidth_hz: float = 150.0, fi_ratio: float = 0.25):
+    """Rule-of-thumb reference controller (``|C P| ~ 1`` at ``bandwidth_hz`` for a rigid
+    ``mass_kg``): lead at ``f_b / 3``, lag at ``3 f_b``, integrator at ``fi_ratio f_b``,
+    neutral notches (zero = pole). Parameters of :class:`GfbiFamily` without gamma, fc."""
+    fb = bandwidth_hz
+    kp = mass_kg * (2 * np.pi * fb) ** 2 / 3.0
+    return np.array([kp, fi_ratio * fb, fb / 3.0, 3.0 * fb] + [2000.0, 0.3, 2000.0, 0.3] * 2)
 
 
 @dataclass(frozen=True)
@@ -68,8 +77,9 @@ class GfaSpec:
     s_skip_db: float = -26.0
     tracking_band_hz: Band = (2.0, 10.0)
     search_factor: float = 2.0
-    gamma_hz_box: tuple[float, float] = (-0.6, 0.9)
+    gamma_box: tuple[float, float] = (-0.6, 0.9)
     n_freq: int = 100
+    fc_raise_steps: int = 4
 
 
 @dataclass
@@ -82,11 +92,13 @@ class GfaProblem:
     reference: np.ndarray
     spec: GfaSpec = field(default_factory=GfaSpec)
     evaluations: int = 0
+    _cert_cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         fs = self.family.fs
         lin = self.family.linear if isinstance(self.family, GfbiFamily) else self.family
-        self.f_hz = np.geomspace(2.0, min(4900.0, 0.49 * fs), self.spec.n_freq)
+        fp = self.plant.frequencies_hz
+        self.f_hz = np.geomspace(max(2.0, fp[0]), min(4900.0, 0.49 * fs, fp[-1]), self.spec.n_freq)
         gfbi = isinstance(self.family, GfbiFamily)
         self.loop = GfbiLoop(self.family if gfbi else GfbiFamily(fs, n_notches=lin.n_notches),
                              self.plant, self.f_hz)  # fmt: skip
@@ -114,8 +126,8 @@ class GfaProblem:
         lo = np.maximum(lo, lin.lower[:4])
         hi = np.minimum(hi, lin.upper[:4])
         if gfbi:
-            lo = np.r_[lo, self.spec.gamma_hz_box[0]]
-            hi = np.r_[hi, self.spec.gamma_hz_box[1]]
+            lo = np.r_[lo, self.spec.gamma_box[0]]
+            hi = np.r_[hi, self.spec.gamma_box[1]]
         self.lo, self.hi = lo, hi
         self.log = np.r_[np.ones(4, bool), np.zeros(lo.size - 4, bool)]
 
@@ -133,11 +145,36 @@ class GfaProblem:
         return th
 
     def designs(self, u: np.ndarray) -> np.ndarray:
-        """Full parameters with ``fc`` tuned (GFBI) for unit-cube points ``(n, dim)``."""
+        """Full parameters with ``fc`` tuned (GFBI) for unit-cube points ``(n, dim)``.
+
+        ``fc`` is the bisection's (seed §4-1-3: the most nonlinearity with two resets per
+        period above ``f_skip``), then raised by factors of 2 (up to ``fc_raise_steps``
+        times) while the reset certificate fails but the base loop is stable: less
+        nonlinearity, the same linear parameters — the seed has no certificate to satisfy.
+        """
         th = self.theta(u)
-        if isinstance(self.family, GfbiFamily):
-            th, _ = tune_fc(self.loop, th, self.f_skip)
+        if not isinstance(self.family, GfbiFamily):
+            return th
+        th, _ = tune_fc(self.loop, th, self.f_skip)
+        fam = self.family
+        for _ in range(self.spec.fc_raise_steps):
+            cert = self._certify(th)
+            up = np.flatnonzero((cert[0] == UNCERTIFIED) & (th[:, fam.i_fc] < fam.upper[fam.i_fc]))
+            if up.size == 0:
+                break
+            th[up] = fam.with_fc(th[up], 2.0 * th[up, fam.i_fc])
         return th
+
+    def _certify(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(status, margin_deg) of the reset certificate, remembered per exact theta."""
+        keys = [row.tobytes() for row in theta]
+        todo = [i for i, k in enumerate(keys) if k not in self._cert_cache]
+        if todo:
+            cert = certify_gfbi(self.family, theta[todo], self.plant)
+            for j, i in enumerate(todo):
+                self._cert_cache[keys[i]] = (str(cert.status[j]), float(cert.margin_deg[j]))
+        got = [self._cert_cache[k] for k in keys]
+        return np.array([g[0] for g in got]), np.array([g[1] for g in got])
 
     def evaluate(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """Prediction and constraint excesses of full parameters ``theta (n, d)``."""

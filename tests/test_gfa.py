@@ -10,8 +10,7 @@ from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.feasibility.reset_angle import certify_gfbi
 from optimizer.frf_data import Frd
-from optimizer.gfa import VIOLATION, GfaProblem, run_gfa
-from optimizer.studies.gfbi_prediction import reference_linear
+from optimizer.gfa import VIOLATION, GfaProblem, reference_linear, run_gfa
 
 
 @pytest.fixture(scope="module")

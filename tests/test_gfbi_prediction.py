@@ -9,7 +9,8 @@ from hal.messages import ControllerMsg
 from optimizer.describing.gfbi_loop import GfbiLoop, max_resets, tune_fc
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.frf_data import Frd
-from optimizer.studies.gfbi_prediction import compare, reference_linear
+from optimizer.gfa import reference_linear
+from optimizer.studies.gfbi_prediction import compare
 from sim_backend.experiment import run_motion
 from sim_backend.trajectory import TaskSignals
 

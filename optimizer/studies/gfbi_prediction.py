@@ -28,6 +28,7 @@ from hal.messages import ControllerMsg
 from optimizer.describing.gfbi_loop import GfbiLoop, resets_of, tune_fc
 from optimizer.describing.pseudo_sensitivity import pseudo_sensitivity
 from optimizer.families.gfbi import GfbiFamily
+from optimizer.gfa import reference_linear
 
 Simulate = Callable[[ControllerMsg, np.ndarray], np.ndarray]
 
@@ -98,15 +99,6 @@ def compare(
             pos = e >= 0.0
             n_meas[i, j] = int(round(np.sum(pos[1:] != pos[:-1]) / periods))
     return PredictionComparison(loop.f_hz, pred, meas, n_pred, n_meas)
-
-
-def reference_linear(mass_kg: float, bandwidth_hz: float = 150.0, fi_ratio: float = 0.25):
-    """Rule-of-thumb reference controller (``|C P| ~ 1`` at ``bandwidth_hz`` for a rigid
-    ``mass_kg``): lead at ``f_b / 3``, lag at ``3 f_b``, integrator at ``fi_ratio f_b``,
-    neutral notches (zero = pole). Parameters of :class:`GfbiFamily` without gamma, fc."""
-    fb = bandwidth_hz
-    kp = mass_kg * (2 * np.pi * fb) ** 2 / 3.0
-    return np.array([kp, fi_ratio * fb, fb / 3.0, 3.0 * fb] + [2000.0, 0.3, 2000.0, 0.3] * 2)
 
 
 def study_controllers(

@@ -16,9 +16,8 @@ from hal.backends.sim import SimAxis
 from optimizer.describing.gfbi_loop import GfbiLoop
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.frf_data import Frd
-from optimizer.gfa import GfaProblem, run_gfa
+from optimizer.gfa import GfaProblem, reference_linear, run_gfa
 from optimizer.identification import estimate_mass
-from optimizer.studies.gfbi_prediction import reference_linear
 
 __all__ = ["measure"]
 

@@ -1,0 +1,67 @@
+"""The gfbi family's tuning plan: spec fields, the ESC box family, the setup on a real FRF."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from hal.backends.sim import SimAxis
+from optimizer.families.gfbi import GfbiFamily
+from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.frf_data import Frd
+from optimizer.tuning import registry
+from optimizer.tuning.gfbi import GfbiBoxFamily, GfbiSpec
+from optimizer.tuning.method import TuningContext
+
+THETA = np.array(
+    [3e5, 15.0, 50.0, 600.0, 2000.0, 0.3, 2000.0, 0.3, 2000.0, 0.3, 2000.0, 0.3, 0.2, 60.0]
+)
+
+
+def test_spec_fields_and_errors() -> None:
+    spec = registry.parse_controller({"family": "gfbi", "sequence": "serial"})
+    assert isinstance(spec, GfbiSpec) and spec.gfa_spec().target_bands_hz == ((15.0, 40.0),)
+    with pytest.raises(ValidationError, match="sequence"):
+        registry.parse_controller({"family": "gfbi", "sequence": "ring"})
+    with pytest.raises(ValidationError, match="target_bands_hz"):
+        registry.parse_controller({"family": "gfbi", "target_bands_hz": [[40.0, 15.0]]})
+    with pytest.raises(ValidationError, match="lower/upper"):
+        registry.parse_controller({"family": "gfbi", "lower": [1] * 6, "upper": [2] * 6})
+
+
+def test_box_family_is_the_gfbi_at_the_design() -> None:
+    base = GfbiFamily(10_000.0, "parallel")
+    box = GfbiBoxFamily(base, THETA, 1.5)
+    centre = np.r_[THETA[:4], THETA[-2:]]
+    assert np.all(box.lower < centre) and np.all(centre < box.upper)
+    got, want = box.to_description(centre), base.to_description(THETA)
+    for name in ("c_pre", "c_post", "c_par"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    for name in ("a", "b", "c", "d", "a_rho"):
+        np.testing.assert_array_equal(
+            getattr(got.nonlinear.params, name), getattr(want.nonlinear.params, name)
+        )
+    f = np.geomspace(1, 4000, 50)
+    np.testing.assert_array_equal(
+        box.frequency_response(centre, f), base.frequency_response(THETA, f)
+    )
+    assert box.from_unit(box.to_unit(centre)) == pytest.approx(centre)
+
+
+def test_setup_centres_the_esc_box_on_a_certified_gfa_design() -> None:
+    axis = SimAxis("wb-ref")
+    axis.configure()
+    f = np.geomspace(0.5, 4900.0, 1500)
+    plant = Frd(f, axis.stage.true_frf(f))
+    ctx = TuningContext(10_000.0, plant, 1.5, np.array([0, 0, 1.5, 0, 0.0]), FeasibilitySpec(), 0)
+    spec = registry.parse_controller(
+        {"family": "gfbi", "gfa_maxiter": 2, "gfa_popsize": 4, "gfa_local_evals": 4}
+    )
+    setup = registry.tuning_for(spec).setup(ctx)
+    box = setup.search
+    names = [m.name for m in setup.baseline_methods()]
+    assert names == ["linear", "GFBI-serial", "GFBI-parallel"]
+    centre = np.r_[box.design[:4], box.design[-2:]]
+    assert setup.certificate(plant, box, centre[None, :]).feasible[0]
+    assert setup.tuner.name == "ESC-GFBI"
