@@ -203,10 +203,6 @@ class GfbiFamily(ControllerFamily):
         w = 2.0 * np.pi * np.asarray(f_hz, float)
         return p["post"] * gfore_hosidf(p["omega_r"], p["gamma"], w, 1)[:, 0] + p["par"]
 
-    def reference_theta(self, theta: np.ndarray) -> np.ndarray:
-        """The reference linear controller's parameters (drop ``gamma``, ``fc``)."""
-        return self.validate_theta(theta)[:, : self.linear.dim]
-
     def to_description(self, theta: np.ndarray, fs: float | None = None) -> ControllerMsg:
         """``C_pre = 1``, the discrete GFORE, ``C_post``, ``C_par`` of one ``theta (d,)``."""
         if fs is not None and abs(fs - self.fs) > 1e-9 * self.fs:
