@@ -33,11 +33,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import differential_evolution, minimize
+from scipy.optimize import differential_evolution, dual_annealing, minimize
 
 from optimizer import unit_box
-from optimizer.describing.gfbi_loop import GfbiLoop, resets_of, tune_fc
+from optimizer.describing.gfbi_loop import N_PHASE, GfbiLoop, resets_of, tune_fc
 from optimizer.describing.pseudo_sensitivity import pseudo_sensitivity
+from optimizer.direct import ModifiedDirect
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.feasibility.nyquist import nyquist_test
@@ -182,7 +183,7 @@ class GfaProblem:
         p1 = self.loop.plant_h[0]
         if isinstance(fam, GfbiFamily):
             s_n = self.loop.sensitivities(theta)
-            s_inf = pseudo_sensitivity(s_n, 1024)
+            s_inf = pseudo_sensitivity(s_n, N_PHASE)
             n_bad = np.sum((resets_of(s_n) != 2) & self.valid, axis=1).astype(float)
             c1 = fam.describing_response(theta, self.f_hz)
             cert = certify_gfbi(fam, theta, self.plant)
@@ -263,39 +264,68 @@ class GfaResult:
         return self.cost < VIOLATION
 
 
+GLOBAL_STAGES = ("de", "direct", "dual_annealing")
+
+
+def _global_stage(
+    problem: GfaProblem, stage: str, maxiter: int, popsize: int, seed: int
+) -> tuple[np.ndarray, float]:
+    """Best unit-cube point and cost of one global stage with the budget of ``maxiter + 1``
+    DE generations of ``popsize * dim`` candidates (DIRECT and dual annealing get as many
+    evaluations)."""
+    budget = (maxiter + 1) * popsize * problem.dim
+    if stage == "de":
+        de = differential_evolution(
+            lambda x: problem.unit_cost(x.T), [(0.0, 1.0)] * problem.dim, maxiter=maxiter,
+            popsize=popsize, seed=seed, vectorized=True, updating="deferred", polish=False,
+            tol=1e-4, init="sobol",
+        )  # fmt: skip
+        return de.x, float(de.fun)
+    if stage == "direct":
+        opt = ModifiedDirect(np.zeros(problem.dim), np.ones(problem.dim), max_evals=budget)
+        while not opt.done:
+            pts = opt.ask()
+            opt.tell(problem.unit_cost(pts))
+        best = opt.best
+        assert best is not None
+        return np.asarray(best[0]), float(best[1])
+    if stage == "dual_annealing":
+        da = dual_annealing(
+            lambda x: float(problem.unit_cost(x[None, :])[0]), [(0.0, 1.0)] * problem.dim,
+            maxfun=budget, seed=seed, no_local_search=True,
+        )  # fmt: skip
+        return da.x, float(da.fun)
+    raise ValueError(f"global_stage: one of {GLOBAL_STAGES}, got {stage!r}")
+
+
 def run_gfa(
-    problem: GfaProblem, maxiter: int = 25, popsize: int = 12, local_evals: int = 120, seed: int = 0
+    problem: GfaProblem,
+    maxiter: int = 25,
+    popsize: int = 12,
+    local_evals: int = 120,
+    seed: int = 0,
+    global_stage: str = "de",
 ) -> GfaResult:
-    """Differential evolution (population ``popsize * dim``, ``maxiter`` generations, whole
-    generations per cost call) then Nelder–Mead (``local_evals`` evaluations) from its best."""
+    """A global stage (default differential evolution: population ``popsize * dim``,
+    ``maxiter`` generations, whole generations per cost call; or ``"direct"`` / ``"dual_annealing"``
+    with as many evaluations) then Nelder–Mead (``local_evals`` evaluations) from its best."""
     t0 = time.perf_counter()
-    de = differential_evolution(
-        lambda x: problem.unit_cost(x.T),
-        [(0.0, 1.0)] * problem.dim,
-        maxiter=maxiter,
-        popsize=popsize,
-        seed=seed,
-        vectorized=True,
-        updating="deferred",
-        polish=False,
-        tol=1e-4,
-        init="sobol",
-    )
+    x0, f0 = _global_stage(problem, global_stage, maxiter, popsize, seed)
     t1 = time.perf_counter()
     loc = minimize(
         lambda x: float(problem.unit_cost(x[None, :])[0]),
-        de.x,
+        x0,
         method="Nelder-Mead",
-        options={"maxfev": local_evals, "initial_simplex": _simplex(de.x, 0.05), "xatol": 1e-3},
+        options={"maxfev": local_evals, "initial_simplex": _simplex(x0, 0.05), "xatol": 1e-3},
     )
     t2 = time.perf_counter()
-    u = loc.x if loc.fun < de.fun else de.x
+    u = loc.x if loc.fun < f0 else x0
     theta = problem.designs(u[None, :])
     cost, ev = problem.cost(theta)
     return GfaResult(
         theta=theta[0],
         cost=float(cost[0]),
-        global_cost=float(de.fun),
+        global_cost=f0,
         evaluations=problem.evaluations,
         wall_s={"global": round(t1 - t0, 2), "local": round(t2 - t1, 2)},
         evaluation={k: v[0] for k, v in ev.items()},
