@@ -1,6 +1,6 @@
-"""``settle bench [--json] [--only sim,hal,optimizer,service,clients]``: the speed figures of the
-README (``clients``: 16 pollers + 4 SSE readers against a flat-out job,
-:mod:`services.bench.clients`)."""
+"""``settle bench [--json] [--only sim,hal,optimizer,service,clients,reset]``: the speed figures
+of the README (``clients``: 16 pollers + 4 SSE readers against a flat-out job,
+:mod:`services.bench.clients`; ``reset``: HOSIDF throughput and one GFA run)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "optimizer", "service", "clients")
+SECTIONS = ("sim", "hal", "optimizer", "service", "clients", "reset")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,6 +35,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "clients":
         from services.bench.clients import measure
+
+        return measure()
+    if name == "reset":
+        from services.bench.reset import measure
 
         return measure()
     from services.bench.optimizer import measure
