@@ -156,8 +156,12 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
         "document.querySelector('#bode-caption').textContent.includes('axis wb-ref/x')",
         timeout=60_000,
     )
-    n_lines = page.evaluate("window.settleDashboard.charts['chart-bode-mag'].data[1].length")
-    assert n_lines == 200  # the REST measurement's default grid (FrfIn.n_lines)
+    plotted, measured = page.evaluate(
+        "[window.settleDashboard.charts['chart-bode-mag'].data[1].length,"
+        " window.settleDashboard.model.bode.frequencies_hz.length]"
+    )
+    assert plotted == measured > 100  # FrfIn's default log grid (200 lines, duplicates merged)
+    assert "ok" in page.text_content("#axis-status")
 
 
 def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, server):

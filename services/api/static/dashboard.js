@@ -342,11 +342,15 @@ function renderLoop() {
     axes: [axis("Re L"), axis("Im L")], series: nyqSeries, legend: { live: false },
     hooks: { draw: [(u) => {
       const ctx = u.ctx; ctx.save(); ctx.fillStyle = "#444"; ctx.font = `${11 * devicePixelRatio}px sans-serif`;
+      const labelled = [];
       for (const m of marks) {
         const px = u.valToPos(m.re, "x", true), py = u.valToPos(m.im, "y", true);
         if (px < u.bbox.left || px > u.bbox.left + u.bbox.width || py < u.bbox.top || py > u.bbox.top + u.bbox.height) continue;
         ctx.beginPath(); ctx.arc(px, py, 3 * devicePixelRatio, 0, 2 * Math.PI); ctx.fill();
-        ctx.fillText(m.f_hz >= 1000 ? m.f_hz / 1000 + " kHz" : m.f_hz + " Hz", px + 5, py - 4);
+        // a label only where it does not cover an earlier one (the marks crowd near -1)
+        if (labelled.some(([x, y]) => Math.abs(x - px) < 45 * devicePixelRatio && Math.abs(y - py) < 14 * devicePixelRatio)) continue;
+        labelled.push([px, py]);
+        ctx.fillText(m.f_hz >= 1000 ? Math.round(m.f_hz / 100) / 10 + " kHz" : Math.round(m.f_hz) + " Hz", px + 5, py - 4);
       }
       ctx.restore();
     }] },
