@@ -11,12 +11,11 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, status
-from pydantic import BaseModel, ConfigDict
 
 from optimizer import metrics
 from services.api.log_tail import LogTail, TailRegistry
 from services.api.loop_data import loop_data
-from services.api.models import JobOut, float_list
+from services.api.models import JobOut, _Out, float_list
 from services.api.routes_jobs import _get, _job_out
 from services.api.state import State
 from services.commands.demo import demo_spec
@@ -25,10 +24,6 @@ router = APIRouter(prefix="/jobs", tags=["dashboard"])
 
 _TAILS = TailRegistry()
 _404: dict[int | str, dict[str, Any]] = {404: {"description": "unknown job or experiment"}}
-
-
-class _Out(BaseModel):
-    model_config = ConfigDict(extra="forbid")
 
 
 class JobPage(_Out):
