@@ -690,7 +690,7 @@ async function jobAction(action) {
 }
 
 async function loadDefaultSpec() {
-  try { $("spec").value = JSON.stringify(await api("/jobs/demo-spec"), null, 2); }
+  try { $("spec").value = JSON.stringify(await api("/jobs/demo-spec"), null, 2); $("spec").scrollTop = 0; }
   catch (e) { $("start-status").textContent = "demo spec: " + e.message; }
 }
 async function startJob() {
@@ -716,7 +716,11 @@ function route() {
 // ------------------------------------------------------------------ wiring
 $("token").value = token();
 $("token").addEventListener("change", () => { sessionStorage.setItem("settle-token", $("token").value); refreshAll(); loadDefaultSpec(); });
-$("new-job-open").onclick = () => { $("new-job").hidden = false; $("spec").focus(); };
+$("new-job-open").onclick = () => {
+  $("new-job").hidden = false;
+  const spec = $("spec");
+  spec.focus(); spec.setSelectionRange(0, 0); spec.scrollTop = 0;
+};
 $("new-job-close").onclick = () => { $("new-job").hidden = true; };
 $("spec-reset").onclick = loadDefaultSpec;
 $("start").onclick = startJob;
