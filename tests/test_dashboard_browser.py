@@ -152,16 +152,18 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
         timeout=15_000,
     )
     page.click("#axes button:not([disabled])")
-    page.wait_for_function(
-        "document.querySelector('#bode-caption').textContent.includes('axis wb-ref/x')",
-        timeout=60_000,
+    page.wait_for_function(  # the measurement's answer, or its error, in the axes panel
+        "!document.querySelector('#axis-status').textContent.startsWith('measuring')",
+        timeout=90_000,
     )
+    status = page.text_content("#axis-status")
+    assert status.startswith("FRF of wb-ref/x: ok"), status
+    assert "axis wb-ref/x" in page.text_content("#bode-caption")
     plotted, measured = page.evaluate(
         "[window.settleDashboard.charts['chart-bode-mag'].data[1].length,"
         " window.settleDashboard.model.bode.frequencies_hz.length]"
     )
     assert plotted == measured > 100  # FrfIn's default log grid (200 lines, duplicates merged)
-    assert "ok" in page.text_content("#axis-status")
 
 
 def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, server):
