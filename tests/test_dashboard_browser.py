@@ -158,7 +158,10 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
     )
     status = page.text_content("#axis-status")
     assert status.startswith("FRF of wb-ref/x: ok"), status
-    assert "axis wb-ref/x" in page.text_content("#bode-caption")
+    page.wait_for_function(  # plotted on the next render tick, and not replaced by the job's
+        "document.querySelector('#bode-caption').textContent.includes('axis wb-ref/x')",
+        timeout=5e3,
+    )
     plotted, measured = page.evaluate(
         "[window.settleDashboard.charts['chart-bode-mag'].data[1].length,"
         " window.settleDashboard.model.bode.frequencies_hz.length]"

@@ -326,7 +326,8 @@ function renderLoop() {
   const L = model.loop;
   if (!L) return;
   $("loop-source").textContent = L.frf ? "" : "(no FRF logged yet)";
-  if (L.frf) { model.bode = Object.assign({ source: "from the job's log" }, L.frf); renderBode(); }
+  // an FRF measured from the axes panel stays on the Bode chart until another job is opened
+  if (L.frf && !model.bodeFromAxis) { model.bode = Object.assign({ source: "from the job's log" }, L.frf); renderBode(); }
   const names = Object.keys(L.controllers || {});
   // Nyquist: uPlot's x/y mode, one [re, im] series per controller, the bound circle and -1
   const ph = Array.from({ length: 121 }, (_, i) => (2 * Math.PI * i) / 120);
@@ -536,6 +537,7 @@ async function measureFrf(machine, ax, button) {
   $("axis-status").textContent = `measuring the FRF of ${machine}/${ax} …`;
   try {
     const frf = await api(`/axes/${enc(machine)}/${enc(ax)}/frf`, { method: "POST", headers: { "Content-Type": "application/json" }, body: "{}" });
+    model.bodeFromAxis = true;
     model.bode = Object.assign({ source: `axis ${machine}/${ax} measured ${new Date().toLocaleTimeString()} (${frf.status})` }, frf);
     $("axis-status").textContent = `FRF of ${machine}/${ax}: ${frf.status}, ${frf.frequencies_hz.length} lines (plotted under Loop analysis)`;
     mark("bode");
@@ -548,7 +550,8 @@ function openJob(jobId) {
   generation++;
   Object.assign(model, { jobId, job: null, eb: null, rows: [], next: 0, version: 0, iterations: [], itNext: 0, tauSteps: [],
     verdicts: null, loop: null, loopAt: 0, loopFinal: false, trace: null, traceId: null, rate: [], page: 0,
-    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null, tableSignature: null });
+    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null, tableSignature: null,
+    bodeFromAxis: false });
   for (const id of ["chart-nyquist", "chart-sens", "chart-val", "chart-trace"]) dropChart(id);
   $("trace-caption").textContent = "Click an experiment to plot its error trace";
   follow(jobId);
