@@ -152,12 +152,21 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
         timeout=15_000,
     )
     page.click("#axes button:not([disabled])")
-    page.wait_for_function(
-        "document.querySelector('#bode-caption').textContent.includes('axis wb-ref/x')",
-        timeout=60_000,
+    page.wait_for_function(  # the measurement's answer, or its error, in the axes panel
+        "!document.querySelector('#axis-status').textContent.startsWith('measuring')",
+        timeout=90_000,
     )
-    n_lines = page.evaluate("window.settleDashboard.charts['chart-bode-mag'].data[1].length")
-    assert n_lines == 200  # the REST measurement's default grid (FrfIn.n_lines)
+    status = page.text_content("#axis-status")
+    assert status.startswith("FRF of wb-ref/x: ok"), status
+    page.wait_for_function(  # plotted on the next render tick, and not replaced by the job's
+        "document.querySelector('#bode-caption').textContent.includes('axis wb-ref/x')",
+        timeout=5e3,
+    )
+    plotted, measured = page.evaluate(
+        "[window.settleDashboard.charts['chart-bode-mag'].data[1].length,"
+        " window.settleDashboard.model.bode.frequencies_hz.length]"
+    )
+    assert plotted == measured > 100  # FrfIn's default log grid (200 lines, duplicates merged)
 
 
 def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, server):

@@ -326,7 +326,8 @@ function renderLoop() {
   const L = model.loop;
   if (!L) return;
   $("loop-source").textContent = L.frf ? "" : "(no FRF logged yet)";
-  if (L.frf) { model.bode = Object.assign({ source: "from the job's log" }, L.frf); renderBode(); }
+  // an FRF measured from the axes panel stays on the Bode chart until another job is opened
+  if (L.frf && !model.bodeFromAxis) { model.bode = Object.assign({ source: "from the job's log" }, L.frf); renderBode(); }
   const names = Object.keys(L.controllers || {});
   // Nyquist: uPlot's x/y mode, one [re, im] series per controller, the bound circle and -1
   const ph = Array.from({ length: 121 }, (_, i) => (2 * Math.PI * i) / 120);
@@ -342,11 +343,15 @@ function renderLoop() {
     axes: [axis("Re L"), axis("Im L")], series: nyqSeries, legend: { live: false },
     hooks: { draw: [(u) => {
       const ctx = u.ctx; ctx.save(); ctx.fillStyle = "#444"; ctx.font = `${11 * devicePixelRatio}px sans-serif`;
+      const labelled = [];
       for (const m of marks) {
         const px = u.valToPos(m.re, "x", true), py = u.valToPos(m.im, "y", true);
         if (px < u.bbox.left || px > u.bbox.left + u.bbox.width || py < u.bbox.top || py > u.bbox.top + u.bbox.height) continue;
         ctx.beginPath(); ctx.arc(px, py, 3 * devicePixelRatio, 0, 2 * Math.PI); ctx.fill();
-        ctx.fillText(m.f_hz >= 1000 ? m.f_hz / 1000 + " kHz" : m.f_hz + " Hz", px + 5, py - 4);
+        // a label only where it does not cover an earlier one (the marks crowd near -1)
+        if (labelled.some(([x, y]) => Math.abs(x - px) < 45 * devicePixelRatio && Math.abs(y - py) < 14 * devicePixelRatio)) continue;
+        labelled.push([px, py]);
+        ctx.fillText(m.f_hz >= 1000 ? Math.round(m.f_hz / 100) / 10 + " kHz" : Math.round(m.f_hz) + " Hz", px + 5, py - 4);
       }
       ctx.restore();
     }] },
@@ -532,6 +537,7 @@ async function measureFrf(machine, ax, button) {
   $("axis-status").textContent = `measuring the FRF of ${machine}/${ax} …`;
   try {
     const frf = await api(`/axes/${enc(machine)}/${enc(ax)}/frf`, { method: "POST", headers: { "Content-Type": "application/json" }, body: "{}" });
+    model.bodeFromAxis = true;
     model.bode = Object.assign({ source: `axis ${machine}/${ax} measured ${new Date().toLocaleTimeString()} (${frf.status})` }, frf);
     $("axis-status").textContent = `FRF of ${machine}/${ax}: ${frf.status}, ${frf.frequencies_hz.length} lines (plotted under Loop analysis)`;
     mark("bode");
@@ -544,7 +550,8 @@ function openJob(jobId) {
   generation++;
   Object.assign(model, { jobId, job: null, eb: null, rows: [], next: 0, version: 0, iterations: [], itNext: 0, tauSteps: [],
     verdicts: null, loop: null, loopAt: 0, loopFinal: false, trace: null, traceId: null, rate: [], page: 0,
-    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null, tableSignature: null });
+    pendingExp: null, pollAgain: false, resultShownAt: null, bestEsc: null, tableSignature: null,
+    bodeFromAxis: false });
   for (const id of ["chart-nyquist", "chart-sens", "chart-val", "chart-trace"]) dropChart(id);
   $("trace-caption").textContent = "Click an experiment to plot its error trace";
   follow(jobId);
@@ -686,7 +693,7 @@ async function jobAction(action) {
 }
 
 async function loadDefaultSpec() {
-  try { $("spec").value = JSON.stringify(await api("/jobs/demo-spec"), null, 2); }
+  try { $("spec").value = JSON.stringify(await api("/jobs/demo-spec"), null, 2); $("spec").scrollTop = 0; }
   catch (e) { $("start-status").textContent = "demo spec: " + e.message; }
 }
 async function startJob() {
@@ -712,7 +719,11 @@ function route() {
 // ------------------------------------------------------------------ wiring
 $("token").value = token();
 $("token").addEventListener("change", () => { sessionStorage.setItem("settle-token", $("token").value); refreshAll(); loadDefaultSpec(); });
-$("new-job-open").onclick = () => { $("new-job").hidden = false; $("spec").focus(); };
+$("new-job-open").onclick = () => {
+  $("new-job").hidden = false;
+  const spec = $("spec");
+  spec.focus(); spec.setSelectionRange(0, 0); spec.scrollTop = 0;
+};
 $("new-job-close").onclick = () => { $("new-job").hidden = true; };
 $("spec-reset").onclick = loadDefaultSpec;
 $("start").onclick = startJob;
