@@ -103,6 +103,8 @@ class HalClient:
         self._cond = threading.Condition()
         self._pending: dict[AxisId, set[queue.SimpleQueue]] = {}
         self._listeners: list[Listener] = []
+        # the lease this client holds per axis: its experiment and FRF requests name it
+        self._owners: dict[AxisId, str] = {}
         self._sub = self.session.liveliness().declare_subscriber(
             keys.ALIVE_ALL, self._on_liveliness, history=True
         )
@@ -181,6 +183,8 @@ class HalClient:
         """One get; the reply frame, or a typed error. Error replies are decoded here."""
         ident = (machine, axis)
         key = keys.axis_key(machine, axis, leaf)
+        owner = self._owners.get(ident) if leaf in ("experiment", "frf") else None
+        selector = key if owner is None else f"{key}?lease={owner}"
         inbox: queue.SimpleQueue = queue.SimpleQueue()
         with self._cond:
             if ident not in self._alive:
@@ -190,7 +194,7 @@ class HalClient:
             self._pending.setdefault(ident, set()).add(inbox)
         try:
             handler = zenoh.handlers.Callback(inbox.put, lambda: inbox.put(_DONE))
-            self.session.get(key, handler, payload=payload, timeout=timeout)
+            self.session.get(selector, handler, payload=payload, timeout=timeout)
             # the zenoh timeout normally ends the query first; this bounds a lost finalisation
             deadline = time.monotonic() + timeout + 1.0
             while True:
@@ -282,9 +286,17 @@ class HalClient:
         return decode(self._query(machine, axis, "abort", frame, timeout), AbortReply).aborted
 
     def lease(self, machine: str, axis: str, req: LeaseRequest, timeout: float = 2.0) -> LeaseReply:
-        """Acquire, renew or release the axis's lease (:mod:`hal.lease`); the node's answer."""
+        """Acquire, renew or release the axis's lease (:mod:`hal.lease`); the node's answer.
+        While this client holds it, its experiment and FRF requests on the axis name it."""
+        keys.check_name("owner", req.owner)  # it travels in the selector
         self._await(machine, axis, timeout)
-        return decode(self._query(machine, axis, "lease", encode(req), timeout), LeaseReply)
+        reply = decode(self._query(machine, axis, "lease", encode(req), timeout), LeaseReply)
+        with self._cond:
+            if req.op == "acquire" and reply.granted:
+                self._owners[(machine, axis)] = req.owner
+            elif req.op == "release" and self._owners.get((machine, axis)) == req.owner:
+                del self._owners[(machine, axis)]
+        return reply
 
     def _await(self, machine: str, axis: str, timeout: float) -> None:
         if not self.wait_for_axis(machine, axis, min(timeout, 5.0)):

@@ -6,6 +6,10 @@ The node keeps the table and serves it on ``settle/v1/axis/<machine>/<axis>/leas
 renew; a crashed or frozen owner stops renewing and its lease lapses after ``ttl_s``. A second
 owner is refused with who holds the axis and since when. A restarted node starts with an empty
 table, and the holder's next renewal takes the axis again.
+
+The node also enforces it: while a lease is held, an experiment or FRF request is refused
+(``busy``) unless it names the holder in its selector (``...?lease=<owner>``), which
+:class:`hal.client.HalClient` adds for an axis whose lease it acquired.
 """
 
 from __future__ import annotations
@@ -57,6 +61,15 @@ class LeaseTable:
         self._owner: str | None = None
         self._since = 0.0
         self._expires = 0.0
+
+    def holder(self) -> LeaseReply | None:
+        """Who holds the axis now (``granted`` False: for whoever asks), or None."""
+        now = self._clock()
+        with self._lock:
+            if self._owner is None or now >= self._expires:
+                return None
+            return LeaseReply(granted=False, owner=self._owner, since=self._since,
+                              expires_in_s=self._expires - now)  # fmt: skip
 
     def handle(self, req: LeaseRequest) -> LeaseReply:
         now = self._clock()

@@ -15,7 +15,8 @@ liveliness token ``alive`` under ``settle/v1/axis/<machine>/<axis>/``.
   attached to the running one: a retried request is answered, never executed twice.
 - An aborted experiment's result is answered but not cached: it did not run to its end, so the
   same id asked again (a resumed job) runs again.
-- ``lease``: one owner at a time (:mod:`hal.lease`), with expiry so a crashed owner frees it.
+- ``lease``: one owner at a time (:mod:`hal.lease`), with expiry so a crashed owner frees it;
+  while it is held, experiment and FRF requests must name the holder (``?lease=<owner>``).
 - After a trip or a backend exception the axis goes to ERROR, is recovered to its safe state and
   re-activated; the node keeps serving.
 - Zenoh shared memory is off: our frames are ~1-25 KB, where it saves well under a millisecond,
@@ -39,7 +40,7 @@ import zenoh
 from hal import keys
 from hal.axis import Axis, LifecycleState
 from hal.guard import AxisGuard, Kind
-from hal.lease import LeaseRequest, LeaseTable
+from hal.lease import LeaseRequest, LeaseTable, busy_message
 from hal.messages import (
     AbortReply,
     AbortRequest,
@@ -148,6 +149,12 @@ class AxisNode:
         )
 
     def _on_request(self, query: zenoh.Query, kind: Kind) -> None:
+        held = self.leases.holder()
+        if held is not None and query.parameters.get("lease") != held.owner:
+            # another owner's request: the axis is one physical thing (hal.lease)
+            msg = busy_message(self.machine, self.axis_name, held)
+            _reply_error(query, "busy", "lease", msg)
+            return
         model = ExperimentRequest if kind == "experiment" else FrfRequest
         try:
             payload = query.payload

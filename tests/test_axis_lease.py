@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from hal.client import HalError
 from hal.lease import LeaseRequest, LeaseTable
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import LocalConnector
@@ -103,6 +104,9 @@ def test_two_settle_runs_on_one_axis_and_a_crashed_owner(tmp_path):
             msg = f"axis {MACHINE}/x is busy: job {holder} since 20"
             assert msg in json.loads(out)["error"] and msg in err
             assert "Traceback" not in err
+            # the node itself refuses a request that does not name the holder
+            with pytest.raises(HalError, match=f"is busy: job {holder} since"):
+                node.client._query(MACHINE, "x", "experiment", b"not even a frame", 5.0)
             first.send_signal(signal.SIGKILL)  # the holder dies without releasing
             first.wait(10)
             other = LeaseRequest(op="acquire", owner="probe", ttl_s=1.0)
