@@ -21,7 +21,7 @@ passes the same certificate), and the controllers are named ``ESC-HIGS``, ``FBA-
 Public API (used by ``settle run``, ``settle demo`` and the REST service)::
 
     mgr = JobManager(runs_dir="runs", connector=HalConnector())   # or LocalConnector({...})
-    job_id = mgr.create(spec)          # JobSpec or dict; starts at once, or waits in `queued`
+    job_id = mgr.create(spec)          # JobSpec or dict; takes the axis and starts (AxisBusy)
     mgr.get(job_id) -> dict            # id, state, spec, progress, result, error, log_path, ...
     mgr.list() -> list[dict]           # every job in the store (this process's and earlier ones)
     mgr.pause(job_id); mgr.resume(job_id); mgr.cancel(job_id)
