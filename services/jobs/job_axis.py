@@ -89,7 +89,8 @@ class JobAxis:
                     self.mgr.set_state(self.job, "waiting_for_axis", f"{what}: {exc}")
                 if self.link.wait_for is None or now >= deadline:
                     raise JobFailed(
-                        f"axis {axis.machine}/{axis.axis} lost during {what} and not back within "
+                        f"axis {axis.machine}/{axis.axis} at {self.link.endpoint} lost during "
+                        f"{what} and not back within "
                         f"{axis.lost_timeout_s:g} s: {exc}"
                     ) from None
                 while time.monotonic() < deadline:
@@ -145,6 +146,10 @@ class JobAxis:
             self.cache.clear()
             self._checkpoint()
             result = self._run_on_axis(req, lambda: self.link.client.run_experiment(req))
+            if self.job.interrupt_requested:
+                # the process is stopping: the experiment was aborted at the axis and is
+                # neither logged nor counted; a resume asks for it again
+                raise JobCancelled()
         settle = self._settling_s(result)
         if not replayed:
             names = None if theta is None else names
