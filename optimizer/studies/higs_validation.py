@@ -210,12 +210,15 @@ def main(argv: list[str] | None = None) -> None:
         plant = Frd(f, axis.stage.true_frf(f))
         counter = iter(range(10**9))
 
-        def truth(ctrl: ControllerMsg, _axis=axis, _machine=machine, _c=counter) -> bool:
+        def run(ctrl: ControllerMsg, tr: TrajectoryMsg, _axis=axis, _m=machine, _c=counter):
             req = ExperimentRequest(
-                experiment_id=f"val-{_machine}-{next(_c)}", controller=ctrl, trajectory=traj,
+                experiment_id=f"val-{_m}-{next(_c)}", controller=ctrl, trajectory=tr,
                 channels=["e"], noise=False, limits=limits,
             )  # fmt: skip
-            res = _axis.run_experiment(req)
+            return _axis.run_experiment(req)
+
+        def truth(ctrl: ControllerMsg, _run=run) -> bool:
+            res = _run(ctrl, traj)
             if res.status != "ok":
                 return False
             _, end_motion, end_dwell = res.segments[0]
@@ -228,12 +231,8 @@ def main(argv: list[str] | None = None) -> None:
             th = th[certify_family(fam, th, plant, nominal).certified]
             short = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=2.0)])
 
-            def winds_up(ctrl: ControllerMsg, _axis=axis, _c=counter, _t=short) -> bool:
-                req = ExperimentRequest(
-                    experiment_id=f"windup-{next(_c)}", controller=ctrl, trajectory=_t,
-                    channels=["e"], noise=False, limits=limits,
-                )  # fmt: skip
-                res = _axis.run_experiment(req)
+            def winds_up(ctrl: ControllerMsg, _run=run, _t=short) -> bool:
+                res = _run(ctrl, _t)
                 return res.status != "ok" or float(np.max(np.abs(res.e[-5000:]))) > 1e-3
 
             row = {"plant": machine, **windup_rows(fam, plant, th, winds_up)}
