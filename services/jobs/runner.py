@@ -279,6 +279,7 @@ class JobRun(JobAxis):
             {
                 "job_id": job.id, "machine": spec.axis.machine, "axis": spec.axis.axis,
                 "e_b_m": spec.task.e_b_m, "mass_kg": mass, "fs_hz": fs,
+                "plant": ctx.plants.summary(),  # plant type and disk radii the certificate used
                 "theta_names": list(setup.search.names),
                 "box": {"lower": setup.search.lower.tolist(), "upper": setup.search.upper.tolist()},
                 "controllers": controllers,
