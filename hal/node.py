@@ -260,6 +260,10 @@ def _make_axis(args: argparse.Namespace) -> Axis:
         from hal.backends.sim import SimAxis
 
         return SimAxis(args.machine, args.axis, pace=args.pace)
+    if args.backend == "ads":
+        from hal.backends.ads import make_axis
+
+        return make_axis(args)
     from hal.backends.driver import DriverAxis
     from hal.backends.sim_driver import SimDriver
 
@@ -269,8 +273,9 @@ def _make_axis(args: argparse.Namespace) -> Axis:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="settle hal", description="Serve one axis over Zenoh")
     p.add_argument(
-        "backend", choices=["sim", "sim-driver"], help="sim stage, or it behind the driver adapter"
-    )
+        "backend", choices=["sim", "sim-driver", "ads"],
+        help="sim stage, it behind the driver adapter, or a TwinCAT target over ADS",
+    )  # fmt: skip
     p.add_argument("--machine", default="wb-ref", help="machine id, e.g. wb-001")
     p.add_argument("--axis", default="x")
     p.add_argument(
@@ -281,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pace", type=float, default=0.0, help="sim time scale: 1.0 = real time")
     p.add_argument("--cache", type=int, default=64, help="results kept by experiment id")
     p.add_argument("--shm", action="store_true", help="enable zenoh shared memory")
+    from hal.backends.ads import add_arguments
+
+    add_arguments(p)
     return p
 
 

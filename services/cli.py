@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("demo", "run", "serve", "hal", "replay", "bench")
+COMMANDS = ("demo", "run", "serve", "hal", "target", "replay", "bench")
 
 
 class UserError(Exception):

@@ -1,0 +1,343 @@
+"""An :class:`~hal.backends.driver.AxisDriver` over TwinCAT ADS (``pyads``).
+
+The target implements :mod:`hal.backends.ads_contract`; :class:`AdsDriver` connects to it by AMS
+Net ID, AMS port and IP (``host[:tcp_port]``), looks every contract symbol up by name (type names
+checked), reads the identity and refuses a target of another contract version, then drives the
+handshake ``LOAD -> ARM -> START``, polls ``stStatus`` until DONE / TRIPPED, and reads the capture
+in chunks of at most :data:`~hal.backends.ads_contract.CHUNK_BYTES`.
+
+Errors:
+
+- a command the target refuses raises :class:`~hal.safety.Rejected` with the target's field and
+  reason (answered as a ``rejected`` result);
+- every transport failure (ADS error code, timeout, connection lost) raises
+  :class:`AdsTransportError` naming the symbol; the HAL guard answers it as an ``error`` result
+  (a failed experiment, never a finished one) and recovers the axis through ``abort`` /
+  ``load_safe_controller``, which reconnect. A failure while a run is in progress first tries to
+  abort it at the target (best effort; the emulated target also aborts a run whose connection
+  closed).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pyads
+
+from hal.backends import ads_contract as ct
+from hal.backends.driver import Capture, DriverAxis, DriverIdentity, Setpoints
+from hal.messages import ControllerMsg, HardLimits, SafetyLimits
+from hal.safety import Rejected
+
+_POLL_S = 0.0005  # status poll while waiting for an ack or the end of a run
+_ACK_TIMEOUT_S = 2.0
+
+
+class AdsTransportError(RuntimeError):
+    """ADS failed on ``symbol``: an ADS error code, a timeout or a lost connection."""
+
+    def __init__(self, symbol: str, detail: str) -> None:
+        super().__init__(f"ADS {symbol}: {detail}")
+        self.symbol = symbol
+        self.detail = detail
+
+
+class AdsContractError(AdsTransportError):
+    """The target does not implement this contract (version, a symbol or its type)."""
+
+
+@dataclass(frozen=True)
+class AdsTarget:
+    """Where the PLC is: ``host`` (IP), ``tcp_port`` of its AMS router, its ``ams_net_id`` and
+    ``ams_port`` (851 = PLC runtime 1); ``local_net_id`` our AMS Net ID (the route the PLC has
+    for this host; None = the ADS library's default); ``timeout_ms`` per ADS request."""
+
+    host: str = "127.0.0.1"
+    tcp_port: int = ct.TCP_PORT
+    ams_net_id: str = ""
+    ams_port: int = ct.ADS_PORT
+    local_net_id: str | None = None
+    timeout_ms: int = 1000
+
+    @property
+    def net_id(self) -> str:
+        return self.ams_net_id or f"{self.host}.1.1"
+
+    @classmethod
+    def parse(cls, target: str, **kw) -> AdsTarget:
+        """``host[:port]`` plus the other fields; ValueError naming ``--target``."""
+        host, _, port = target.partition(":")
+        if not host or (port and not port.isdigit()):
+            raise ValueError(f"--target: {target!r} is not host[:port]")
+        return cls(host=host, tcp_port=int(port) if port else ct.TCP_PORT, **kw)
+
+
+@functools.lru_cache(maxsize=64)
+def _blob(n: int) -> type[ctypes.Structure]:
+    """A ctypes type of ``n`` raw bytes. A struct, not an array: pyads rebuilds an array value
+    element by element in Python (~1 ms per KB), a struct it passes as it is."""
+    return type(
+        f"Blob{n}", (ctypes.Structure,), {"_pack_": 1, "_fields_": [("b", ctypes.c_ubyte * n)]}
+    )
+
+
+@dataclass(frozen=True)
+class _Sym:
+    group: int
+    offset: int
+
+
+class AdsDriver:
+    """Drive protocol over ADS to ``target``. Thread-safe: ``abort`` may come from any thread."""
+
+    def __init__(self, target: AdsTarget) -> None:
+        self.target = target
+        self._lock = threading.RLock()
+        self._conn: pyads.Connection | None = None
+        self._syms: dict[str, _Sym] = {}
+        self._seq = int(time.time()) & 0xFFFF  # distinct from a previous host's last nSeq
+        self._ident: DriverIdentity | None = None
+        self._hard: HardLimits | None = None
+        self._n = 0
+        self._running = False
+        self._status: np.ndarray | None = None
+        if target.local_net_id:
+            pyads.open_port()
+            pyads.set_local_address(target.local_net_id)
+            pyads.close_port()
+
+    # ---------------------------------------------------------------- connection
+    def connect(self) -> None:
+        """Open the route, look the symbols up, read and check the identity."""
+        with self._lock:
+            self.close()
+            t = self.target
+            conn = pyads.Connection(t.net_id, t.ams_port, f"{t.host}:{t.tcp_port}")
+            try:
+                conn.open()
+                conn.set_timeout(t.timeout_ms)
+                self._conn = conn
+                for sym in ct.PLC_SYMBOLS:
+                    self._syms[sym.path] = self._lookup(sym)
+                raw = self._read(ct.IDENTITY, 0, ct.IDENTITY.size)
+            except Exception:
+                self.close()
+                raise
+            rec = np.frombuffer(raw, ct.IDENTITY.row_dtype, count=1)[0]
+            version = int(rec["nContractVersion"])
+            if version != ct.VERSION:
+                self.close()
+                raise AdsContractError(
+                    ct.IDENTITY.path + ".nContractVersion",
+                    f"target speaks contract {version}, this driver {ct.VERSION}",
+                )
+            mask = int(rec["nNonlinearMask"])
+            self._ident = DriverIdentity(
+                model=ct.decode_str(rec["sModel"]), serial=ct.decode_str(rec["sSerial"]),
+                fs_hz=float(rec["fSampleRate"]),
+                nonlinear_supported=tuple(k for i, k in enumerate(ct.NONLINEAR_KINDS)
+                                          if mask >> i & 1),
+                max_sos_sections=min(int(rec["nMaxSections"]), ct.MAX_SECTIONS),
+            )  # fmt: skip
+            self._max_samples = min(int(rec["nMaxSamples"]), ct.MAX_SAMPLES)
+            self._hard = HardLimits(
+                max_abs_u_n=float(rec["fMaxAbsU"]), max_abs_e_m=float(rec["fMaxAbsE"]),
+                stroke_m=(float(rec["fStrokeMin"]), float(rec["fStrokeMax"])),
+                max_duration_s=float(rec["fMaxDuration"]),
+                max_accel_m_s2=float(rec["fMaxAccel"]) or None,
+            )  # fmt: skip
+
+    def close(self) -> None:
+        with self._lock:
+            conn, self._conn = self._conn, None
+            self._syms = {}
+            if conn is not None:
+                try:
+                    conn.close()
+                except pyads.ADSError:
+                    pass
+
+    def _connected(self) -> pyads.Connection:
+        if self._conn is None:
+            self.connect()
+        return self._conn
+
+    def _lookup(self, sym: ct.Symbol) -> _Sym:
+        try:
+            info = self._conn.get_symbol(sym.path)
+        except pyads.ADSError as exc:
+            raise AdsContractError(sym.path, f"lookup failed: {exc}") from None
+        want = sym.plc_type if not sym.rows else f"ARRAY [0..{sym.rows - 1}] OF {sym.plc_type}"
+        if info.symbol_type.replace(" ", "") != want.replace(" ", ""):
+            raise AdsContractError(sym.path, f"type {info.symbol_type!r}, contract {want!r}")
+        return _Sym(info.index_group, info.index_offset)
+
+    def _io(self, sym: ct.Symbol, what: str, fn):
+        """Run ``fn(conn, group, offset)``; any ADS failure drops the connection and raises
+        :class:`AdsTransportError` naming ``sym``."""
+        with self._lock:
+            try:
+                conn = self._connected()
+                s = self._syms[sym.path]
+                return fn(conn, s.group, s.offset)
+            except AdsContractError:
+                raise
+            except (pyads.ADSError, RuntimeError, OSError) as exc:
+                self.close()
+                raise AdsTransportError(sym.path, f"{what}: {exc}") from None
+
+    def _read(self, sym: ct.Symbol, start: int, size: int) -> bytes:
+        out = bytearray()
+        for a in range(start, start + size, ct.CHUNK_BYTES):
+            n = min(ct.CHUNK_BYTES, start + size - a)
+            typ = _blob(n)
+
+            def read(c, g, o, a=a, typ=typ):
+                return bytes(c.read(g, o + a, typ, return_ctypes=True))
+
+            out += self._io(sym, f"read {n} B at +{a}", read)
+        return bytes(out)
+
+    def _write(self, sym: ct.Symbol, start: int, data: bytes) -> None:
+        for a in range(0, len(data), ct.CHUNK_BYTES):
+            part = data[a : a + ct.CHUNK_BYTES]
+            typ = _blob(len(part))
+            value = typ.from_buffer_copy(part)
+            at = start + a
+
+            def write(c, g, o, at=at, typ=typ, value=value):
+                c.write(g, o + at, value, typ)
+
+            self._io(sym, f"write {len(part)} B at +{at}", write)
+
+    def status(self) -> np.ndarray:
+        """``stStatus`` as a record (fields of :data:`~hal.backends.ads_contract.STATUS`)."""
+        raw = self._read(ct.STATUS, 0, ct.STATUS.size)
+        return np.frombuffer(raw, ct.STATUS.row_dtype, count=1)[0]
+
+    def command(self, code: ct.Command, **params) -> np.ndarray:
+        """Write ``stCommand`` and wait for its ack; :class:`Rejected` if refused."""
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF or 1
+            cmd = np.zeros((), ct.COMMAND.row_dtype)
+            cmd["nSeq"], cmd["nCode"] = self._seq, code
+            for k, v in params.items():
+                cmd[k] = v
+            self._write(ct.COMMAND, 0, cmd.tobytes())
+            deadline = time.monotonic() + _ACK_TIMEOUT_S
+            while int((st := self.status())["nAckSeq"]) != self._seq:
+                if time.monotonic() > deadline:
+                    raise AdsTransportError(ct.STATUS.path, f"no ack of {code.name} in "
+                                            f"{_ACK_TIMEOUT_S} s")  # fmt: skip
+                time.sleep(_POLL_S)
+        if int(st["nResult"]):
+            field = ct.decode_str(st["sField"]) or ct.COMMAND.path
+            raise Rejected(field, ct.decode_str(st["sReason"]) or f"{code.name} refused")
+        return st
+
+    # ---------------------------------------------------------------- AxisDriver
+    def identity(self) -> DriverIdentity:
+        with self._lock:
+            if self._ident is None:
+                self.connect()
+            return self._ident
+
+    def hard_limits(self) -> HardLimits:
+        with self._lock:
+            if self._hard is None:
+                self.connect()
+            return self._hard
+
+    def upload_controller(self, ctrl: ControllerMsg) -> None:
+        self._write(ct.CONTROLLER, 0, ct.pack_controller(ctrl))
+
+    def upload_trajectory(self, sp: Setpoints) -> None:
+        n = sp.r.size
+        if not 1 <= n <= self._max_samples:
+            raise Rejected("setpoints", f"{n} samples, the target holds 1..{self._max_samples}")
+        rows = np.empty(n, ct.SETPOINTS.row_dtype)
+        for c in ct.SETPOINT_CHANNELS:
+            rows[c] = getattr(sp, c)
+        self._write(ct.SETPOINTS, 0, rows.tobytes())
+        self.command(ct.Command.LOAD, nSamples=n)
+        self._n = n
+
+    def arm(self, limits: SafetyLimits, seed: int = 0) -> None:
+        self.command(ct.Command.ARM, fTripAbsE=limits.max_abs_e_m, fTripAbsU=limits.max_abs_u_n,
+                     fTripDuration=limits.max_duration_s, nSeed=seed)  # fmt: skip
+
+    def run(self) -> None:
+        self.command(ct.Command.START)
+        self._running = True
+        self._status = None
+
+    def wait(self, timeout_s: float) -> bool:
+        if not self._running:
+            return True
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                st = self.status()
+            except AdsTransportError:
+                self._running = False
+                self._abort_quietly()
+                raise
+            if int(st["nState"]) in (ct.State.DONE, ct.State.TRIPPED):
+                self._running, self._status = False, st
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(_POLL_S)
+
+    def read_capture(self) -> Capture:
+        st = self._status if self._status is not None else self.status()
+        n = int(st["nSamplesCaptured"])
+        raw = self._read(ct.CAPTURE, 0, n * ct.CAPTURE.row_dtype.itemsize)
+        rows = np.frombuffer(raw, ct.CAPTURE.row_dtype, count=n)
+        channels = {c: np.ascontiguousarray(rows[c]) for c in ct.CAPTURE_CHANNELS}
+        tripped = int(st["nState"]) == ct.State.TRIPPED
+        trip = int(st["nTripSample"])
+        return Capture(
+            "tripped" if tripped else "ok", channels, ct.decode_str(st["sReason"]),
+            trip if trip >= 0 else None,
+        )  # fmt: skip
+
+    def abort(self) -> None:
+        self.command(ct.Command.ABORT)
+
+    def _abort_quietly(self) -> None:
+        try:
+            self.abort()
+        except (AdsTransportError, Rejected):
+            pass
+
+    def load_safe_controller(self) -> None:
+        self._running = False
+        self.command(ct.Command.LOAD_SAFE)
+
+
+# -------------------------------------------------------------------- node wiring
+
+
+def add_arguments(parser) -> None:
+    """The ``settle hal ads`` options on the node's parser."""
+    g = parser.add_argument_group("ads backend")
+    g.add_argument("--target", default=f"127.0.0.1:{ct.TCP_PORT}", help="PLC host[:tcp port]")
+    g.add_argument("--ams-net-id", default="", help="target AMS Net ID (default <host>.1.1)")
+    g.add_argument("--ams-port", type=int, default=ct.ADS_PORT, help="target AMS port (851)")
+    g.add_argument("--local-net-id", default=None, help="this host's AMS Net ID (route at PLC)")
+    g.add_argument("--ads-timeout-ms", type=int, default=1000, help="per ADS request (ms)")
+
+
+def make_axis(args) -> DriverAxis:
+    """The ``ads`` backend of ``settle hal``: a :class:`DriverAxis` over :class:`AdsDriver`."""
+    target = AdsTarget.parse(
+        args.target, ams_net_id=args.ams_net_id, ams_port=args.ams_port,
+        local_net_id=args.local_net_id, timeout_ms=args.ads_timeout_ms,
+    )  # fmt: skip
+    return DriverAxis(AdsDriver(target), args.machine, args.axis)
