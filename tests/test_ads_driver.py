@@ -8,6 +8,7 @@ controller, a trip, a dropped connection, a stalled and a killed target.
 
 from __future__ import annotations
 
+import ctypes
 import re
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyads
 import pytest
 
 from hal.backends import ads_contract as ct
@@ -23,11 +25,20 @@ from hal.backends.ads import AdsDriver, AdsTarget
 from hal.backends.sim import SimAxis
 from hal.client import ExperimentRejected, HalClient, HalError
 from hal.messages import FrfRequest
+from optimizer.experiment_client import HalAxisClient
+from optimizer.studies.headline import HeadlineConfig, measure_plant
 from services.bench.hal_roundtrip import free_port, pid_lowpass, reference_request, spawn_node
+from services.embedded import EmbeddedAxis
+from services.jobs.connectors import HalConnector
+from services.jobs.manager import JobManager
+from services.mcap_log import read_log
 
 REPO = Path(__file__).resolve().parents[1]
 MACHINE = "wb-004"
 CHANNELS = ("r", "y", "e", "u", "u_ff")
+# a box around the feasible PID set of the wb stages (as tests/test_jobs_runner.py): no box estimate
+LOWER = [5.7e3, 1e3, 34.7, 100.0]
+UPPER = [2.0e6, 3.3e8, 2866.0, 4500.0]
 
 
 class Target:
@@ -79,13 +90,25 @@ def local() -> SimAxis:
 
 
 @pytest.fixture(scope="module")
-def fast():
-    """A flat-out target and its node, shared by the non-fault tests."""
-    target = Target()
-    node = AdsNode(target)
+def rig():
+    """A real-time target and its node, shared by all tests; faults are set over ADS."""
+    target = Target(pace=1.0)
+    node = AdsNode(target, "--ads-timeout-ms", "500")
     yield target, node
     node.stop()
     target.stop()
+
+
+def set_faults(target: Target, **switches: int) -> None:
+    """Write ``GVL_Settle.stFault`` of the emulated target over ADS (all others 0 / -1)."""
+    rec = np.zeros((), ct.FAULTS.row_dtype)
+    rec["nTripAtSample"] = -1
+    for k, v in switches.items():
+        rec[k] = v
+    raw = rec.tobytes()
+    typ = ctypes.c_ubyte * len(raw)
+    with pyads.Connection("5.1.2.3.1.1", ct.ADS_PORT, f"127.0.0.1:{target.port}") as conn:
+        conn.write_by_name(ct.FAULTS.path, typ.from_buffer_copy(raw), typ)
 
 
 def _ref(local: SimAxis, eid: str, **kw):
@@ -100,8 +123,8 @@ def test_readme_contract_table_is_the_contract_module():
     assert table == ct.markdown()
 
 
-def test_experiment_over_ads_equals_the_sim_backend(fast, local):
-    _, node = fast
+def test_experiment_over_ads_equals_the_sim_backend(rig, local):
+    _, node = rig
     info = node.client.info(MACHINE, "x")
     assert info.fs_hz == local.stage.fs and info.serial == MACHINE
     assert info.hard_limits.stroke_m == local.info().hard_limits.stroke_m
@@ -116,8 +139,8 @@ def test_experiment_over_ads_equals_the_sim_backend(fast, local):
         assert remote.meta["backend"] == "driver"
 
 
-def test_frf_over_ads_equals_the_sim_backend(fast, local):
-    _, node = fast
+def test_frf_over_ads_equals_the_sim_backend(rig, local):
+    _, node = rig
     ctrl = pid_lowpass(local.stage.fs, local.stage.moving_mass_kg)
     req = FrfRequest(experiment_id="frf-ads", controller=ctrl, period_samples=2000, periods=3,
                      n_lines=40, rms_n=10.0)  # fmt: skip
@@ -127,8 +150,8 @@ def test_frf_over_ads_equals_the_sim_backend(fast, local):
     np.testing.assert_array_equal(remote.response, here.response)
 
 
-def test_driver_refuses_a_target_of_another_contract_version(fast):
-    target, _ = fast
+def test_driver_refuses_a_target_of_another_contract_version(rig):
+    target, _ = rig
     drv = AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1"))
     drv.connect()
     ident = drv.identity()
@@ -143,32 +166,30 @@ def test_driver_refuses_a_target_of_another_contract_version(fast):
         ct.VERSION = old
 
 
-def test_rejected_controller_is_a_rejected_result(local):
-    target = Target("--reject-controller")
-    node = AdsNode(target)
+def test_rejected_controller_is_a_rejected_result(rig, local):
+    target, node = rig
+    set_faults(target, nRejectController=1)
     try:
         with pytest.raises(ExperimentRejected) as err:
             node.client.run_experiment(MACHINE, "x", _ref(local, "rej-1"), timeout=20.0)
-        assert err.value.field == "controller" and "nRejectController" in err.value.reason
-        assert node.client.info(MACHINE, "x").state == "active"
     finally:
-        node.stop()
-        target.stop()
+        set_faults(target)
+    assert err.value.field == "controller" and "nRejectController" in err.value.reason
+    assert node.client.info(MACHINE, "x").state == "active"
 
 
-def test_trip_at_the_target_is_a_tripped_result_up_to_the_trip(local):
-    target = Target("--trip-at-sample", "300")
-    node = AdsNode(target)
+def test_trip_at_the_target_is_a_tripped_result_up_to_the_trip(rig, local):
+    target, node = rig
+    set_faults(target, nTripAtSample=300)
     try:
         req = _ref(local, "trip-1", seed=2)
         res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0, raise_on_trip=False)
-        here = local.run_experiment(req)
-        assert res.status == "tripped" and res.trip_sample == 300 and res.e.size == 301
-        assert "trip at sample 300" in res.reason
-        np.testing.assert_array_equal(res.e, here.e[:301])
     finally:
-        node.stop()
-        target.stop()
+        set_faults(target)
+    here = local.run_experiment(req)
+    assert res.status == "tripped" and res.trip_sample == 300 and res.e.size == 301
+    assert "trip at sample 300" in res.reason
+    np.testing.assert_array_equal(res.e, here.e[:301])
 
 
 def _run_in_thread(client: HalClient, req) -> dict:
@@ -186,34 +207,76 @@ def _run_in_thread(client: HalClient, req) -> dict:
     return out
 
 
-@pytest.mark.parametrize("fault", ["kill", "drop", "stall"])
-def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(local, fault):
-    """A 1 s experiment at real time; the fault hits ~0.3 s in. The answer is an error (never
-    ok); the next experiment, once the target answers again, runs and equals the sim."""
-    flags = {"kill": (), "drop": ("--drop-after-start",), "stall": ("--stall-ms", "2500")}[fault]
-    target = Target(*flags, pace=1.0)
-    node = AdsNode(target, "--ads-timeout-ms", "500")
-    try:
-        long_req = _ref(local, f"{fault}-1", repetitions=19)  # 19 x 52 ms
-        run = _run_in_thread(node.client, long_req)
-        time.sleep(0.3)
-        if fault == "kill":
-            port = target.port
-            target.stop()
-        t0 = time.monotonic()
-        run["thread"].join(15)
-        assert "result" not in run, run.get("result")
-        err = run["error"]
-        assert err.result is not None and err.result.status == "error"
-        assert "ADS GVL_Settle." in err.result.reason
-        assert time.monotonic() - t0 < 5.0
-        if fault == "kill":
-            target = Target(pace=1.0, port=port)
-        elif fault == "stall":
-            time.sleep(2.5)
-        req = _ref(local, f"{fault}-2", seed=5)
-        res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0)
-        np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
-    finally:
-        node.stop()
+# the kill goes last: it restarts the shared target
+@pytest.mark.parametrize("fault", ["drop", "stall", "kill"])
+def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, local, fault):
+    """A 1 s experiment at real time; the fault hits at START (drop, stall) or ~0.3 s in (kill).
+    The answer is an error naming the ADS symbol (never ok); the next experiment, once the
+    target answers again, runs and equals the sim."""
+    target, node = rig
+    if fault == "drop":
+        set_faults(target, nDropAfterStart=1)
+    elif fault == "stall":
+        set_faults(target, nStallMs=2000)
+    run = _run_in_thread(node.client, _ref(local, f"{fault}-1", repetitions=19))  # 19 x 52 ms
+    time.sleep(0.3)
+    if fault == "kill":
         target.stop()
+    t0 = time.monotonic()
+    run["thread"].join(15)
+    assert "result" not in run, run.get("result")
+    err = run["error"]
+    assert err.result is not None and err.result.status == "error"
+    assert "ADS GVL_Settle." in err.result.reason
+    assert time.monotonic() - t0 < 5.0
+    if fault == "kill":
+        target.__init__(pace=1.0, port=target.port)
+    elif fault == "stall":
+        time.sleep(2.0)
+    req = _ref(local, f"{fault}-2", seed=5)
+    res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0)
+    np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
+
+
+def _job_spec(n: int, frf_file: str) -> dict:
+    return {
+        "axis": {"machine": MACHINE, "endpoint": "embedded"},  # the connector's endpoint wins
+        "controller": {"search": "pid", "lower": LOWER, "upper": UPPER},
+        "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
+        "baselines": ["ls"],
+        "budget": {"max_experiments": n, "max_experiments_per_tau": n},
+        "frf": {"file": frf_file},
+    }
+
+
+def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, tmp_path):
+    """The same short job (FRF from a file, 4 tuning experiments + validation) against the ADS
+    node and against a sim node: the same result and the same logged traces."""
+    _, node = rig
+    with EmbeddedAxis(MACHINE) as sim:
+        plant = measure_plant(HalAxisClient(sim.client, MACHINE), HeadlineConfig(), "frf")
+        frf = tmp_path / "frf.npz"
+        np.savez(frf, frequencies_hz=plant.frequencies_hz, response=plant.response)
+        results, logs = [], []
+        for name, endpoint in (("sim", sim.endpoint), ("ads", node.endpoint)):
+            mgr = JobManager(tmp_path / name, HalConnector(endpoint=endpoint))
+            job_id = mgr.create(_job_spec(4, str(frf)))
+            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+            results.append(mgr.get(job_id)["result"])
+            logs.append(read_log(mgr.log_path(job_id)).experiments)
+            mgr.close()
+    sim_res, ads_res = (_comparable(r) for r in results)
+    assert ads_res == sim_res
+    assert len(logs[0]) == len(logs[1]) >= 5
+    for a, b in zip(*logs, strict=True):
+        assert a.result.status == b.result.status == "ok"
+        np.testing.assert_array_equal(a.result.e, b.result.e)
+        np.testing.assert_array_equal(a.result.u, b.result.u)
+
+
+def _comparable(result: dict) -> dict:
+    skip = ("job_id", "state", "wall_s", "controllers")
+    return {k: v for k, v in result.items() if k not in skip} | {
+        name: {k: v for k, v in c.items() if k != "validation_id"}
+        for name, c in result["controllers"].items()
+    }
