@@ -9,9 +9,6 @@ controller, a trip, a dropped connection, a stalled and a killed target.
 from __future__ import annotations
 
 import ctypes
-import re
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -27,6 +24,7 @@ from hal.client import ExperimentRejected, HalClient, HalError
 from hal.messages import FrfRequest
 from optimizer.experiment_client import HalAxisClient
 from optimizer.studies.headline import HeadlineConfig, measure_plant
+from services.bench.ads import TargetProcess
 from services.bench.hal_roundtrip import free_port, pid_lowpass, reference_request, spawn_node
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
@@ -41,31 +39,10 @@ LOWER = [5.7e3, 1e3, 34.7, 100.0]
 UPPER = [2.0e6, 3.3e8, 2866.0, 4500.0]
 
 
-class Target:
-    """``settle target`` on a free port (or ``port``); ``stop`` kills it."""
-
-    def __init__(self, *flags: str, pace: float = 0.0, port: int = 0) -> None:
-        cmd = [sys.executable, "-m", "services.cli", "target", "--machine", MACHINE,
-               "--port", str(port), "--pace", str(pace), *flags]  # fmt: skip
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline()
-        m = re.match(r"ads target ready [\d.]+:(\d+)", line)
-        if not m:
-            self.stop()
-            raise RuntimeError(f"target did not start: {line!r}")
-        self.port = int(m.group(1))
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=10)
-        self.proc.stdout.close()
-
-
 class AdsNode:
     """A HAL node with the ADS backend on ``target`` and a client to it."""
 
-    def __init__(self, target: Target, *extra: str) -> None:
+    def __init__(self, target: TargetProcess, *extra: str) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.proc = spawn_node(MACHINE, self.port, "--target", f"127.0.0.1:{target.port}",
@@ -92,14 +69,14 @@ def local() -> SimAxis:
 @pytest.fixture(scope="module")
 def rig():
     """A real-time target and its node, shared by all tests; faults are set over ADS."""
-    target = Target(pace=1.0)
+    target = TargetProcess(MACHINE, pace=1.0)
     node = AdsNode(target, "--ads-timeout-ms", "500")
     yield target, node
     node.stop()
     target.stop()
 
 
-def set_faults(target: Target, **switches: int) -> None:
+def set_faults(target: TargetProcess, **switches: int) -> None:
     """Write ``GVL_Settle.stFault`` of the emulated target over ADS (all others 0 / -1)."""
     rec = np.zeros((), ct.FAULTS.row_dtype)
     rec["nTripAtSample"] = -1
@@ -230,7 +207,7 @@ def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, loc
     assert "ADS GVL_Settle." in err.result.reason
     assert time.monotonic() - t0 < 5.0
     if fault == "kill":
-        target.__init__(pace=1.0, port=target.port)
+        target.__init__(MACHINE, pace=1.0, port=target.port)
     elif fault == "stall":
         time.sleep(2.0)
     req = _ref(local, f"{fault}-2", seed=5)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from hal.backends.driver import Capture, DriverAxis, DriverIdentity, Setpoints
 from hal.messages import ControllerMsg, HardLimits, SafetyLimits
 from hal.safety import Rejected
 
+_SUMUP_READWRITE = 0xF082  # ADS sum command: n sub-requests (read and/or write) in one
 _POLL_S = 0.0005  # status poll while waiting for an ack or the end of a run
 _ACK_TIMEOUT_S = 2.0
 
@@ -103,7 +105,7 @@ class AdsDriver:
         self._seq = int(time.time()) & 0xFFFF  # distinct from a previous host's last nSeq
         self._ident: DriverIdentity | None = None
         self._hard: HardLimits | None = None
-        self._n = 0
+        self._controller = b""
         self._running = False
         self._status: np.ndarray | None = None
         if target.local_net_id:
@@ -215,26 +217,54 @@ class AdsDriver:
 
             self._io(sym, f"write {len(part)} B at +{at}", write)
 
+    def transact(self, writes: list[tuple[ct.Symbol, bytes]], read: ct.Symbol) -> bytes:
+        """Write each ``(symbol, bytes)`` from its start, then read ``read`` whole: one ADS
+        sum read-write request (index group ``0xF082``), executed by the target in order."""
+        subs = [(s, 0, len(raw)) for s, raw in writes] + [(read, read.size, 0)]
+        payload = b"".join(raw for _, raw in writes)
+        in_t, out_t = _blob(16 * len(subs) + len(payload)), _blob(8 * len(subs) + read.size)
+
+        def call(c, g, o):
+            # addresses resolved here, after _io has (re)connected
+            heads = [struct.pack("<IIII", self._syms[s.path].group, self._syms[s.path].offset,
+                                 rlen, wlen) for s, rlen, wlen in subs]  # fmt: skip
+            value = in_t.from_buffer_copy(b"".join(heads) + payload)
+            return bytes(c.read_write(_SUMUP_READWRITE, len(subs), out_t, value, in_t, True))
+
+        raw = self._io(read, f"sum read-write of {len(subs)}", call)
+        for i, (s, _, _) in enumerate(subs):
+            err = struct.unpack_from("<I", raw, 8 * i)[0]
+            if err:
+                what = "write" if s is not read else "read"
+                raise AdsTransportError(s.path, f"{what} in a sum request: {pyads.ADSError(err)}")
+        return raw[8 * len(subs) :]
+
     def status(self) -> np.ndarray:
         """``stStatus`` as a record (fields of :data:`~hal.backends.ads_contract.STATUS`)."""
         raw = self._read(ct.STATUS, 0, ct.STATUS.size)
         return np.frombuffer(raw, ct.STATUS.row_dtype, count=1)[0]
 
-    def command(self, code: ct.Command, **params) -> np.ndarray:
-        """Write ``stCommand`` and wait for its ack; :class:`Rejected` if refused."""
+    def command(
+        self, code: ct.Command, before: list[tuple[ct.Symbol, bytes]] = (), **params
+    ) -> np.ndarray:
+        """Write the symbols ``before``, then ``stCommand``, and read ``stStatus``, in one
+        request; poll ``stStatus`` until the ack (a PLC acts in its next cycle; the emulated
+        target at once). :class:`Rejected` if refused."""
         with self._lock:
             self._seq = (self._seq + 1) & 0xFFFFFFFF or 1
             cmd = np.zeros((), ct.COMMAND.row_dtype)
             cmd["nSeq"], cmd["nCode"] = self._seq, code
             for k, v in params.items():
                 cmd[k] = v
-            self._write(ct.COMMAND, 0, cmd.tobytes())
+            raw = self.transact([*before, (ct.COMMAND, cmd.tobytes())], ct.STATUS)
+            st = np.frombuffer(raw, ct.STATUS.row_dtype, count=1)[0]
             deadline = time.monotonic() + _ACK_TIMEOUT_S
-            while int((st := self.status())["nAckSeq"]) != self._seq:
+            while int(st["nAckSeq"]) != self._seq:
                 if time.monotonic() > deadline:
                     raise AdsTransportError(ct.STATUS.path, f"no ack of {code.name} in "
                                             f"{_ACK_TIMEOUT_S} s")  # fmt: skip
                 time.sleep(_POLL_S)
+                st = self.status()
         if int(st["nResult"]):
             field = ct.decode_str(st["sField"]) or ct.COMMAND.path
             raise Rejected(field, ct.decode_str(st["sReason"]) or f"{code.name} refused")
@@ -254,7 +284,8 @@ class AdsDriver:
             return self._hard
 
     def upload_controller(self, ctrl: ControllerMsg) -> None:
-        self._write(ct.CONTROLLER, 0, ct.pack_controller(ctrl))
+        """Packed now (:class:`Rejected` beyond the contract's sizes), sent with the LOAD."""
+        self._controller = ct.pack_controller(ctrl)
 
     def upload_trajectory(self, sp: Setpoints) -> None:
         n = sp.r.size
@@ -263,9 +294,13 @@ class AdsDriver:
         rows = np.empty(n, ct.SETPOINTS.row_dtype)
         for c in ct.SETPOINT_CHANNELS:
             rows[c] = getattr(sp, c)
-        self._write(ct.SETPOINTS, 0, rows.tobytes())
-        self.command(ct.Command.LOAD, nSamples=n)
-        self._n = n
+        raw = rows.tobytes()
+        before = [(ct.CONTROLLER, self._controller)]
+        if len(raw) + len(self._controller) <= ct.CHUNK_BYTES:
+            before.append((ct.SETPOINTS, raw))  # one request for all of it
+        else:
+            self._write(ct.SETPOINTS, 0, raw)
+        self.command(ct.Command.LOAD, before, nSamples=n)
 
     def arm(self, limits: SafetyLimits, seed: int = 0) -> None:
         self.command(ct.Command.ARM, fTripAbsE=limits.max_abs_e_m, fTripAbsU=limits.max_abs_u_n,

@@ -38,6 +38,7 @@ from hal.messages import SafetyLimits
 from hal.safety import Rejected
 
 INDEX_GROUP = 0x4040
+SUMUP_READWRITE = 0xF082
 ADS_OK = 0
 ERR_SRV_NOTSUPP = 0x701  # service not supported by the server
 ERR_INVALIDGRP = 0x702
@@ -332,8 +333,29 @@ class TargetHandler(AbstractHandler):
                 out = struct.pack("<I", p.handle) if group == constants.ADSIGRP_SYM_HNDBYNAME \
                     else _symbol_info(p)  # fmt: skip
                 return struct.pack("<I", len(out)) + out
+            if group == SUMUP_READWRITE:
+                return _sum_read_write(t, offset, wdata, owner)
             raise AdsFault(ERR_SRV_NOTSUPP, f"read-write on group {group:#x}")
         raise AdsFault(ERR_SRV_NOTSUPP, f"command {command}")
+
+
+def _sum_read_write(t: EmulatedTarget, n: int, data: bytes, owner: object) -> bytes:
+    """ADS sum read-write: ``n`` sub-requests (group, offset, read length, write length), their
+    write data back to back; answered with (error, read length) each, then the read data."""
+    subs = [struct.unpack_from("<IIII", data, 16 * i) for i in range(n)]
+    pos, heads, reads = 16 * n, [], []
+    for group, offset, rlen, wlen in subs:
+        try:
+            if wlen:
+                t.write(group, offset, data[pos : pos + wlen], owner)
+            value = t.read(group, offset, rlen) if rlen else b""
+            heads.append(struct.pack("<II", ADS_OK, len(value)))
+            reads.append(value)
+        except AdsFault as exc:
+            heads.append(struct.pack("<II", exc.code, 0))
+        pos += wlen
+    out = b"".join(heads) + b"".join(reads)
+    return struct.pack("<I", len(out)) + out
 
 
 def _symbol_info(p: Placed) -> bytes:

@@ -1,4 +1,4 @@
-"""``settle bench [--json] [--only sim,hal,optimizer,service]``: the speed figures of the README."""
+"""``settle bench [--json] [--only sim,hal,ads,optimizer,service]``: the README speed figures."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "optimizer", "service")
+SECTIONS = ("sim", "hal", "ads", "optimizer", "service")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +25,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "hal":
         from services.bench.hal_roundtrip import measure
+
+        return measure()
+    if name == "ads":
+        from services.bench.ads import measure
 
         return measure()
     if name == "service":
