@@ -107,6 +107,7 @@ class AdsDriver:
         self._hard: HardLimits | None = None
         self._controller = b""
         self._running = False
+        self._started = 0.0
         self._status: np.ndarray | None = None
         if target.local_net_id:
             pyads.open_port()
@@ -308,26 +309,30 @@ class AdsDriver:
 
     def run(self) -> None:
         self.command(ct.Command.START)
+        self._started = time.monotonic()
         self._running = True
         self._status = None
 
     def wait(self, timeout_s: float) -> bool:
         if not self._running:
             return True
-        deadline = time.monotonic() + timeout_s
+        now = time.monotonic()
+        deadline = now + timeout_s
         while True:
             try:
                 st = self.status()
             except AdsTransportError:
                 self._running = False
-                self._abort_quietly()
+                self.abort()
                 raise
             if int(st["nState"]) in (ct.State.DONE, ct.State.TRIPPED):
                 self._running, self._status = False, st
                 return True
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            if now >= deadline:
                 return False
-            time.sleep(_POLL_S)
+            # poll fast while a run may just be ending, then at most 500 times a second
+            time.sleep(min(max(0.1 * (now - self._started), _POLL_S), 0.002))
 
     def read_capture(self) -> Capture:
         st = self._status if self._status is not None else self.status()
@@ -343,11 +348,10 @@ class AdsDriver:
         )  # fmt: skip
 
     def abort(self) -> None:
-        self.command(ct.Command.ABORT)
-
-    def _abort_quietly(self) -> None:
+        """Best effort and never raises: it is called from the node's abort handler and the
+        watchdog thread; a target that cannot be told is found by the next request."""
         try:
-            self.abort()
+            self.command(ct.Command.ABORT)
         except (AdsTransportError, Rejected):
             pass
 
