@@ -22,7 +22,7 @@ from hal.backends.ads import AdsDriver, AdsTarget
 from hal.backends.sim import SimAxis
 from hal.client import ExperimentRejected, HalClient, HalError
 from hal.messages import FrfRequest
-from optimizer.experiment_client import HalAxisClient
+from optimizer.experiment_client import AxisClient
 from optimizer.studies.headline import HeadlineConfig, measure_plant
 from services.bench.ads import TargetProcess
 from services.bench.hal_roundtrip import free_port, pid_lowpass, reference_request, spawn_node
@@ -30,6 +30,7 @@ from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
+from tests.process_helpers import until
 
 REPO = Path(__file__).resolve().parents[1]
 MACHINE = "wb-004"
@@ -226,14 +227,21 @@ def _job_spec(n: int, frf_file: str) -> dict:
     }
 
 
-def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, tmp_path):
+@pytest.fixture(scope="module")
+def frf_file(local, tmp_path_factory) -> str:
+    """The plant FRF measured on the sim backend in this process, for the jobs."""
+    plant = measure_plant(AxisClient(local), HeadlineConfig(), "frf")
+    path = tmp_path_factory.mktemp("frf") / "frf.npz"
+    np.savez(path, frequencies_hz=plant.frequencies_hz, response=plant.response)
+    return str(path)
+
+
+def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, frf_file, tmp_path):
     """The same short job (FRF from a file, 4 tuning experiments + validation) against the ADS
     node and against a sim node: the same result and the same logged traces."""
     _, node = rig
+    frf = frf_file
     with EmbeddedAxis(MACHINE) as sim:
-        plant = measure_plant(HalAxisClient(sim.client, MACHINE), HeadlineConfig(), "frf")
-        frf = tmp_path / "frf.npz"
-        np.savez(frf, frequencies_hz=plant.frequencies_hz, response=plant.response)
         results, logs = [], []
         for name, endpoint in (("sim", sim.endpoint), ("ads", node.endpoint)):
             mgr = JobManager(tmp_path / name, HalConnector(endpoint=endpoint))
@@ -249,6 +257,25 @@ def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, tmp_path):
         assert a.result.status == b.result.status == "ok"
         np.testing.assert_array_equal(a.result.e, b.result.e)
         np.testing.assert_array_equal(a.result.u, b.result.u)
+
+
+def test_a_stall_mid_job_is_logged_as_an_error_and_the_job_goes_on(rig, frf_file, tmp_path):
+    """The target stalls (longer than the ADS timeout) at one START of a running job: that
+    experiment is logged as ``error`` (not ok, J = inf for the tuner), the job goes on and
+    finishes; every other logged experiment finished at the target."""
+    target, node = rig
+    mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+    job_id = mgr.create(_job_spec(6, frf_file))
+    until(lambda: mgr.get(job_id)["progress"]["executed"] >= 2, 60, "two experiments")
+    set_faults(target, nStallMs=1000)
+    assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+    log = read_log(mgr.log_path(job_id)).experiments
+    mgr.close()
+    status = [x.result.status for x in log]
+    assert status.count("error") == 1 and set(status) == {"ok", "error"}, status
+    failed = next(x for x in log if x.result.status == "error")
+    assert "ADS GVL_Settle." in failed.result.reason and failed.result.e.size == 0
+    assert all(x.result.e.size > 0 for x in log if x.result.status == "ok")
 
 
 def _comparable(result: dict) -> dict:
