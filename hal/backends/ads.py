@@ -36,6 +36,7 @@ from hal.messages import ControllerMsg, HardLimits, SafetyLimits
 from hal.safety import Rejected
 
 _SUMUP_READWRITE = 0xF082  # ADS sum command: n sub-requests (read and/or write) in one
+_ERR_SYMBOL_NOT_FOUND = 0x710
 _POLL_S = 0.0005  # status poll while waiting for an ack or the end of a run
 _ACK_TIMEOUT_S = 2.0
 
@@ -128,6 +129,9 @@ class AdsDriver:
                 for sym in ct.PLC_SYMBOLS:
                     self._syms[sym.path] = self._lookup(sym)
                 raw = self._read(ct.IDENTITY, 0, ct.IDENTITY.size)
+            except pyads.ADSError as exc:
+                self.close()
+                raise AdsTransportError(f"{t.host}:{t.tcp_port}", f"connect: {exc}") from None
             except Exception:
                 self.close()
                 raise
@@ -174,7 +178,9 @@ class AdsDriver:
         try:
             info = self._conn.get_symbol(sym.path)
         except pyads.ADSError as exc:
-            raise AdsContractError(sym.path, f"lookup failed: {exc}") from None
+            if exc.err_code == _ERR_SYMBOL_NOT_FOUND:
+                raise AdsContractError(sym.path, "no such symbol on the target") from None
+            raise
         want = sym.plc_type if not sym.rows else f"ARRAY [0..{sym.rows - 1}] OF {sym.plc_type}"
         if info.symbol_type.replace(" ", "") != want.replace(" ", ""):
             raise AdsContractError(sym.path, f"type {info.symbol_type!r}, contract {want!r}")

@@ -125,7 +125,7 @@ class EmulatedTarget:
 
     def locate(self, group: int, offset: int, length: int) -> tuple[Placed, int]:
         """The symbol that holds ``length`` bytes at ``group``/``offset`` and the byte offset in
-        it, or an ADS error code."""
+        it; :class:`AdsFault` with the ADS error code otherwise."""
         if group == constants.ADSIGRP_SYM_VALBYHND:
             p = self.by_handle.get(offset)
             if p is None:
@@ -258,6 +258,9 @@ class EmulatedTarget:
             for c in ct.CAPTURE_CHANNELS:
                 rows[c] = cap.channels[c][:n]
             tripped = status != "ok"
+            if self._state() is not ct.State.RUNNING:
+                self.run_owner = None
+                return  # LOAD_SAFE came first: the target is IDLE, the run is void
             self.status(
                 nState=ct.State.TRIPPED if tripped else ct.State.DONE, nSamplesCaptured=n,
                 nTripSample=-1 if trip is None else trip,

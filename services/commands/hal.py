@@ -1,4 +1,4 @@
-"""``settle hal sim|sim-driver ...``: serve one axis over Zenoh (see :mod:`hal.node`), and
+"""``settle hal sim|sim-driver|ads ...``: serve one axis over Zenoh (see :mod:`hal.node`), and
 ``settle hal replay --log LOG [--machine M --axis A] --listen tcp/...``: serve a job's log.
 
 The replay node is an ordinary :class:`hal.node.AxisNode` whose backend is a
@@ -16,9 +16,9 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "hal",
-        help="serve one axis over Zenoh (sim, sim-driver, or replay of a job log)",
+        help="serve one axis over Zenoh (sim, sim-driver, ads, or replay of a job log)",
         description=(
-            "Serve one axis over Zenoh; `settle hal sim|sim-driver ...` takes the arguments of "
+            "Serve one axis over Zenoh; `settle hal sim|sim-driver|ads ...` takes the arguments of "
             "`python -m hal.node --help`, `settle hal replay --help` those of the log replay."
         ),
         add_help=False,
