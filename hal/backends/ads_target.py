@@ -87,6 +87,7 @@ class EmulatedTarget:
         self.drop_requested = threading.Event()
         self.run_owner: object | None = None
         self.aborted = False
+        self._trip_at = -1
         self._write_identity()
         self.status(nState=ct.State.IDLE, nTripSample=-1)
         self.faults(nTripAtSample=-1)
@@ -147,6 +148,7 @@ class EmulatedTarget:
         with self.lock:
             p, start = self.locate(group, offset, length)
             if p.symbol is ct.STATUS:
+                self.poll_run()
                 self.status(nCycle=int((time.monotonic() - self._t0) * 1e3) & 0xFFFFFFFF)
             base = p.offset + start
             return self.mem[base : base + length].tobytes()
@@ -210,7 +212,8 @@ class EmulatedTarget:
         elif code is ct.Command.LOAD_SAFE:
             if state is S.RUNNING:
                 self._abort()
-                self.sim.wait(5.0)
+                self.sim.wait(5.0)  # the run is void: its capture is not kept
+                self.run_owner = None
             self.sim.load_safe_controller()
             self.status(nState=S.IDLE)
         else:
@@ -230,11 +233,10 @@ class EmulatedTarget:
     def _start(self, owner: object) -> None:
         faults = self.view(ct.FAULTS).copy()
         self.aborted = False
-        self.sim.run()
+        self._trip_at = int(faults["nTripAtSample"])
         self.run_owner = owner
         self.status(nState=ct.State.RUNNING)
-        threading.Thread(target=self._finish, args=(int(faults["nTripAtSample"]),),
-                         name="target-run", daemon=True).start()  # fmt: skip
+        self.sim.run()
         if int(faults["nStallMs"]):
             self.stall_until = time.monotonic() + int(faults["nStallMs"]) / 1e3
             self.faults(nStallMs=0)
@@ -242,32 +244,29 @@ class EmulatedTarget:
             self.faults(nDropAfterStart=0)
             self.drop_requested.set()
 
-    def _finish(self, trip_at: int) -> None:
-        while not self.sim.wait(0.05):
-            pass
+    def poll_run(self) -> None:
+        """The PLC cycle's end-of-run step, done when the host reads ``stStatus`` (no thread of
+        our own: starting one per run waited out the GIL switch interval behind the run)."""
+        if self._state() is not ct.State.RUNNING or not self.sim.wait(0.0):
+            return
         cap = self.sim.read_capture()
         status, reason, trip = cap.status, cap.reason, cap.trip_sample
         n = cap.channels["r"].size
         if self.aborted:
             status, reason, trip = "tripped", "aborted by request", None
-        elif 0 <= trip_at < n:
-            status, reason, trip, n = "tripped", f"fault switch: trip at sample {trip_at}", \
-                trip_at, trip_at + 1  # fmt: skip
-        with self.lock:
-            rows = self.view(ct.CAPTURE)[:n]
-            for c in ct.CAPTURE_CHANNELS:
-                rows[c] = cap.channels[c][:n]
-            tripped = status != "ok"
-            if self._state() is not ct.State.RUNNING:
-                self.run_owner = None
-                return  # LOAD_SAFE came first: the target is IDLE, the run is void
-            self.status(
-                nState=ct.State.TRIPPED if tripped else ct.State.DONE, nSamplesCaptured=n,
-                nTripSample=-1 if trip is None else trip,
-                nTripReason=_trip_code(reason) if tripped else 0,
-                sReason=reason.encode()[:191],
-            )  # fmt: skip
-            self.run_owner = None
+        elif 0 <= self._trip_at < n:
+            status, reason, trip, n = "tripped", f"fault switch: trip at sample " \
+                f"{self._trip_at}", self._trip_at, self._trip_at + 1  # fmt: skip
+        rows = self.view(ct.CAPTURE)[:n]
+        for c in ct.CAPTURE_CHANNELS:
+            rows[c] = cap.channels[c][:n]
+        tripped = status != "ok"
+        self.status(
+            nState=ct.State.TRIPPED if tripped else ct.State.DONE, nSamplesCaptured=n,
+            nTripSample=-1 if trip is None else trip,
+            nTripReason=_trip_code(reason) if tripped else 0, sReason=reason.encode()[:191],
+        )  # fmt: skip
+        self.run_owner = None
 
     def connection_lost(self, owner: object) -> None:
         """The host that started the running experiment is gone: abort it."""
@@ -467,6 +466,9 @@ def serve(args) -> int:
     if not (np.isfinite(args.pace) and args.pace >= 0):
         print("settle target: --pace: must be >= 0 (1.0 = real time)", file=sys.stderr)
         return 2
+    # a request waits for the GIL while the run's thread computes; hand it over sooner than
+    # the default 5 ms
+    sys.setswitchinterval(0.0005)
     try:
         target = EmulatedTarget(args.machine, pace=args.pace, noise=not args.no_noise)
         server = TargetServer(target, args.host, args.port)

@@ -7,6 +7,9 @@ Experiment: 0.2 s, two moves (2 mm forward and back, 7th-order moves of 10 ms, 8
 (distinct ids) through :class:`hal.client.HalClient` on each, alternating, and reports the
 medians and their difference: what ADS adds per experiment (ADS transfers of the controller,
 the setpoints and the capture, the handshake and status polls, and the target's own Python).
+``backend_*`` are the same medians of the time inside the node's backend call
+(``meta.compute_s``: the ADS driver's whole exchange vs the sim's computation), which leave out
+the Zenoh leg and most of the scheduling noise of a loaded machine.
 It also times one ``stStatus`` read (one ADS round trip) from this process.
 
 ``python -m services.bench.ads`` prints the result as JSON.
@@ -85,7 +88,7 @@ def measure(n: int = 60, machine: str = "wb-ref", warmup: int = 5) -> dict[str, 
         spawn_node(machine, ads_port, "--target", f"127.0.0.1:{target.port}", backend="ads"),
         spawn_node(machine, sim_port, backend="sim"),
     ]
-    ads_s, sim_s = [], []
+    ads_s, sim_s, ads_node_s, sim_node_s = [], [], [], []
     try:
         with HalClient(f"tcp/127.0.0.1:{ads_port}") as ads, \
                 HalClient(f"tcp/127.0.0.1:{sim_port}") as sim:  # fmt: skip
@@ -95,13 +98,15 @@ def measure(n: int = 60, machine: str = "wb-ref", warmup: int = 5) -> dict[str, 
             for i in range(n + warmup):
                 req = bench_request(f"bench-ads-{i}", fs, mass)
                 t0 = time.perf_counter()
-                sim.run_experiment(machine, "x", req, timeout=10.0)
+                res_sim = sim.run_experiment(machine, "x", req, timeout=10.0)
                 t1 = time.perf_counter()
-                ads.run_experiment(machine, "x", req, timeout=10.0)
+                res_ads = ads.run_experiment(machine, "x", req, timeout=10.0)
                 t2 = time.perf_counter()
                 if i >= warmup:
                     sim_s.append(t1 - t0)
                     ads_s.append(t2 - t1)
+                    sim_node_s.append(res_sim.meta["compute_s"])
+                    ads_node_s.append(res_ads.meta["compute_s"])
         status_ms = _status_roundtrip_ms(target.port)
     finally:
         for p in procs:
@@ -109,11 +114,15 @@ def measure(n: int = 60, machine: str = "wb-ref", warmup: int = 5) -> dict[str, 
             p.wait(timeout=10)
         target.stop()
     med_ads, med_sim = statistics.median(ads_s), statistics.median(sim_s)
+    node_ads, node_sim = statistics.median(ads_node_s), statistics.median(sim_node_s)
     return {
         "experiment_samples": int(round(bench_request("x", fs, mass).trajectory.duration_s() * fs)),
         "via_ads_ms_median": 1e3 * med_ads,
         "via_sim_ms_median": 1e3 * med_sim,
         "overhead_ms_median": 1e3 * (med_ads - med_sim),
+        "backend_ads_ms_median": 1e3 * node_ads,
+        "backend_sim_ms_median": 1e3 * node_sim,
+        "backend_overhead_ms_median": 1e3 * (node_ads - node_sim),
         "status_roundtrip_ms_median": status_ms,
     }
 
