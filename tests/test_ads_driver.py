@@ -71,7 +71,7 @@ def local() -> SimAxis:
 def rig():
     """A real-time target and its node, shared by all tests; faults are set over ADS."""
     target = TargetProcess(MACHINE, pace=1.0)
-    node = AdsNode(target, "--ads-timeout-ms", "500")
+    node = AdsNode(target)  # ADS timeout 1 s
     yield target, node
     node.stop()
     target.stop()
@@ -195,7 +195,7 @@ def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, loc
     if fault == "drop":
         set_faults(target, nDropAfterStart=1)
     elif fault == "stall":
-        set_faults(target, nStallMs=2000)
+        set_faults(target, nStallMs=2500)
     run = _run_in_thread(node.client, _ref(local, f"{fault}-1", repetitions=19))  # 19 x 52 ms
     time.sleep(0.3)
     if fault == "kill":
@@ -210,7 +210,7 @@ def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, loc
     if fault == "kill":
         target.__init__(MACHINE, pace=1.0, port=target.port)
     elif fault == "stall":
-        time.sleep(2.0)
+        time.sleep(1.5)
     req = _ref(local, f"{fault}-2", seed=5)
     res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0)
     np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
@@ -267,7 +267,7 @@ def test_a_stall_mid_job_is_logged_as_an_error_and_the_job_goes_on(rig, frf_file
     mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
     job_id = mgr.create(_job_spec(6, frf_file))
     until(lambda: mgr.get(job_id)["progress"]["executed"] >= 2, 60, "two experiments")
-    set_faults(target, nStallMs=1000)
+    set_faults(target, nStallMs=1500)
     assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
     log = read_log(mgr.log_path(job_id)).experiments
     mgr.close()

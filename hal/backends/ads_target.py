@@ -23,6 +23,7 @@ import socket
 import struct
 import threading
 import time
+import traceback
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,10 +37,13 @@ from hal.backends.driver import Setpoints
 from hal.backends.sim_driver import SimDriver
 from hal.messages import SafetyLimits
 from hal.safety import Rejected
+from sim_backend import experiment as sim_exp
+from sim_backend.controller import ControllerDescription
 
 INDEX_GROUP = 0x4040
 SUMUP_READWRITE = 0xF082
 ADS_OK = 0
+ERR_DEVICE = 0x700  # general device error
 ERR_SRV_NOTSUPP = 0x701  # service not supported by the server
 ERR_INVALIDGRP = 0x702
 ERR_INVALIDOFFSET = 0x703
@@ -73,6 +77,10 @@ class EmulatedTarget:
 
     def __init__(self, machine_id: str, pace: float = 0.0, noise: bool = True) -> None:
         self.sim = SimDriver(machine_id, pace=pace, noise=noise)
+        # load every compiled path a run takes now (noise included): loading one holds the GIL
+        # for a while, and a host's request would wait out its ADS timeout behind it
+        idle = ControllerDescription(fs=self.sim.stage.fs)
+        sim_exp.run_injection(self.sim.stage, idle, np.zeros(16), noise=True)
         self.lock = threading.RLock()
         self.placed: dict[str, Placed] = {}
         offset = 0
@@ -397,7 +405,13 @@ class _Connection(AdsClientConnection):
                 frame, buf = buf[:size], buf[size:]
                 srv.hold_while_stalled()
                 request = self.construct_request(frame)
-                response = srv.handler.handle(request, self)
+                try:
+                    response = srv.handler.handle(request, self)
+                except Exception:  # a bug of ours: answer it (0x700 device error), keep serving
+                    traceback.print_exc()
+                    flags = struct.unpack("<H", request.ams_header.state_flags)[0] | 0x0001
+                    response = AmsResponseData(struct.pack("<H", flags), b"\0\0\0\0",
+                                               struct.pack("<I", ERR_DEVICE))  # fmt: skip
                 self.client.sendall(self.construct_response(response, request))
                 srv.after_request()
         except OSError:
