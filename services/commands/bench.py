@@ -1,6 +1,7 @@
-"""``settle bench [--json] [--only sim,hal,optimizer,service,clients,reset]``: the speed figures
-of the README (``clients``: 16 pollers + 4 SSE readers against a flat-out job,
-:mod:`services.bench.clients`; ``reset``: HOSIDF throughput and one GFA run)."""
+"""``settle bench [--json] [--only sim,hal,ads,optimizer,service,clients,reset]``: the speed
+figures of the README (``ads``: an experiment over the ADS driver vs the sim backend;
+``clients``: 16 pollers + 4 SSE readers against a flat-out job, :mod:`services.bench.clients`;
+``reset``: HOSIDF throughput and one GFA run)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "optimizer", "service", "clients", "reset")
+SECTIONS = ("sim", "hal", "ads", "optimizer", "service", "clients", "reset")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,6 +28,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "hal":
         from services.bench.hal_roundtrip import measure
+
+        return measure()
+    if name == "ads":
+        from services.bench.ads import measure
 
         return measure()
     if name == "service":

@@ -1,0 +1,286 @@
+"""The ADS driver against the emulated TwinCAT target, as real processes.
+
+``settle target`` (an ADS server on a free port) <- ADS -> ``python -m hal.node ads`` <- Zenoh ->
+HalClient / JobManager. Traces are compared with the ``sim`` backend in this process (same seed):
+equal bit for bit, every contract signal being an LREAL (float64). Fault tests: a refused
+controller, a trip, a dropped connection, a stalled and a killed target.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pyads
+import pytest
+
+from hal.backends import ads_contract as ct
+from hal.backends.ads import AdsDriver, AdsTarget
+from hal.backends.sim import SimAxis
+from hal.client import ExperimentRejected, HalClient, HalError
+from hal.messages import FrfRequest
+from optimizer.experiment_client import AxisClient
+from optimizer.studies.headline import HeadlineConfig, measure_plant
+from services.bench.ads import TargetProcess
+from services.bench.hal_roundtrip import free_port, pid_lowpass, reference_request, spawn_node
+from services.embedded import EmbeddedAxis
+from services.jobs.connectors import HalConnector
+from services.jobs.manager import JobManager
+from services.mcap_log import read_log
+from tests.process_helpers import until
+
+REPO = Path(__file__).resolve().parents[1]
+MACHINE = "wb-004"
+CHANNELS = ("r", "y", "e", "u", "u_ff")
+# a box around the feasible PID set of the wb stages (as tests/test_jobs_runner.py): no box estimate
+LOWER = [5.7e3, 1e3, 34.7, 100.0]
+UPPER = [2.0e6, 3.3e8, 2866.0, 4500.0]
+
+
+class AdsNode:
+    """A HAL node with the ADS backend on ``target`` and a client to it."""
+
+    def __init__(self, target: TargetProcess, *extra: str) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.proc = spawn_node(MACHINE, self.port, "--target", f"127.0.0.1:{target.port}",
+                               *extra, backend="ads")  # fmt: skip
+        self.client = HalClient(self.endpoint)
+        if not self.client.wait_for_axis(MACHINE, "x", timeout=30.0):
+            self.stop()
+            raise RuntimeError("the ads node did not come up")
+
+    def stop(self) -> None:
+        self.client.close()
+        self.proc.terminate()
+        assert self.proc.wait(timeout=10) == 0
+
+
+@pytest.fixture(scope="module")
+def local() -> SimAxis:
+    axis = SimAxis(MACHINE)
+    axis.configure()
+    axis.activate()
+    return axis
+
+
+@pytest.fixture(scope="module")
+def rig():
+    """A real-time target and its node, shared by all tests; faults are set over ADS."""
+    target = TargetProcess(MACHINE, pace=1.0)
+    node = AdsNode(target)  # ADS timeout 1 s
+    yield target, node
+    node.stop()
+    target.stop()
+
+
+def set_faults(target: TargetProcess, **switches: int) -> None:
+    """Write ``GVL_Settle.stFault`` of the emulated target over ADS (all others 0 / -1)."""
+    rec = np.zeros((), ct.FAULTS.row_dtype)
+    rec["nTripAtSample"] = -1
+    for k, v in switches.items():
+        rec[k] = v
+    raw = rec.tobytes()
+    typ = ctypes.c_ubyte * len(raw)
+    with pyads.Connection("5.1.2.3.1.1", ct.ADS_PORT, f"127.0.0.1:{target.port}") as conn:
+        conn.write_by_name(ct.FAULTS.path, typ.from_buffer_copy(raw), typ)
+
+
+def _ref(local: SimAxis, eid: str, **kw):
+    return reference_request(eid, local.stage.fs, local.stage.moving_mass_kg).model_copy(update=kw)
+
+
+def test_readme_contract_table_is_the_contract_module():
+    readme = (REPO / "README.md").read_text()
+    table = readme.split("<!-- ads-contract:begin -->\n", 1)[1].split("<!-- ads-contract:end -->")[
+        0
+    ]
+    assert table == ct.markdown()
+
+
+def test_experiment_over_ads_equals_the_sim_backend(rig, local):
+    _, node = rig
+    info = node.client.info(MACHINE, "x")
+    assert info.fs_hz == local.stage.fs and info.serial == MACHINE
+    assert info.hard_limits.stroke_m == local.info().hard_limits.stroke_m
+    for eid, kw in (("eq-1", {"repetitions": 2, "seed": 3}), ("eq-2", {"seed": 11})):
+        req = _ref(local, eid, **kw)
+        remote = node.client.run_experiment(MACHINE, "x", req, timeout=20.0)
+        here = local.run_experiment(req)
+        assert remote.status == here.status == "ok"
+        for c in CHANNELS:
+            np.testing.assert_array_equal(getattr(remote, c), getattr(here, c))
+        np.testing.assert_array_equal(remote.segments, here.segments)
+        assert remote.meta["backend"] == "driver"
+
+
+def test_frf_over_ads_equals_the_sim_backend(rig, local):
+    _, node = rig
+    ctrl = pid_lowpass(local.stage.fs, local.stage.moving_mass_kg)
+    req = FrfRequest(experiment_id="frf-ads", controller=ctrl, period_samples=2000, periods=3,
+                     n_lines=40, rms_n=10.0)  # fmt: skip
+    remote = node.client.measure_frf(MACHINE, "x", req, timeout=30.0)
+    here = local.measure_frf(req)
+    assert remote.status == "ok"
+    np.testing.assert_array_equal(remote.response, here.response)
+
+
+def test_driver_refuses_a_target_of_another_contract_version(rig):
+    target, _ = rig
+    drv = AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1"))
+    drv.connect()
+    ident = drv.identity()
+    assert ident.fs_hz == 1e4 and ident.nonlinear_supported == ("none", "higs", "reset")
+    drv.close()
+    old = ct.VERSION
+    try:
+        ct.VERSION = old + 1
+        with pytest.raises(RuntimeError, match=r"nContractVersion.*contract 1, this driver 2"):
+            AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1")).connect()
+    finally:
+        ct.VERSION = old
+
+
+def test_rejected_controller_is_a_rejected_result(rig, local):
+    target, node = rig
+    set_faults(target, nRejectController=1)
+    try:
+        with pytest.raises(ExperimentRejected) as err:
+            node.client.run_experiment(MACHINE, "x", _ref(local, "rej-1"), timeout=20.0)
+    finally:
+        set_faults(target)
+    assert err.value.field == "controller" and "nRejectController" in err.value.reason
+    assert node.client.info(MACHINE, "x").state == "active"
+
+
+def test_trip_at_the_target_is_a_tripped_result_up_to_the_trip(rig, local):
+    target, node = rig
+    set_faults(target, nTripAtSample=300)
+    try:
+        req = _ref(local, "trip-1", seed=2)
+        res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0, raise_on_trip=False)
+    finally:
+        set_faults(target)
+    here = local.run_experiment(req)
+    assert res.status == "tripped" and res.trip_sample == 300 and res.e.size == 301
+    assert "trip at sample 300" in res.reason
+    np.testing.assert_array_equal(res.e, here.e[:301])
+
+
+def _run_in_thread(client: HalClient, req) -> dict:
+    out: dict = {}
+
+    def go():
+        try:
+            out["result"] = client.run_experiment(MACHINE, "x", req, timeout=20.0)
+        except HalError as exc:
+            out["error"] = exc
+
+    t = threading.Thread(target=go)
+    t.start()
+    out["thread"] = t
+    return out
+
+
+# the kill goes last: it restarts the shared target
+@pytest.mark.parametrize("fault", ["drop", "stall", "kill"])
+def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, local, fault):
+    """A 1 s experiment at real time; the fault hits at START (drop, stall) or ~0.3 s in (kill).
+    The answer is an error naming the ADS symbol (never ok); the next experiment, once the
+    target answers again, runs and equals the sim."""
+    target, node = rig
+    if fault == "drop":
+        set_faults(target, nDropAfterStart=1)
+    elif fault == "stall":
+        set_faults(target, nStallMs=2500)
+    run = _run_in_thread(node.client, _ref(local, f"{fault}-1", repetitions=19))  # 19 x 52 ms
+    time.sleep(0.3)
+    if fault == "kill":
+        target.stop()
+    t0 = time.monotonic()
+    run["thread"].join(15)
+    assert "result" not in run, run.get("result")
+    err = run["error"]
+    assert err.result is not None and err.result.status == "error"
+    assert "ADS GVL_Settle." in err.result.reason
+    assert time.monotonic() - t0 < 5.0
+    if fault == "kill":
+        target.__init__(MACHINE, pace=1.0, port=target.port)
+    elif fault == "stall":
+        time.sleep(1.5)
+    req = _ref(local, f"{fault}-2", seed=5)
+    res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0)
+    np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
+
+
+def _job_spec(n: int, frf_file: str) -> dict:
+    return {
+        "axis": {"machine": MACHINE, "endpoint": "embedded"},  # the connector's endpoint wins
+        "controller": {"search": "pid", "lower": LOWER, "upper": UPPER},
+        "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
+        "baselines": ["ls"],
+        "budget": {"max_experiments": n, "max_experiments_per_tau": n},
+        "frf": {"file": frf_file},
+    }
+
+
+@pytest.fixture(scope="module")
+def frf_file(local, tmp_path_factory) -> str:
+    """The plant FRF measured on the sim backend in this process, for the jobs."""
+    plant = measure_plant(AxisClient(local), HeadlineConfig(), "frf")
+    path = tmp_path_factory.mktemp("frf") / "frf.npz"
+    np.savez(path, frequencies_hz=plant.frequencies_hz, response=plant.response)
+    return str(path)
+
+
+def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, frf_file, tmp_path):
+    """The same short job (FRF from a file, 4 tuning experiments + validation) against the ADS
+    node and against a sim node: the same result and the same logged traces."""
+    _, node = rig
+    frf = frf_file
+    with EmbeddedAxis(MACHINE) as sim:
+        results, logs = [], []
+        for name, endpoint in (("sim", sim.endpoint), ("ads", node.endpoint)):
+            mgr = JobManager(tmp_path / name, HalConnector(endpoint=endpoint))
+            job_id = mgr.create(_job_spec(4, str(frf)))
+            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+            results.append(mgr.get(job_id)["result"])
+            logs.append(read_log(mgr.log_path(job_id)).experiments)
+            mgr.close()
+    sim_res, ads_res = (_comparable(r) for r in results)
+    assert ads_res == sim_res
+    assert len(logs[0]) == len(logs[1]) >= 5
+    for a, b in zip(*logs, strict=True):
+        assert a.result.status == b.result.status == "ok"
+        np.testing.assert_array_equal(a.result.e, b.result.e)
+        np.testing.assert_array_equal(a.result.u, b.result.u)
+
+
+def test_a_stall_mid_job_is_logged_as_an_error_and_the_job_goes_on(rig, frf_file, tmp_path):
+    """The target stalls (longer than the ADS timeout) at one START of a running job: that
+    experiment is logged as ``error`` (not ok, J = inf for the tuner), the job goes on and
+    finishes; every other logged experiment finished at the target."""
+    target, node = rig
+    mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+    job_id = mgr.create(_job_spec(6, frf_file))
+    until(lambda: mgr.get(job_id)["progress"]["executed"] >= 2, 60, "two experiments")
+    set_faults(target, nStallMs=1500)
+    assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+    log = read_log(mgr.log_path(job_id)).experiments
+    mgr.close()
+    status = [x.result.status for x in log]
+    assert status.count("error") == 1 and set(status) == {"ok", "error"}, status
+    failed = next(x for x in log if x.result.status == "error")
+    assert "ADS GVL_Settle." in failed.result.reason and failed.result.e.size == 0
+    assert all(x.result.e.size > 0 for x in log if x.result.status == "ok")
+
+
+def _comparable(result: dict) -> dict:
+    skip = ("job_id", "state", "wall_s", "controllers")
+    return {k: v for k, v in result.items() if k not in skip} | {
+        name: {k: v for k, v in c.items() if k != "validation_id"}
+        for name, c in result["controllers"].items()
+    }
