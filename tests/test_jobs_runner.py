@@ -88,8 +88,9 @@ def test_job_end_to_end_logs_exactly_the_counted_experiments(fast_node, tmp_path
         == 20
         == rec["result"]["tuner"]["experiments"]
     )
-    # every execution at the axis is in the log (+1: the FRF, on its own channel)
-    assert executions(fast_node) - before == len(ids) + 1 == len(log.experiments) + len(log.frfs)
+    # every execution at the axis is in the log (+2: the two identifications, on their channel)
+    assert len(log.frfs) == 2 and log.second_frf is not None
+    assert executions(fast_node) - before == len(ids) + 2 == len(log.experiments) + len(log.frfs)
     streamed = [e["data"]["experiment_id"] for e in events if e["kind"] == "experiment"]
     assert streamed == ids
     assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)

@@ -25,7 +25,8 @@ import sys
 import time
 
 from hal.messages import MoveMsg, TrajectoryMsg
-from services.bench.hal_roundtrip import REPO_ROOT, free_port, reference_request, spawn_node
+from services.bench.hal_roundtrip import free_port, reference_request, spawn_node
+from services.embedded import PACKAGE_ROOT
 
 
 class TargetProcess:
@@ -35,7 +36,7 @@ class TargetProcess:
     def __init__(self, machine: str, *flags: str, pace: float = 0.0, port: int = 0) -> None:
         cmd = [sys.executable, "-m", "services.cli", "target", "--machine", machine,
                "--port", str(port), "--pace", str(pace), *flags]  # fmt: skip
-        self.proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(cmd, cwd=PACKAGE_ROOT, stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
         m = re.match(r"ads target ready [\d.]+:(\d+)", line)
         if not m:
