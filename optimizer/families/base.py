@@ -164,16 +164,23 @@ class ControllerFamily(ABC):
         t = self.validate_theta(theta)
         return sos_frequency_response(self.sections(t), np.asarray(f_hz, float), self.fs)
 
-    def to_description(self, theta: np.ndarray, fs: float | None = None) -> ControllerMsg:
-        """The linear description of one ``theta (d,)``: all sections in ``c_pre``.
-
-        fs: must equal the family's rate (Hz) when given; the filters are only valid there.
-        """
+    def one_theta(self, theta: np.ndarray, fs: float | None = None) -> np.ndarray:
+        """``theta`` as one float parameter vector ``(d,)`` for a description at ``fs`` (Hz,
+        None = the family's); ``ControllerError`` for another rate or another shape (the
+        discrete filters are only valid at the family's rate)."""
         if fs is not None and abs(fs - self.fs) > 1e-9 * self.fs:
             raise ControllerError("fs", f"family is bound to {self.fs} Hz, asked for {fs} Hz")
         t = np.asarray(theta, dtype=float)
         if t.ndim != 1:
             raise ControllerError("theta", f"expected one parameter vector (d,), got {t.shape}")
+        return t
+
+    def to_description(self, theta: np.ndarray, fs: float | None = None) -> ControllerMsg:
+        """The linear description of one ``theta (d,)``: all sections in ``c_pre``.
+
+        fs: must equal the family's rate (Hz) when given; the filters are only valid there.
+        """
+        t = self.one_theta(theta, fs)
         sos = self.sections(self.validate_theta(t))[0]
         return ControllerMsg(fs_hz=self.fs, c_pre=sos)
 

@@ -205,11 +205,7 @@ class GfbiFamily(ControllerFamily):
 
     def to_description(self, theta: np.ndarray, fs: float | None = None) -> ControllerMsg:
         """``C_pre = 1``, the discrete GFORE, ``C_post``, ``C_par`` of one ``theta (d,)``."""
-        if fs is not None and abs(fs - self.fs) > 1e-9 * self.fs:
-            raise ControllerError("fs", f"family is bound to {self.fs} Hz, asked for {fs} Hz")
-        t = np.asarray(theta, dtype=float)
-        if t.ndim != 1:
-            raise ControllerError("theta", f"expected one parameter vector (d,), got {t.shape}")
+        t = self.one_theta(theta, fs)
         s = self.gfbi_sections(self.validate_theta(t))
         a, b, c, d = (float(x[0]) for x in gfore_discrete(s.omega_r, self.fs))
         reset = ResetParams(

@@ -280,11 +280,7 @@ class HigsFamily(ControllerFamily):
 
     def to_description(self, theta: np.ndarray, fs: float | None = None) -> ControllerMsg:
         """The drive's description of one ``theta (d,)``; fs (Hz) must equal the family's."""
-        if fs is not None and abs(fs - self.fs) > 1e-9 * self.fs:
-            raise ControllerError("fs", f"family is bound to {self.fs} Hz, asked for {fs} Hz")
-        t = np.asarray(theta, dtype=float)
-        if t.ndim != 1:
-            raise ControllerError("theta", f"expected one parameter vector (d,), got {t.shape}")
+        t = self.one_theta(theta, fs)
         s = self.higs_sections(t[None, :])
         return ControllerMsg(
             fs_hz=self.fs,

@@ -28,7 +28,7 @@ from optimizer.feasibility.robustness import FeasibilityReport, FeasibilitySpec,
 from optimizer.feasibility.uncertainty import PlantSet, UncertaintyOptions, plant_set
 from optimizer.frf_data import Frd
 
-__all__ = ["Verdicts", "Checker", "lti_checker", "check_family", "higs_checker"]
+__all__ = ["Verdicts", "Checker", "lti_checker", "check_family", "higs_checker", "labelled_checker"]
 
 
 class Verdicts(NamedTuple):
@@ -112,9 +112,25 @@ def higs_checker(
     """
     plants_of = _plant_sets(second)
 
+    def certify(plant: Frd, family: Any, thetas: np.ndarray) -> Any:
+        return certify_family(family, thetas, plant, options, plants=plants_of(plant))
+
+    return labelled_checker(certify, df_spec)
+
+
+def labelled_checker(
+    certify: Callable[[Frd, Any, np.ndarray], Any], df_spec: FeasibilitySpec | None = None
+) -> Checker:
+    """A nonlinear family's certificate as a :data:`Checker`: ``certify(plant, family,
+    thetas)`` returns per candidate ``certified``, a ``status`` label and ``reasons``; only
+    'certified' is feasible. With ``df_spec`` the describing-function loop
+    (``family.describing_response``) must also meet that LTI robustness spec (a requirement on
+    an approximation, not a guarantee). Reasons are prefixed by the status (``"uncertified:
+    ..."``) or by ``"describing function: "``."""
+
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
-        cert = certify_family(family, thetas, plant, options, plants=plants_of(plant))
-        ok = cert.certified.copy()
+        cert = certify(plant, family, thetas)
+        ok = np.array(cert.certified, dtype=bool)
         reasons = [
             [] if s == CERTIFIED else [f"{s}: {r}" for r in rs]
             for s, rs in zip(cert.status, cert.reasons, strict=True)
@@ -125,6 +141,6 @@ def higs_checker(
             for i in np.flatnonzero(~rep.feasible):
                 reasons[i].extend(f"describing function: {r}" for r in rep.reasons[i])
             ok &= rep.feasible
-        return Verdicts(ok, reasons, cert.status.copy())
+        return Verdicts(ok, reasons, np.array(cert.status).copy())
 
     return check

@@ -43,13 +43,14 @@ Labels: ``certified`` (base loop stable by the Nyquist test and the angle test p
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from optimizer.families.gfbi import GfbiFamily, gfore_discrete
-from optimizer.feasibility.checkers import Checker, Verdicts
+from optimizer.feasibility.checkers import Checker, labelled_checker
 from optimizer.feasibility.nyquist import NyquistOptions, nyquist_test
-from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
+from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 
 CERTIFIED, UNCERTIFIED, REJECTED = "certified", "uncertified", "rejected"
@@ -173,19 +174,7 @@ def reset_checker(
     ``"describing function: "``.
     """
 
-    def check(plant: Frd, family: GfbiFamily, thetas: np.ndarray) -> Verdicts:
-        cert = certify_gfbi(family, thetas, plant, options)
-        ok = cert.certified.copy()
-        reasons = [
-            [] if s == CERTIFIED else [f"{s}: {r}" for r in rs]
-            for s, rs in zip(cert.status, cert.reasons, strict=True)
-        ]
-        if df_spec is not None:
-            f = plant.frequencies_hz
-            rep = check_lti(plant, Frd(f, family.describing_response(thetas, f)), df_spec, 1)
-            for i in np.flatnonzero(~rep.feasible):
-                reasons[i].extend(f"describing function: {r}" for r in rep.reasons[i])
-            ok &= rep.feasible
-        return Verdicts(ok, reasons, cert.status.copy())
+    def certify(plant: Frd, family: GfbiFamily, thetas: np.ndarray) -> Any:
+        return certify_gfbi(family, thetas, plant, options)
 
-    return check
+    return labelled_checker(certify, df_spec)
