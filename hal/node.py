@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--parent-fd", type=int, default=None, metavar="FD",
         help="read end of a pipe from the launching process: stop when it closes (EOF)",
     )  # fmt: skip
-    from hal.backends.ads import add_arguments
+    from hal.backends.ads_options import add_arguments
 
     add_arguments(p)
     return p
