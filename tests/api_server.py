@@ -8,6 +8,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -84,3 +86,22 @@ class ServeProcess:
                 self.proc.wait(timeout=timeout_s)
         self._log.close()
         return self.proc.returncode
+
+
+@contextmanager
+def serving(runs_dir: Path, **kwargs: object) -> Iterator[ServeProcess]:
+    """A ready ``settle serve`` on ``runs_dir`` (kwargs as :class:`ServeProcess`), stopped
+    cleanly at the end (a non-zero exit fails the test, with the server's output)."""
+    srv = ServeProcess(runs_dir, **kwargs)
+    try:
+        srv.wait_ready()
+        yield srv
+    finally:
+        assert srv.stop() == 0, srv.output()
+
+
+@contextmanager
+def http_client(srv: ServeProcess) -> Iterator[httpx.Client]:
+    """An HTTP client for ``srv`` with its token header (if any)."""
+    with httpx.Client(base_url=srv.url, headers=srv.headers(), timeout=30.0) as c:
+        yield c

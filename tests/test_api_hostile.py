@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from services.mcap_log import read_log
-from tests.api_server import ServeProcess
+from tests.api_server import http_client, serving
 from tests.job_specs import fast_job
 
 JOB = fast_job("wb-ref", 4000)
@@ -22,17 +22,13 @@ JOB = fast_job("wb-ref", 4000)
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    srv = ServeProcess(tmp_path_factory.mktemp("runs"))
-    try:
-        srv.wait_ready()
+    with serving(tmp_path_factory.mktemp("runs")) as srv:
         yield srv
-    finally:
-        assert srv.stop() == 0, srv.output()
 
 
 @pytest.fixture(scope="module")
 def api(server):
-    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+    with http_client(server) as c:
         yield c
 
 

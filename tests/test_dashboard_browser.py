@@ -18,11 +18,10 @@ from __future__ import annotations
 import json
 import time
 
-import httpx
 import pytest
 
 from services.commands.demo import DEFAULT_BUDGET, demo_spec
-from tests.api_server import ServeProcess
+from tests.api_server import http_client, serving
 from tests.browser import chromium_page
 
 # Issue 14's goals for the flat-out demo job.
@@ -40,17 +39,13 @@ new PerformanceObserver((list) => {
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    srv = ServeProcess(tmp_path_factory.mktemp("runs"))
-    try:
-        srv.wait_ready()
+    with serving(tmp_path_factory.mktemp("runs")) as srv:
         yield srv
-    finally:
-        assert srv.stop() == 0, srv.output()
 
 
 @pytest.fixture(scope="module")
 def api(server):
-    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+    with http_client(server) as c:
         yield c
 
 
