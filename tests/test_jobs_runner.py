@@ -69,47 +69,53 @@ def frf_npz(fast_node, tmp_path_factory) -> str:
 def test_job_end_to_end_logs_exactly_the_counted_experiments(fast_node, tmp_path):
     events: list[dict] = []
     mgr = JobManager(tmp_path, HalConnector(endpoint=fast_node.endpoint))
-    mgr.add_listener(events.append)
-    before = executions(fast_node)
-    spec = {**_spec("embedded", 20), "limits": {"max_abs_e_m": 2e-3, "max_abs_u_n": 290.0}}
-    job_id = mgr.create(spec)  # the connector's endpoint wins
-    assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-    rec = mgr.get(job_id)
-    log = read_log(mgr.log_path(job_id))
-    ids = [x.request.experiment_id for x in log.experiments]
-    # the job's trip limits go with every tuning and validation experiment
-    limits = {(x.request.limits.max_abs_e_m, x.request.limits.max_abs_u_n) for x in log.experiments}
-    assert limits == {(2e-3, 290.0)}
-    assert log.complete and log.result == rec["result"]
-    assert rec["result"]["tuner"]["e_b_m"] == rec["result"]["e_b_m"]  # a PID tunes for e_b
-    assert len(set(ids)) == len(ids) == rec["progress"]["executed"]
-    assert (
-        sum(i.startswith(f"{job_id}-esc-") for i in ids)
-        == 20
-        == rec["result"]["tuner"]["experiments"]
-    )
-    # every execution at the axis is in the log (+2: the two identifications, on their channel)
-    assert len(log.frfs) == 2 and log.second_frf is not None
-    assert executions(fast_node) - before == len(ids) + 2 == len(log.experiments) + len(log.frfs)
-    streamed = [e["data"]["experiment_id"] for e in events if e["kind"] == "experiment"]
-    assert streamed == ids
-    assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
-    states = [e["data"]["state"] for e in events if e["kind"] == "state"]
-    assert states == ["running", "done"]  # created queued; no event for the initial state
-    # the logged metrics are the settling times the result reports
-    val = next(x for x in log.experiments if x.request.experiment_id.endswith("-val-ls"))
-    ls_ms = rec["result"]["controllers"]["LS"]["worst_settling_ms"]
-    assert val.metrics["worst_settling_time_s"] * 1e3 == pytest.approx(ls_ms, abs=1e-3)
-    # censored: still outside the bound at the end of the validation window, from the trace
-    unsettled = metrics.unsettled_moves(val.result.e, val.result.segments, 1e-6).size > 0
-    assert rec["result"]["controllers"]["LS"]["censored"] == unsettled
-    summary = mgr.experiments(job_id)
-    assert [s["experiment_id"] for s in summary] == ids
-    tr = mgr.trace(job_id, ids[3])
-    assert len(tr["e"]) == len(tr["t"]) > 100
-    with pytest.raises(JobConflict):
-        mgr.resume(job_id)
-    mgr.close()
+    try:
+        mgr.add_listener(events.append)
+        before = executions(fast_node)
+        spec = {**_spec("embedded", 20), "limits": {"max_abs_e_m": 2e-3, "max_abs_u_n": 290.0}}
+        job_id = mgr.create(spec)  # the connector's endpoint wins
+        assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+        rec = mgr.get(job_id)
+        log = read_log(mgr.log_path(job_id))
+        ids = [x.request.experiment_id for x in log.experiments]
+        # the job's trip limits go with every tuning and validation experiment
+        limits = {
+            (x.request.limits.max_abs_e_m, x.request.limits.max_abs_u_n) for x in log.experiments
+        }
+        assert limits == {(2e-3, 290.0)}
+        assert log.complete and log.result == rec["result"]
+        assert rec["result"]["tuner"]["e_b_m"] == rec["result"]["e_b_m"]  # a PID tunes for e_b
+        assert len(set(ids)) == len(ids) == rec["progress"]["executed"]
+        assert (
+            sum(i.startswith(f"{job_id}-esc-") for i in ids)
+            == 20
+            == rec["result"]["tuner"]["experiments"]
+        )
+        # every execution at the axis is in the log (+2: the two identifications, on their channel)
+        assert len(log.frfs) == 2 and log.second_frf is not None
+        assert (
+            executions(fast_node) - before == len(ids) + 2 == len(log.experiments) + len(log.frfs)
+        )
+        streamed = [e["data"]["experiment_id"] for e in events if e["kind"] == "experiment"]
+        assert streamed == ids
+        assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
+        states = [e["data"]["state"] for e in events if e["kind"] == "state"]
+        assert states == ["running", "done"]  # created queued; no event for the initial state
+        # the logged metrics are the settling times the result reports
+        val = next(x for x in log.experiments if x.request.experiment_id.endswith("-val-ls"))
+        ls_ms = rec["result"]["controllers"]["LS"]["worst_settling_ms"]
+        assert val.metrics["worst_settling_time_s"] * 1e3 == pytest.approx(ls_ms, abs=1e-3)
+        # censored: still outside the bound at the end of the validation window, from the trace
+        unsettled = metrics.unsettled_moves(val.result.e, val.result.segments, 1e-6).size > 0
+        assert rec["result"]["controllers"]["LS"]["censored"] == unsettled
+        summary = mgr.experiments(job_id)
+        assert [s["experiment_id"] for s in summary] == ids
+        tr = mgr.trace(job_id, ids[3])
+        assert len(tr["e"]) == len(tr["t"]) > 100
+        with pytest.raises(JobConflict):
+            mgr.resume(job_id)
+    finally:
+        mgr.close()
 
 
 def _settle_run(args: list[str], **kw) -> subprocess.Popen:
