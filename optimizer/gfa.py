@@ -41,8 +41,12 @@ from optimizer.describing.pseudo_sensitivity import pseudo_sensitivity
 from optimizer.direct import ModifiedDirect
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
+from optimizer.feasibility.checkers import check_family
 from optimizer.feasibility.nyquist import nyquist_test
 from optimizer.feasibility.reset_angle import CERTIFIED, REJECTED, UNCERTIFIED, certify_gfbi
+from optimizer.feasibility.reset_plant_set import certify_gfbi_set
+from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.feasibility.uncertainty import PlantSet
 from optimizer.frf_data import Frd
 
 VIOLATION = 1e6
@@ -86,12 +90,16 @@ class GfaSpec:
 @dataclass
 class GfaProblem:
     """The cost of one family on one plant; ``reference`` = the reference linear controller's
-    ``[kp, fi, fd, ft, notches...]`` (the notches stay fixed, as the engineer placed them)."""
+    ``[kp, fi, fd, ft, notches...]`` (the notches stay fixed, as the engineer placed them).
+    ``plants``: the plant set of the measurement (issue 15); with it the stability constraint
+    is the certificate for every plant of the set (:mod:`optimizer.feasibility.reset_plant_set`;
+    the linear family: Nyquist for every plant), without it on the measured FRF alone."""
 
     family: GfbiFamily | IndustrialFamily
     plant: Frd
     reference: np.ndarray
     spec: GfaSpec = field(default_factory=GfaSpec)
+    plants: PlantSet | None = None
     evaluations: int = 0
     _cert_cache: dict = field(default_factory=dict, repr=False)
 
@@ -171,11 +179,25 @@ class GfaProblem:
         keys = [row.tobytes() for row in theta]
         todo = [i for i, k in enumerate(keys) if k not in self._cert_cache]
         if todo:
-            cert = certify_gfbi(self.family, theta[todo], self.plant)
+            if self.plants is not None:
+                cert = certify_gfbi_set(self.family, theta[todo], self.plants)
+            else:
+                cert = certify_gfbi(self.family, theta[todo], self.plant)
             for j, i in enumerate(todo):
                 self._cert_cache[keys[i]] = (str(cert.status[j]), float(cert.margin_deg[j]))
         got = [self._cert_cache[k] for k in keys]
         return np.array([g[0] for g in got]), np.array([g[1] for g in got])
+
+    def linear_stable(self, theta: np.ndarray) -> np.ndarray:
+        """Nyquist stability ``(n,)`` of the linear family's loops: for every plant of
+        :attr:`plants` when given (stability only, no margin), else on the measured FRF."""
+        fam = self.family
+        if self.plants is not None:
+            spec = FeasibilitySpec(modulus_margin_db=None)
+            return check_family(self.plant, fam, theta, spec, self.plants).feasible
+        f = self.plant.frequencies_hz
+        base = Frd(f, self.plant.response[None, :] * fam.frequency_response(theta, f))
+        return nyquist_test(base, 2 + fam.integrators).stable
 
     def evaluate(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """Prediction and constraint excesses of full parameters ``theta (n, d)``."""
@@ -186,18 +208,14 @@ class GfaProblem:
             s_inf = pseudo_sensitivity(s_n, N_PHASE)
             n_bad = np.sum((resets_of(s_n) != 2) & self.valid, axis=1).astype(float)
             c1 = fam.describing_response(theta, self.f_hz)
-            cert = certify_gfbi(fam, theta, self.plant)
-            stab = np.where(
-                cert.status == CERTIFIED, 0.0, 1.0 + np.maximum(0, -cert.margin_deg) / 10
-            )
-            stab = np.where(cert.status == REJECTED, 10.0, stab)
+            status, margin = self._certify(theta)
+            stab = np.where(status == CERTIFIED, 0.0, 1.0 + np.maximum(0, -margin) / 10)
+            stab = np.where(status == REJECTED, 10.0, stab)
         else:
             c1 = fam.frequency_response(theta, self.f_hz)
             s_inf = np.abs(1.0 / (1.0 + p1 * c1))
             n_bad = np.zeros(theta.shape[0])
-            f = self.plant.frequencies_hz
-            base = Frd(f, self.plant.response[None, :] * fam.frequency_response(theta, f))
-            stab = np.where(nyquist_test(base, 2 + fam.integrators).stable, 0.0, 10.0)
+            stab = np.where(self.linear_stable(theta), 0.0, 10.0)
         l1 = p1 * c1
         s1 = 1.0 / (1.0 + l1)
         db = lambda x: 20.0 * np.log10(np.maximum(np.abs(x), 1e-300))  # noqa: E731

@@ -299,3 +299,16 @@ def cumulative_psd(f_hz: np.ndarray, psd: np.ndarray) -> np.ndarray:
     if not np.allclose(df, df[0], rtol=1e-9):
         raise MetricsError("f_hz", "frequency grid must be uniform")
     return np.cumsum(p) * df[0]
+
+
+def rms_at_rest(e: np.ndarray, segments: np.ndarray) -> float:
+    """RMS error (m) while the reference is at rest: over every move's
+    ``e[end_of_motion:end_of_dwell]`` together (seed 002 use case 1: the settling and bonding
+    stages of the Fig. 5-2 move; the tracking stage is left out)."""
+    e = _trace(e)
+    seg = _segments(segments, e.size)
+    parts = [e[s[1] : s[2]] for s in seg]
+    n = sum(p.size for p in parts)
+    if n == 0:
+        raise MetricsError("segments", "no sample at rest")
+    return float(np.sqrt(sum(float(np.dot(p, p)) for p in parts) / n))

@@ -61,7 +61,7 @@ def test_setup_centres_the_esc_box_on_a_certified_gfa_design() -> None:
     setup = registry.tuning_for(spec).setup(ctx)
     box = setup.search
     names = [m.name for m in setup.baseline_methods()]
-    assert names == ["linear", "GFBI-serial", "GFBI-parallel"]
+    assert names == ["linear", "GFBI-serial", "GFBI-parallel", "ESC-linear"]
     centre = np.r_[box.design[:4], box.design[-2:]]
     assert setup.certificate(plant, box, centre[None, :]).feasible[0]
     assert setup.tuner.name == "ESC-GFBI"

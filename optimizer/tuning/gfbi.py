@@ -3,10 +3,21 @@
 * Baselines (``"gfa"``, FRF only): the GFA (:mod:`optimizer.gfa`) on the parallel and the serial
   GFBI (``GFBI-parallel``, ``GFBI-serial``, gated by the reset certificate) and, with the same
   cost, optimiser and budget, on the linear reference controller (``linear``).
+* Baseline ``"esc_linear"`` (asks experiments): the same ESC in the same box around the
+  GFA-linear design (``ESC-linear``: ``kp, fi, fd, ft``), every candidate stable for every plant
+  of the set (stability only, as the reset certificate: no margin), so ESC-GFBI is compared with
+  an equally well machine-tuned linear controller.
 * Tuner: ESC (the cascaded settling-time tuner) in a box around the GFA design of the spec's
   ``sequence`` (``ESC-GFBI``): ``kp, fi, fd, ft, fc`` within ``/ esc_box_factor .. x
   esc_box_factor`` of the design, ``gamma`` within ``+-0.2``, notches fixed; every candidate
-  passes the reset certificate (:func:`~optimizer.feasibility.reset_angle.reset_checker`).
+  passes the reset certificate for every plant the FRF could come from
+  (:func:`~optimizer.feasibility.reset_plant_set.reset_set_checker` on ``ctx.plants``); the
+  GFA searches under the same certificate, so its designs pass the gate.
+
+``use_case`` picks the default target bands of the GFA (seed 002 §5): ``"vibration"`` (use case
+1: the 25 Hz base-frame mode, 15-40 Hz; judged by ``rmse_nm``, the RMS error in the settling and
+bonding stages) or ``"settling"`` (use case 2: the mid-frequency band of the error's decay,
+judged by the worst settling time); ``target_bands_hz`` overrides them.
 
 The reference linear controller that weights the GFA target is the rule-of-thumb design on the
 measured mass (:func:`optimizer.gfa.reference_linear`, ``reference_bandwidth_hz``).
@@ -14,6 +25,7 @@ measured mass (:func:`optimizer.gfa.reference_linear`, ``reference_bandwidth_hz`
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Literal
 
 import numpy as np
@@ -23,7 +35,9 @@ from hal.messages import ControllerMsg
 from optimizer.families.base import ControllerError, ControllerFamily
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
-from optimizer.feasibility.reset_angle import reset_checker
+from optimizer.feasibility.checkers import Checker, lti_checker
+from optimizer.feasibility.reset_plant_set import reset_set_checker
+from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.gfa import GfaProblem, GfaResult, GfaSpec, reference_linear, run_gfa
 from optimizer.tuning.esc import EscMethod
 from optimizer.tuning.method import (
@@ -36,9 +50,16 @@ from optimizer.tuning.method import (
     TuningSetup,
 )
 
-__all__ = ["GfbiSpec", "GfbiTuning", "GfbiBoxFamily", "GfaMethod"]
+__all__ = ["GfbiSpec", "GfbiTuning", "GfbiBoxFamily", "LinearBoxFamily", "GfaMethod",
+           "USE_CASE_BANDS_HZ"]  # fmt: skip
 
 BandHz = tuple[float, float]
+
+#: the GFA's default target bands (Hz) per use case (see the module docstring)
+USE_CASE_BANDS_HZ: dict[str, tuple[BandHz, ...]] = {
+    "vibration": ((15.0, 40.0),),
+    "settling": ((15.0, 40.0), (60.0, 150.0)),
+}
 
 
 class GfbiSpec(ControllerSpecBase):
@@ -52,7 +73,8 @@ class GfbiSpec(ControllerSpecBase):
 
     family: Literal["gfbi"] = "gfbi"
     sequence: Literal["serial", "parallel"] = "parallel"
-    target_bands_hz: list[BandHz] = Field(default_factory=lambda: [(15.0, 40.0)], min_length=1)
+    use_case: Literal["vibration", "settling"] = "vibration"
+    target_bands_hz: list[BandHz] | None = Field(default=None, min_length=1)
     open_loop_limits_hz_db: list[tuple[float, float, float]] = Field(
         default_factory=lambda: [(800.0, 3000.0, -12.0), (3000.0, 4900.0, -25.0)]
     )
@@ -73,16 +95,22 @@ class GfbiSpec(ControllerSpecBase):
     def _bands(self) -> GfbiSpec:
         if self.lower is not None:
             raise ValueError("lower/upper: the gfbi ESC box is set around the GFA design")
-        for name, bands in (("target_bands_hz", self.target_bands_hz),
+        for name, bands in (("target_bands_hz", self.bands_hz()),
                             ("tracking_band_hz", [self.tracking_band_hz])):  # fmt: skip
             for lo, hi in bands:
                 if not (0 < lo < hi):
                     raise ValueError(f"{name}: every band needs 0 < f_from < f_to Hz")
         return self
 
+    def bands_hz(self) -> tuple[BandHz, ...]:
+        """The GFA's target bands (Hz): the spec's, else the use case's default."""
+        if self.target_bands_hz is not None:
+            return tuple((float(lo), float(hi)) for lo, hi in self.target_bands_hz)
+        return USE_CASE_BANDS_HZ[self.use_case]
+
     def gfa_spec(self) -> GfaSpec:
         return GfaSpec(
-            target_bands_hz=tuple(tuple(b) for b in self.target_bands_hz),
+            target_bands_hz=self.bands_hz(),
             pseudo_sensitivity_max_db=self.pseudo_sensitivity_max_db,
             open_loop_limits_db=tuple(tuple(b) for b in self.open_loop_limits_hz_db),
             s_skip_db=self.s_skip_db,
@@ -133,6 +161,39 @@ class GfbiBoxFamily(ControllerFamily):
         return self.base.to_description(self.raw(np.asarray(theta, float))[0], fs)
 
 
+class LinearBoxFamily(ControllerFamily):
+    """ESC's coordinates ``[kp (N/m), fi, fd, ft (Hz)]`` of the reference linear controller
+    whose notches are those of ``design`` (full :class:`IndustrialFamily` parameters); the box
+    is ``/ factor .. x factor`` of the design, as :class:`GfbiBoxFamily`'s."""
+
+    integrators = 1
+    names = ("kp", "fi", "fd", "ft")
+
+    def __init__(self, base: IndustrialFamily, design: np.ndarray, factor: float) -> None:
+        super().__init__(base.fs)
+        self.base = base
+        self.design = base.validate_theta(design)[0]
+        x = self.design[:4]
+        self.lower = np.maximum(x / factor, base.lower[:4])
+        self.upper = np.minimum(x * factor, base.upper[:4])
+        self.log_scale = np.ones(4, bool)
+
+    def raw(self, theta: np.ndarray) -> np.ndarray:
+        t = self.validate_theta(theta)
+        out = np.repeat(self.design[None, :], t.shape[0], axis=0)
+        out[:, :4] = t
+        return out
+
+    def sections(self, theta: np.ndarray) -> np.ndarray:
+        return self.base.sections(self.raw(theta))
+
+
+def stability_checker(ctx: TuningContext) -> Checker:
+    """Nyquist stability for every plant of the set, no margin: what the reset certificate
+    asks of a GFBI's base loop, asked of the linear designs (GFA-linear, ESC-linear)."""
+    return lti_checker(FeasibilitySpec(modulus_margin_db=None), second=ctx.second)
+
+
 class GfaMethod(TuningMethod):
     """The GFA on one family, FRF only (budget 0); the run is kept (``result``), so a plan can
     build the ESC box on it and report it without running it twice."""
@@ -149,7 +210,8 @@ class GfaMethod(TuningMethod):
     def run(self, ctx: TuningContext) -> GfaResult:
         if self.result is None:
             ref = reference_linear(ctx.mass_kg, self.spec.reference_bandwidth_hz, 0.1)
-            problem = GfaProblem(self.family, ctx.plant, ref, self.spec.gfa_spec())
+            problem = GfaProblem(self.family, ctx.plant, ref, self.spec.gfa_spec(),
+                                 plants=ctx.plants)  # fmt: skip
             s = self.spec
             self.result = run_gfa(problem, s.gfa_maxiter, s.gfa_popsize, s.gfa_local_evals,
                                   seed=ctx.seed)  # fmt: skip
@@ -160,7 +222,8 @@ class GfaMethod(TuningMethod):
         report = {
             "gfa_cost": res.cost,
             "gfa_feasible": res.feasible,
-            "gfa_wall_s": sum(res.wall_s.values()),
+            "gfa_wall_s": round(sum(res.wall_s.values()), 2),
+            "gfa_prediction": _prediction(res),
             "gfa_evaluations": res.evaluations,
             "theta": [float(x) for x in res.theta],
         }
@@ -169,32 +232,80 @@ class GfaMethod(TuningMethod):
 
 
 class GfbiTuning(FamilyTuning):
-    """GFA-linear, GFA-GFBI serial and parallel (baseline ``gfa``) and ESC-GFBI around the
-    spec's sequence's GFA design."""
+    """GFA-linear, GFA-GFBI serial and parallel (baseline ``gfa``), ESC-linear around the
+    GFA-linear design (baseline ``esc_linear``) and ESC-GFBI around the spec's sequence's GFA
+    design."""
 
     family = "gfbi"
     spec_model = GfbiSpec
-    baseline_names = ("gfa",)
+    baseline_names = ("gfa", "esc_linear")
     default_baselines = ("gfa",)
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
         spec = self.spec
         assert isinstance(spec, GfbiSpec)
-        cert = reset_checker()
+        cert = reset_set_checker(ctx.plants)
+        stable = stability_checker(ctx)
         methods = {
             seq: GfaMethod(GfbiFamily(ctx.fs, seq), spec, f"GFBI-{seq}", f"gfa_{seq}", cert)
             for seq in ("parallel", "serial")
         }
-        linear = GfaMethod(IndustrialFamily(ctx.fs, 2), spec, "linear", "gfa_linear")
+        linear = GfaMethod(IndustrialFamily(ctx.fs, 2), spec, "linear", "linear", stable)
         chosen = methods[spec.sequence]
         res = chosen.run(ctx)
         if not res.feasible:
             raise ValueError(f"sequence: the GFA found no certified {spec.sequence} GFBI design")
         box = GfbiBoxFamily(chosen.family, res.theta, spec.esc_box_factor)
-        esc = EscMethod(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi")
+        esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi")
         return TuningSetup(
             search=box,
             certificate=cert,
             tuner=esc,
-            baselines={"gfa": (linear, methods["serial"], methods["parallel"])},
+            baselines={
+                "gfa": (linear, methods["serial"], methods["parallel"]),
+                "esc_linear": (_EscAround(linear, spec, stable),),
+            },
         )
+
+
+class _GatedEsc(EscMethod):
+    """ESC whose tuned design passes the certificate once more at the runner's gate: every
+    candidate passed it already, so this only logs the verdict with the result."""
+
+    def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
+        return dataclasses.replace(super().design(ctx, lab), gate=self.certificate)
+
+
+class _EscAround(_GatedEsc):
+    """ESC in a box around a GFA method's design (the GFA runs when the box is needed, and
+    only once: the method keeps its result)."""
+
+    def __init__(self, gfa: GfaMethod, spec: GfbiSpec, certificate: Checker) -> None:
+        super().__init__(gfa.family, certificate, spec.tuner_bound_ratio, "ESC-linear",
+                         "esc_linear")  # fmt: skip
+        self.gfa = gfa
+        self.factor = spec.esc_box_factor
+
+    def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
+        res = self.gfa.run(ctx)
+        if not res.feasible:
+            return Design(self.name, self.gfa.family, None)
+        fam = self.gfa.family
+        assert isinstance(fam, IndustrialFamily)
+        self.family = LinearBoxFamily(fam, res.theta, self.factor)
+        if lab is not None:
+            # its own experiment ids: the tuner's are <job>-esc-<n>
+            cfg = dataclasses.replace(lab.config, job_id=f"{lab.config.job_id}lin")
+            lab = dataclasses.replace(lab, config=cfg)
+        return super().design(ctx, lab)
+
+
+def _prediction(res: GfaResult) -> dict[str, Any]:
+    """The GFA's frequency-domain prediction of its design for the log and result: the target
+    (1 = the reference linear controller) and every constraint's excess (0 = met)."""
+    ev = res.evaluation
+    out: dict[str, Any] = {"target": float(ev["target"])}
+    for k, v in ev.items():
+        if k.startswith("excess_"):
+            out[k] = float(v)
+    return out

@@ -106,13 +106,30 @@ def _main(args: argparse.Namespace) -> int:
             "controllers": {
                 name: {
                     "worst_settling_ms": c.get("worst_settling_ms"),
+                    "rmse_nm": c.get("rmse_nm"),
                     "experiments": c.get("experiments", 0),
+                    **({"certified": c["certified"]} if "certified" in c else {}),
                 }
                 for name, c in result["controllers"].items()
             },  # fmt: skip
             **{k: v for k, v in result.items() if k.startswith("reduction_vs_")},
+            # the settling-time reductions once more by their explicit name, beside the RMS ones
+            **{
+                k.replace("reduction_vs_", "reduction_settling_vs_"): v
+                for k, v in result.items()
+                if k.startswith("reduction_vs_")
+            },  # fmt: skip
+            **{k: v for k, v in result.items() if k.startswith("reduction_rmse_vs_")},
+            **_frf_design_time(result),
             "wall_s": round(time.perf_counter() - t0, 2),
             "log": str(log),
         }
         print(json.dumps(line))
     return 0
+
+
+def _frf_design_time(result: dict) -> dict:
+    """``{"gfa_wall_s": ..}``: the wall time (s) of the FRF-only designs that report one (the
+    GFA runs of seed 002), summed; nothing when none does."""
+    times = [c["gfa_wall_s"] for c in result["controllers"].values() if "gfa_wall_s" in c]
+    return {"gfa_wall_s": round(sum(times), 2)} if times else {}

@@ -153,6 +153,10 @@ class JobRun(JobAxis):
             "censored": censored,
             "pid": pid_of(design.family, theta),
             "worst_settling_ms": round(1e3 * ts, 3) if math.isfinite(ts) else None,
+            # the RMS error at rest (settling + bonding stages), nm
+            "rmse_nm": round(1e9 * metrics.rms_at_rest(res.e, res.segments), 3)
+            if res.status == "ok"
+            else None,
             "status": res.status,
             "validation_id": req.experiment_id,
         }
@@ -178,9 +182,9 @@ class JobRun(JobAxis):
             details={"certificate": status, "baseline": design.name},
         )  # fmt: skip
         if verdict.feasible[0]:
-            return self._validate(design, ctx.ff)
+            return {**self._validate(design, ctx.ff), "certified": True}
         return {
-            "theta": [float(x) for x in theta], "pid": None, "censored": True,
+            "theta": [float(x) for x in theta], "pid": None, "censored": True, "certified": False,
             "worst_settling_ms": None, "status": "not run", "validation_id": None,
             "reason": "; ".join(verdict.reasons[0]) or "not certified",
         }  # fmt: skip
@@ -273,6 +277,10 @@ class JobRun(JobAxis):
             f"reduction_vs_{m.key}": _reduction(controllers, m.name, tuned.name)
             for m in setup.baseline_methods()
         }
+        reductions.update({
+            f"reduction_rmse_vs_{m.key}": _reduction(controllers, m.name, tuned.name, "rmse_nm")
+            for m in setup.baseline_methods()
+        })  # fmt: skip
         self._phase("done")
         self._store_progress(force=True)
         return json_safe(
@@ -297,11 +305,14 @@ def _frd(res: FrfResult) -> Frd:
     return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
 
 
-def _reduction(controllers: dict[str, dict[str, Any]], base: str, tuned: str) -> float | None:
-    """Settling-time reduction of ``tuned`` vs ``base`` in percent (None if either is
-    missing)."""
-    esc = controllers.get(tuned, {}).get("worst_settling_ms")
-    ref = controllers.get(base, {}).get("worst_settling_ms")
+def _reduction(
+    controllers: dict[str, dict[str, Any]], base: str, tuned: str,
+    metric: str = "worst_settling_ms",
+) -> float | None:  # fmt: skip
+    """Reduction of ``tuned``'s ``metric`` (default the settling time; ``"rmse_nm"`` the RMS
+    error at rest) vs ``base`` in percent (None if either is missing)."""
+    esc = controllers.get(tuned, {}).get(metric)
+    ref = controllers.get(base, {}).get(metric)
     if esc is None or ref is None or ref <= 0:
         return None
     return round(100.0 * (1.0 - esc / ref), 1)
