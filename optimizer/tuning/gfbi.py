@@ -58,7 +58,7 @@ BandHz = tuple[float, float]
 #: the GFA's default target bands (Hz) per use case (see the module docstring)
 USE_CASE_BANDS_HZ: dict[str, tuple[BandHz, ...]] = {
     "vibration": ((15.0, 40.0),),
-    "settling": ((15.0, 40.0), (60.0, 150.0)),
+    "settling": ((18.0, 32.0),),
 }
 
 

@@ -1,0 +1,207 @@
+"""Seed 002's two use cases on the simulated population: GFBI (serial, parallel) vs an equally
+well tuned linear controller, per machine, with the serial/parallel verdict (issue 11).
+
+Per machine, as a job does it (:mod:`optimizer.tuning.gfbi`), through the HAL's simulated axis:
+two identifications (the job's multisine, 40 N RMS and half of it), the plant set, then per use
+case the GFA (:mod:`optimizer.gfa`, the job's budget) on the linear reference controller, the
+serial and the parallel GFBI, all under the certificate for every plant of the set, and one
+validation experiment of each design on the task's forward/back moves (2 mm in 10 ms, 200 ms at
+rest, noise on, the rigid-body feedforward):
+
+* use case 1 (``vibration``, seed Fig. 5-2 with the base-frame vibration in the error): GFA
+  target 15-40 Hz; judged by the RMS error at rest (settling + bonding stages), nm;
+* use case 2 (``settling``): GFA target at the dominant vibration of the error's decay; judged
+  by the worst settling time into ``e_b = 1 um``, ms.
+
+Reductions are ``100 (1 - GFBI / linear)`` percent; the summary gives every machine, the median
+per sequence and which sequence is better (the seed: parallel, median -16.2 % RMS, -9.8 %
+settling time). Run::
+
+    nice -n 10 .venv/bin/python -m optimizer.studies.gfbi_population --out runs/gfbi_population
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hal.messages import ExperimentRequest, FrfResult, MoveMsg, TrajectoryMsg
+from optimizer import metrics
+from optimizer.experiment_client import to_controller_msg
+from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.frf_data import Frd
+from optimizer.identification import estimate_mass, identification_request
+from optimizer.task import VALIDATION_SEED_OFFSET
+from optimizer.tuning.gfbi import GfbiSpec, GfbiTuning
+from optimizer.tuning.method import TuningContext
+
+__all__ = ["MACHINES", "USE_CASES", "machine_row", "summarise", "main"]
+
+MACHINES = ("wb-ref", *(f"wb-{i:03d}" for i in range(1, 10)))
+#: use case -> (metric of the validation, its result key)
+USE_CASES = {"vibration": "rmse_nm", "settling": "worst_settling_ms"}
+CONTROLLERS = ("linear", "GFBI-serial", "GFBI-parallel")
+E_B_M = 1e-6
+
+
+def _frd(res: FrfResult) -> Frd:
+    if res.status != "ok":
+        raise RuntimeError(f"frf: {res.status} {res.field} {res.reason}")
+    return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
+
+
+def _trajectory() -> TrajectoryMsg:
+    mv = {"move_time_s": 0.010, "dwell_s": 0.2}
+    return TrajectoryMsg(moves=[MoveMsg(distance_m=2e-3, **mv), MoveMsg(distance_m=-2e-3, **mv)])
+
+
+def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None) -> dict:
+    """Both use cases on one machine: per use case and controller the design's GFA cost,
+    certificate, ``rmse_nm`` and ``worst_settling_ms``; the reductions vs linear (percent)."""
+    from hal.backends.sim import SimAxis  # the study drives a simulated axis through the HAL
+
+    axis = SimAxis(machine)
+    axis.configure()
+    axis.activate()
+    fs = axis.info().fs_hz
+    frf = [
+        _frd(axis.measure_frf(identification_request(
+            f"{machine}-frf{i}", fs, 10.0, 4000.0, 300, rms, seed + i, 1.5, 100.0
+        )))
+        for i, rms in enumerate((40.0, 20.0))
+    ]  # fmt: skip
+    mass = estimate_mass(frf[0], (40.0, 200.0))
+    ff = np.array([0.0, 0.0, mass, 0.0, 0.0])
+    ctx = TuningContext(fs, frf[0], mass, ff, FeasibilitySpec(), seed, frf[1])
+    row: dict[str, Any] = {"machine": machine, "mass_kg": round(mass, 4)}
+    for use_case in USE_CASES:
+        gspec = GfbiSpec.model_validate({"family": "gfbi", "use_case": use_case, **(spec or {})})
+        setup = GfbiTuning(gspec).setup(ctx)
+        out: dict[str, Any] = {}
+        for method in setup.baselines["gfa"]:
+            d = method.design(ctx, None)
+            entry: dict[str, Any] = {
+                "gfa_cost": d.report["gfa_cost"], "gfa_wall_s": d.report["gfa_wall_s"],
+                "target": d.report["gfa_prediction"]["target"], "theta": d.report["theta"],
+            }  # fmt: skip
+            if d.theta is None:
+                out[d.name] = {**entry, "certified": False}
+                continue
+            th = np.asarray(d.theta, float)
+            entry["certified"] = bool(d.gate(ctx.plant, d.family, th[None, :]).feasible[0])
+            if entry["certified"]:
+                req = ExperimentRequest(
+                    experiment_id=f"{machine}-{use_case}-{d.name}",
+                    controller=to_controller_msg(d.family.to_description(th), ff),
+                    trajectory=_trajectory(), channels=["e"],
+                    seed=seed + VALIDATION_SEED_OFFSET,
+                )  # fmt: skip
+                res = axis.run_experiment(req)
+                entry["status"] = res.status
+                if res.status == "ok":
+                    ts = metrics.worst_settling_time(res.e, fs, res.segments, E_B_M)
+                    entry["worst_settling_ms"] = round(1e3 * ts, 3) if math.isfinite(ts) else None
+                    entry["rmse_nm"] = round(1e9 * metrics.rms_at_rest(res.e, res.segments), 2)
+            out[d.name] = entry
+        key = USE_CASES[use_case]
+        ref = out["linear"].get(key)
+        for seq in ("serial", "parallel"):
+            got = out[f"GFBI-{seq}"].get(key)
+            out[f"reduction_{seq}"] = (
+                None if ref is None or got is None else round(100.0 * (1.0 - got / ref), 2)
+            )
+        row[use_case] = out
+    return row
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Medians of the reductions per use case and sequence over the machines that have both
+    figures, the better sequence per use case (by median), and the goal check (issue 11:
+    median >= 16 % use case 1, >= 10 % use case 2, of the better sequence)."""
+    goal = {"vibration": 16.0, "settling": 10.0}
+    out: dict[str, Any] = {}
+    for use_case in USE_CASES:
+        med = {}
+        for seq in ("serial", "parallel"):
+            v = [r[use_case][f"reduction_{seq}"] for r in rows]
+            v = [x for x in v if x is not None]
+            med[seq] = {"median": float(np.median(v)) if v else None, "machines": len(v),
+                        "better_than_linear": int(sum(x > 0 for x in v))}  # fmt: skip
+        ok = {s: m["median"] for s, m in med.items() if m["median"] is not None}
+        best = max(ok, key=ok.get) if ok else None
+        out[use_case] = {
+            **med, "better_sequence": best,
+            "goal_pct": goal[use_case],
+            "goal_met": bool(best is not None and ok[best] >= goal[use_case]),
+        }  # fmt: skip
+    return out
+
+
+def plot(rows: list[dict], summary: dict, path: Path) -> Path:
+    """Per-machine reductions of both sequences in both use cases, with the medians."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=False)
+    names = [r["machine"] for r in rows]
+    x = np.arange(len(rows))
+    titles = {"vibration": "use case 1: RMS error at rest", "settling": "use case 2: settling time"}
+    for ax, use_case in zip(axes, USE_CASES, strict=True):
+        for k, (seq, colour) in enumerate((("serial", "tab:blue"), ("parallel", "tab:orange"))):
+            v = [r[use_case][f"reduction_{seq}"] for r in rows]
+            med = summary[use_case][seq]["median"]
+            ax.bar(x + (k - 0.5) * 0.38, [np.nan if a is None else a for a in v], 0.38,
+                   color=colour, label=f"{seq} (median {med})")  # fmt: skip
+        ax.axhline(summary[use_case]["goal_pct"], color="k", ls=":", lw=1, label="goal")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_xticks(x, names, rotation=45, fontsize=8)
+        ax.set_ylabel("reduction vs equally tuned linear (%)")
+        ax.set_title(titles[use_case])
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--machines", nargs="+", default=list(MACHINES))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--gfa-maxiter", type=int, default=10)
+    ap.add_argument("--gfa-popsize", type=int, default=8)
+    ap.add_argument("--out", default="runs/gfbi_population")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = {"gfa_maxiter": args.gfa_maxiter, "gfa_popsize": args.gfa_popsize}
+    rows = []
+    t0 = time.perf_counter()
+    with (out / "rows.jsonl").open("w") as fh:
+        for i, m in enumerate(args.machines):
+            t1 = time.perf_counter()
+            row = machine_row(m, args.seed, spec)
+            row["seconds"] = round(time.perf_counter() - t1, 1)
+            rows.append(row)
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+            red = {u: {s: row[u][f"reduction_{s}"] for s in ("serial", "parallel")}
+                   for u in USE_CASES}  # fmt: skip
+            print(f"[{i + 1}/{len(args.machines)}] {m} {row['seconds']} s {red}", flush=True)
+    summary = summarise(rows)
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps(summary))
+    print(f"plot: {plot(rows, summary, out / 'population.png')}")
+
+
+if __name__ == "__main__":
+    main()
