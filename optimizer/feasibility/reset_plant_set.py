@@ -55,7 +55,13 @@ from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.feasibility.uncertainty import PlantSet
 from optimizer.frf_data import Frd
 
-__all__ = ["inverse_plant_disks", "robust_angle_margin", "certify_gfbi_set", "reset_set_checker"]
+__all__ = [
+    "inverse_plant_disks",
+    "normal_terms",
+    "robust_angle_margin",
+    "certify_gfbi_set",
+    "reset_set_checker",
+]
 
 #: normals tested per degree of (0, 180): 1-degree steps
 GRID_DEG = 1.0
@@ -102,6 +108,58 @@ def inverse_plant_disks(plants: PlantSet) -> InverseDisks:
     return InverseDisks(np.r_[fl, f], np.r_[centre, qc], np.r_[half + grow, qr], ok)
 
 
+@dataclass(frozen=True)
+class NormalTerms:
+    """``min Re F`` over the disks for a normal ``(beta, rho)`` is
+    ``beta x + rho y - s_w sqrt(beta^2 uu + 2 beta rho uv + rho^2 vv)``: the terms ``(n, n_f)``
+    (``blocked (n,)``: some plant of the set puts ``-A`` in a disk, a closed-loop pole on the
+    axis)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    s_w: np.ndarray
+    uu: np.ndarray
+    uv: np.ndarray
+    vv: np.ndarray
+    blocked: np.ndarray
+
+    def worst(self, beta: float, rho: float) -> np.ndarray:
+        """``min Re F`` ``(n, n_f)`` over the disks for the normal ``(beta, rho)``."""
+        q = beta * beta * self.uu + 2 * beta * rho * self.uv + rho * rho * self.vv
+        return beta * self.x + rho * self.y - self.s_w * np.sqrt(np.maximum(q, 0.0))
+
+
+def normal_terms(
+    q0: np.ndarray,
+    q_r: np.ndarray,
+    post: np.ndarray,
+    par: np.ndarray,
+    r_bl: np.ndarray,
+    d_r: np.ndarray,
+    c_r: np.ndarray,
+) -> NormalTerms:
+    """The terms of ``min Re F`` (module docstring): q0, q_r ``(n_f,)`` disks of ``1/P``;
+    post, par, r_bl ``(n, n_f)`` FRFs (``C_pre = 1``); d_r, c_r ``(n,)`` the reset element's
+    feedthrough and output coefficient."""
+    d = np.asarray(d_r, float)[:, None]
+    c = np.asarray(c_r, float)[:, None]
+    a = post * r_bl + par
+    e = r_bl - d
+    b = post * c
+    dd = par + post * d
+    z0 = q0[None, :] + a
+    gap = np.abs(z0) ** 2 - q_r[None, :] ** 2
+    blocked = np.any(~(gap > 0) | ~np.isfinite(q_r)[None, :], axis=1)
+    safe = np.where(gap > 0, gap, 1.0)
+    w0 = np.conj(z0) / safe
+    s_w = np.broadcast_to(np.where(np.isfinite(q_r), q_r, 0.0)[None, :], safe.shape) / safe
+    # F = beta (U w) + rho (E + V w), w in the disk (w0, s_w)
+    u = e * b
+    v = e * (dd - a)
+    return NormalTerms(np.real(u * w0), np.real(e + v * w0), s_w, np.abs(u) ** 2,
+                       np.real(u * np.conj(v)), np.abs(v) ** 2, blocked)  # fmt: skip
+
+
 def robust_angle_margin(
     q0: np.ndarray,
     q_r: np.ndarray,
@@ -113,39 +171,15 @@ def robust_angle_margin(
     grid_deg: float = GRID_DEG,
 ) -> np.ndarray:
     """Width (deg, grid lower bound; -1 = none) of the normals ``(beta, rho)`` for which
-    ``min Re F > 0`` at every frequency for every ``q`` in the disks (module docstring).
-
-    q0, q_r: ``(n_f,)`` disks of ``1/P``; post, par, r_bl: ``(n, n_f)`` FRFs (``C_pre = 1``);
-    d_r, c_r: ``(n,)`` reset element feedthrough and output coefficient. Returns ``(n,)``.
-    """
-    d = np.asarray(d_r, float)[:, None]
-    c = np.asarray(c_r, float)[:, None]
-    a = post * r_bl + par
-    e = r_bl - d
-    b = post * c
-    dd = par + post * d
-    z0 = q0[None, :] + a
-    gap = np.abs(z0) ** 2 - q_r[None, :] ** 2
-    # some plant of the set puts -A inside the disk: a closed-loop pole on the axis
-    blocked = np.any(~(gap > 0) | ~np.isfinite(q_r)[None, :], axis=1)
-    safe = np.where(gap > 0, gap, 1.0)
-    w0 = np.conj(z0) / safe
-    s_w = q_r[None, :] / safe
-    # F = beta (U w) + rho (E + V w): min over the w disk is beta X + rho Y - s_w |beta U + rho V|,
-    # real arithmetic per normal (|beta U + rho V|^2 a quadratic form in (beta, rho))
-    u = e * b
-    v = e * (dd - a)
-    x = np.real(u * w0)
-    y = np.real(e + v * w0)
-    uu, uv, vv = np.abs(u) ** 2, np.real(u * np.conj(v)), np.abs(v) ** 2
+    ``min Re F > 0`` at every frequency for every ``q`` in the disks (arguments as
+    :func:`normal_terms`). Returns ``(n,)``."""
+    terms = normal_terms(q0, q_r, post, par, r_bl, d_r, c_r)
     phi = np.radians(np.arange(grid_deg, 180.0, grid_deg))
-    n_pass = np.zeros(a.shape[0], int)
-    for cb, sb in zip(np.cos(phi), np.sin(phi), strict=True):
-        norm = np.sqrt(np.maximum(cb * cb * uu + 2 * cb * sb * uv + sb * sb * vv, 0.0))
-        worst = cb * x + sb * y - s_w * norm
-        n_pass += np.all(worst > 0, axis=1)
+    n_pass = np.zeros(post.shape[0], int)
+    for beta, rho in zip(np.cos(phi), np.sin(phi), strict=True):
+        n_pass += np.all(terms.worst(beta, rho) > 0, axis=1)
     out = np.where(n_pass > 0, (n_pass - 1) * grid_deg, -1.0)
-    return np.where(blocked, -1.0, out)
+    return np.where(terms.blocked, -1.0, out)
 
 
 def certify_gfbi_set(
