@@ -37,6 +37,7 @@ from scipy.optimize import differential_evolution, dual_annealing, minimize
 
 from optimizer import unit_box
 from optimizer.describing.gfbi_loop import N_PHASE, GfbiLoop, resets_of, tune_fc
+from optimizer.describing.hosidf import gfore_hosidf
 from optimizer.describing.pseudo_sensitivity import pseudo_sensitivity
 from optimizer.direct import ModifiedDirect
 from optimizer.families.gfbi import GfbiFamily
@@ -243,6 +244,36 @@ class GfaProblem:
         )
         target = np.mean((s_inf / self.s_ref)[:, self.in_target], axis=1)
         return {"target": target, "s_inf": s_inf, **{f"excess_{k}": v for k, v in ex.items()}}
+
+    def curves(self, theta: np.ndarray, harmonics: tuple[int, ...] = (1, 3, 5, 7, 9)) -> dict:
+        """The seed's frequency-domain figures of one design ``theta (d,)``, for reports and
+        plots (dB, on :attr:`f_hz`): the open loop's SIDF and HOSIDFs ``|L_n|`` (seed Fig.
+        5-14: ``P(n w) C_post(n w) H_n(w)``, plus ``C_par`` for ``n = 1``; a linear design has
+        ``L_1 = P C`` only), the pseudo-sensitivity (``|S|`` for a linear design) and the
+        reference linear controller's ``|S_lin|``, and the target bands (Hz)."""
+        th = np.atleast_2d(np.asarray(theta, float))
+        fam = self.family
+        db = lambda x: np.round(20.0 * np.log10(np.maximum(np.abs(x), 1e-300)), 2)  # noqa: E731
+        out: dict = {"f_hz": np.round(self.f_hz, 3).tolist(), "bands_hz": self.spec.target_bands_hz}
+        if isinstance(fam, GfbiFamily):
+            p = fam.parts_response(th, self.loop.grid_hz)
+            n_max = max(harmonics)
+            h = gfore_hosidf(p["omega_r"], p["gamma"], 2 * np.pi * self.f_hz, n_max)
+            l_n = self.loop.plant_h[None, :n_max] * p["post"][:, :n_max] * h
+            l_n[:, 0] += self.loop.plant_h[None, 0] * p["par"][:, 0]
+            # a harmonic at or above Nyquist is not in the loop (its plant response is 0): None
+            out["open_loop_db"] = {
+                str(n): [None if v < -1000 else v for v in db(l_n[0, n - 1]).tolist()]
+                for n in harmonics
+            }
+            s = pseudo_sensitivity(self.loop.sensitivities(th), N_PHASE)[0]
+        else:
+            l1 = self.loop.plant_h[0] * fam.frequency_response(th, self.f_hz)[0]
+            out["open_loop_db"] = {"1": db(l1).tolist()}
+            s = 1.0 / (1.0 + l1)
+        out["sensitivity_db"] = db(s).tolist()
+        out["reference_sensitivity_db"] = db(self.s_ref).tolist()
+        return out
 
     def cost(self, theta: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         ev = self.evaluate(theta)

@@ -14,6 +14,7 @@ from optimizer.feasibility.reset_plant_set import reset_set_checker
 from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
 from optimizer.tuning.gfbi import GfbiBoxFamily
+from services.describing_plots import write_describing_plots
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
@@ -119,3 +120,16 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
     summary = summarise_contents(log)
     assert summary.best is not None and summary.best["from_result"]
     assert not summary.disagreements
+
+    # the seed's figures: the curves are the GFA's prediction (its target recomputed from them)
+    for name in ("linear", "GFBI-serial", "GFBI-parallel"):
+        c = ctrl[name]["describing"]
+        f = np.asarray(c["f_hz"])
+        band = (f >= 15.0) & (f <= 40.0)
+        ratio = 10 ** ((np.asarray(c["sensitivity_db"]) - c["reference_sensitivity_db"]) / 20)
+        target = ctrl[name]["gfa_prediction"]["target"]
+        assert np.mean(ratio[band]) == pytest.approx(target, rel=2e-3), name
+        assert (len(c["open_loop_db"]) > 1) == name.startswith("GFBI")
+    paths = write_describing_plots(log_path, result)
+    assert [p.name for p in paths] == ["hosidf.png", "pseudo_sensitivity.png", "stages.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)

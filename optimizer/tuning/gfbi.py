@@ -206,14 +206,15 @@ class GfaMethod(TuningMethod):
         self.key = key
         self.gate = gate
         self.result: GfaResult | None = None
+        self.problem: GfaProblem | None = None
 
     def run(self, ctx: TuningContext) -> GfaResult:
         if self.result is None:
             ref = reference_linear(ctx.mass_kg, self.spec.reference_bandwidth_hz, 0.1)
-            problem = GfaProblem(self.family, ctx.plant, ref, self.spec.gfa_spec(),
-                                 plants=ctx.plants)  # fmt: skip
+            self.problem = GfaProblem(self.family, ctx.plant, ref, self.spec.gfa_spec(),
+                                      plants=ctx.plants)  # fmt: skip
             s = self.spec
-            self.result = run_gfa(problem, s.gfa_maxiter, s.gfa_popsize, s.gfa_local_evals,
+            self.result = run_gfa(self.problem, s.gfa_maxiter, s.gfa_popsize, s.gfa_local_evals,
                                   seed=ctx.seed)  # fmt: skip
         return self.result
 
@@ -227,6 +228,8 @@ class GfaMethod(TuningMethod):
             "gfa_evaluations": res.evaluations,
             "theta": [float(x) for x in res.theta],
         }
+        if self.problem is not None:  # the seed's figures of the design (plots, dB)
+            report["describing"] = self.problem.curves(res.theta)
         return Design(self.name, self.family, res.theta if res.feasible else None,
                       gate=self.gate, report=report)  # fmt: skip
 

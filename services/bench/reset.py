@@ -3,7 +3,9 @@
 ``hosidf_candidates_per_s``: GFBI candidates whose harmonic sensitivities (15 harmonics) and
 pseudo-sensitivity are predicted per second on a 100-frequency grid (wb-ref's true FRF, best of
 ``repeats``). ``gfa_wall_s``: one GFA run (differential evolution + Nelder–Mead, the default
-budget) for the parallel GFBI on wb-ref, with its cost and evaluations.
+budget) for the parallel GFBI on wb-ref, with its cost and evaluations, under the certificate
+jobs use: every plant of the set the FRF could come from (:func:`plant_set` of the true FRF:
+the 10 % floor, no second identification).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 from hal.backends.sim import SimAxis
 from optimizer.describing.gfbi_loop import GfbiLoop
 from optimizer.families.gfbi import GfbiFamily
+from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
 from optimizer.gfa import GfaProblem, reference_linear, run_gfa
 from optimizer.identification import estimate_mass
@@ -39,7 +42,7 @@ def measure(batch: int = 500, repeats: int = 3, seed: int = 0, gfa: bool = True)
     if gfa:
         ref = reference_linear(estimate_mass(plant, (50.0, 200.0)), 150.0, 0.1)
         t0 = time.perf_counter()
-        res = run_gfa(GfaProblem(fam, plant, ref), seed=seed)
+        res = run_gfa(GfaProblem(fam, plant, ref, plants=plant_set(plant)), seed=seed)
         out["gfa_wall_s"] = round(time.perf_counter() - t0, 1)
         out["gfa_cost"] = round(res.cost, 4)
         out["gfa_evaluations"] = res.evaluations

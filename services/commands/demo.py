@@ -97,9 +97,12 @@ def _main(args: argparse.Namespace) -> int:
     print(format_table(result), file=out)
     print(f"log: {log}", file=out)
     if not args.no_plots:
+        from services.describing_plots import write_describing_plots
         from services.plots import write_plots
 
         for p in write_plots(log, result, modulus_margin_db=spec.feasibility.modulus_margin_db):
+            print(f"plot: {p}", file=out)
+        for p in write_describing_plots(log, result):  # seed 002's figures, when designs have them
             print(f"plot: {p}", file=out)
     if args.json:
         line = {
