@@ -13,6 +13,10 @@ Bench (simulated axes through the HAL, true FRF of each stage, no noise)::
 
     .venv/bin/python -m optimizer.studies.reset_validation --certified 500 \
         --machines wb-001 wb-002 --sequence parallel
+
+``--plant-set``: the certificate jobs use, for every plant of the set the FRF could come from
+(:func:`~optimizer.feasibility.reset_plant_set.certify_gfbi_set` on ``plant_set`` of the true
+FRF: the 10 % floor without a second identification).
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import numpy as np
 
 from hal.messages import ControllerMsg
 from optimizer.families.gfbi import GfbiFamily
-from optimizer.feasibility.reset_angle import ResetAngleOptions, certify_gfbi
+from optimizer.feasibility.reset_angle import ResetAngleOptions, ResetCertificate, certify_gfbi
+from optimizer.feasibility.reset_plant_set import certify_gfbi_set
+from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd
 from optimizer.studies.higs_validation import CertificateValidation, decays
 
@@ -41,16 +47,22 @@ def sample_until_certified(
     batch: int = 500,
     max_batches: int = 60,
     options: ResetAngleOptions | None = None,
+    plants: PlantSet | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Uniform random candidates in the family's box, in batches, until ``n_certified`` are
-    certified; returns all sampled ``theta (n, d)`` and their status labels."""
+    certified (``plants``: by the certificate for every plant of that set); returns all sampled
+    ``theta (n, d)`` and their status labels."""
     rng = np.random.default_rng(seed)
     thetas: list[np.ndarray] = []
     status: list[np.ndarray] = []
     got = 0
     for _ in range(max_batches):
         th = family.from_unit(rng.random((batch, family.dim)))
-        st = certify_gfbi(family, th, plant, options).status
+        cert: ResetCertificate = (
+            certify_gfbi(family, th, plant, options) if plants is None
+            else certify_gfbi_set(family, th, plants, options)
+        )  # fmt: skip
+        st = cert.status
         cum = got + np.cumsum(st == "certified")
         if cum[-1] >= n_certified:
             k = int(np.argmax(cum >= n_certified)) + 1
@@ -88,6 +100,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--dwell", type=float, default=10.0, help="dwell after the move (s)")
     ap.add_argument("--max-force", type=float, default=1e5, help="trip limit on |u| (N)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--plant-set", action="store_true",
+                    help="certify for every plant of the set (what jobs do)")  # fmt: skip
     args = ap.parse_args(argv)
     traj = TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, move_time_s=0.010, dwell_s=args.dwell)])
     f = np.geomspace(0.5, 4900.0, 1500)
@@ -112,9 +126,11 @@ def main(argv: list[str] | None = None) -> None:
             return decays(res.e, int(end_motion), int(end_dwell), floor_m=1e-9)
 
         t0 = time.perf_counter()
-        theta, status = sample_until_certified(fam, plant, args.certified, seed=args.seed)
+        pset = plant_set(plant) if args.plant_set else None
+        theta, status = sample_until_certified(fam, plant, args.certified, seed=args.seed,
+                                               plants=pset)  # fmt: skip
         val = validate_certificate(fam, theta, status, truth, label=machine)
-        row = {"sequence": args.sequence, **val.summary()}
+        row = {"sequence": args.sequence, "plant_set": args.plant_set, **val.summary()}
         row["seconds"] = round(time.perf_counter() - t0, 1)
         print(json.dumps(row), flush=True)
 
