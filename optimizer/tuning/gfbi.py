@@ -63,8 +63,10 @@ USE_CASE_BANDS_HZ: dict[str, tuple[BandHz, ...]] = {
 
 
 class GfbiSpec(ControllerSpecBase):
-    """``family = "gfbi"``; every field carries its unit. ``target_bands_hz`` where the GFA
-    minimises the pseudo-sensitivity relative to the reference; ``open_loop_limits_hz_db``
+    """``family = "gfbi"``; every field carries its unit. ``use_case`` ``"vibration"`` (seed
+    use case 1) or ``"settling"`` (use case 2) sets the default ``target_bands_hz``
+    (:data:`USE_CASE_BANDS_HZ`), where the GFA minimises the pseudo-sensitivity relative to the
+    reference; ``open_loop_limits_hz_db``
     ``[f_from, f_to, max_dB]`` on the SIDF loop; ``pseudo_sensitivity_max_db``; ``s_skip_db``
     (seed eq. 4-6); ``tracking_band_hz``; ``reference_bandwidth_hz`` of the reference linear
     controller; GFA budget ``gfa_maxiter`` x ``gfa_popsize`` (+ ``gfa_local_evals``

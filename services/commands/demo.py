@@ -13,6 +13,13 @@ the FRF only: 0), ``wall_s`` the whole demo including the node start.
 on the FRF by the circle criterion): the same line with the controllers ``ESC-HIGS``,
 ``FBA-linear`` and ``FBA-HIGS`` and the reductions ``reduction_vs_fba_linear``,
 ``reduction_vs_fba_higs`` (of ESC-HIGS, in percent).
+
+``--controller gfbi`` (seed 002): ``linear``, ``GFBI-serial``, ``GFBI-parallel`` (GFA designs
+from the FRF) and ``ESC-GFBI``; every controller also has ``rmse_nm`` (RMS error at rest, the
+settling + bonding stages, nm) and ``certified``, the line ``gfa_wall_s`` (the GFA runs, s) and
+``reduction_rmse_vs_<key>`` / ``reduction_settling_vs_<key>`` beside ``reduction_vs_<key>``;
+plus ``hosidf.png``, ``pseudo_sensitivity.png`` and ``stages.png``
+(:mod:`services.describing_plots`).
 """
 
 from __future__ import annotations
@@ -105,30 +112,36 @@ def _main(args: argparse.Namespace) -> int:
         for p in write_describing_plots(log, result):  # seed 002's figures, when designs have them
             print(f"plot: {p}", file=out)
     if args.json:
-        line = {
-            "controllers": {
-                name: {
-                    "worst_settling_ms": c.get("worst_settling_ms"),
-                    "rmse_nm": c.get("rmse_nm"),
-                    "experiments": c.get("experiments", 0),
-                    **({"certified": c["certified"]} if "certified" in c else {}),
-                }
-                for name, c in result["controllers"].items()
-            },  # fmt: skip
-            **{k: v for k, v in result.items() if k.startswith("reduction_vs_")},
-            # the settling-time reductions once more by their explicit name, beside the RMS ones
-            **{
-                k.replace("reduction_vs_", "reduction_settling_vs_"): v
-                for k, v in result.items()
-                if k.startswith("reduction_vs_")
-            },  # fmt: skip
-            **{k: v for k, v in result.items() if k.startswith("reduction_rmse_vs_")},
-            **_frf_design_time(result),
-            "wall_s": round(time.perf_counter() - t0, 2),
-            "log": str(log),
-        }
-        print(json.dumps(line))
+        print(json.dumps(_json_line(result, time.perf_counter() - t0, log)))
     return 0
+
+
+def _json_line(result: dict, wall_s: float, log: Path) -> dict:
+    """The demo's one JSON line. A job whose designs passed a certificate gate (the nonlinear
+    families: their results say ``certified``) also gets each controller's ``rmse_nm`` and
+    ``certified``, the RMS reductions and the settling-time ones by their explicit name, and
+    the FRF-only design time (``gfa_wall_s``); the pid line keeps its former fields."""
+    ctrl = result["controllers"]
+    gated = any("certified" in c for c in ctrl.values())
+    line: dict = {
+        "controllers": {
+            name: {
+                "worst_settling_ms": c.get("worst_settling_ms"),
+                **({"rmse_nm": c.get("rmse_nm"), "certified": c.get("certified")} if gated else {}),
+                "experiments": c.get("experiments", 0),
+            }
+            for name, c in ctrl.items()
+        },  # fmt: skip
+        **{k: v for k, v in result.items() if k.startswith("reduction_vs_")},
+    }
+    if gated:
+        for k, v in result.items():
+            if k.startswith("reduction_vs_"):
+                line[k.replace("reduction_vs_", "reduction_settling_vs_")] = v
+            elif k.startswith("reduction_rmse_vs_"):
+                line[k] = v
+        line.update(_frf_design_time(result))
+    return {**line, "wall_s": round(wall_s, 2), "log": str(log)}
 
 
 def _frf_design_time(result: dict) -> dict:
