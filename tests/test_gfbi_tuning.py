@@ -22,6 +22,12 @@ THETA = np.array(
 def test_spec_fields_and_errors() -> None:
     spec = registry.parse_controller({"family": "gfbi", "sequence": "serial"})
     assert isinstance(spec, GfbiSpec) and spec.gfa_spec().target_bands_hz == ((15.0, 40.0),)
+    uc2 = registry.parse_controller({"family": "gfbi", "use_case": "settling"})
+    assert uc2.gfa_spec().target_bands_hz == ((18.0, 32.0),)
+    given = {"family": "gfbi", "use_case": "settling", "target_bands_hz": [[50.0, 90.0]]}
+    assert registry.parse_controller(given).gfa_spec().target_bands_hz == ((50.0, 90.0),)
+    with pytest.raises(ValidationError, match="use_case"):
+        registry.parse_controller({"family": "gfbi", "use_case": "bonding"})
     with pytest.raises(ValidationError, match="sequence"):
         registry.parse_controller({"family": "gfbi", "sequence": "ring"})
     with pytest.raises(ValidationError, match="target_bands_hz"):
