@@ -14,6 +14,7 @@ from optimizer.feasibility.reset_plant_set import reset_set_checker
 from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
 from optimizer.tuning.gfbi import GfbiBoxFamily
+from services.commands.demo import _json_line
 from services.describing_plots import write_describing_plots
 from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
@@ -23,7 +24,7 @@ from services.replay import summarise_contents
 from tests.process_helpers import executions, until
 
 MACHINE = "wb-ref"
-N = 16
+N = 12
 
 
 def _spec() -> dict:
@@ -130,6 +131,15 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
         target = ctrl[name]["gfa_prediction"]["target"]
         assert np.mean(ratio[band]) == pytest.approx(target, rel=2e-3), name
         assert (len(c["open_loop_db"]) > 1) == name.startswith("GFBI")
+    # the demo's line for this result: the fields
+    line = _json_line(result, 1.0, log_path)
+    for name, c in line["controllers"].items():
+        assert set(c) == {"worst_settling_ms", "rmse_nm", "certified", "experiments"}, name
+        assert c["rmse_nm"] == ctrl[name]["rmse_nm"] and c["certified"] is True
+    assert line["reduction_rmse_vs_linear"] == result["reduction_rmse_vs_linear"]
+    assert line["reduction_settling_vs_linear"] == result["reduction_vs_linear"]
+    walls = [ctrl[n]["gfa_wall_s"] for n in ("linear", "GFBI-serial", "GFBI-parallel")]
+    assert line["gfa_wall_s"] == pytest.approx(sum(walls), abs=0.01)
     paths = write_describing_plots(log_path, result)
     assert [p.name for p in paths] == ["hosidf.png", "pseudo_sensitivity.png", "stages.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
