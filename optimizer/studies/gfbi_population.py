@@ -41,7 +41,8 @@ from optimizer.task import VALIDATION_SEED_OFFSET
 from optimizer.tuning.gfbi import GfbiSpec, GfbiTuning
 from optimizer.tuning.method import TuningContext
 
-__all__ = ["MACHINES", "USE_CASES", "machine_row", "summarise", "main"]
+__all__ = ["MACHINES", "USE_CASES", "machine_row", "rescore", "rms_after_settling", "summarise",
+           "main"]  # fmt: skip
 
 MACHINES = ("wb-ref", *(f"wb-{i:03d}" for i in range(1, 10)))
 #: use case -> (metric of the validation, its result key)
@@ -61,9 +62,8 @@ def _trajectory() -> TrajectoryMsg:
     return TrajectoryMsg(moves=[MoveMsg(distance_m=2e-3, **mv), MoveMsg(distance_m=-2e-3, **mv)])
 
 
-def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None) -> dict:
-    """Both use cases on one machine: per use case and controller the design's GFA cost,
-    certificate, ``rmse_nm`` and ``worst_settling_ms``; the reductions vs linear (percent)."""
+def _context(machine: str, seed: int) -> tuple[Any, TuningContext]:
+    """The simulated axis and the job's tuning context on it (two identifications)."""
     from hal.backends.sim import SimAxis  # the study drives a simulated axis through the HAL
 
     axis = SimAxis(machine)
@@ -78,8 +78,49 @@ def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None)
     ]  # fmt: skip
     mass = estimate_mass(frf[0], (40.0, 200.0))
     ff = np.array([0.0, 0.0, mass, 0.0, 0.0])
-    ctx = TuningContext(fs, frf[0], mass, ff, FeasibilitySpec(), seed, frf[1])
-    row: dict[str, Any] = {"machine": machine, "mass_kg": round(mass, 4)}
+    return axis, TuningContext(fs, frf[0], mass, ff, FeasibilitySpec(), seed, frf[1])
+
+
+def rms_after_settling(e: np.ndarray, fs: float, segments: np.ndarray, e_b: float) -> float:
+    """Seed 002's RMSE (its Table 5-3): the error from each move's settling instant into
+    ``e_b`` (m) to the end of its time at rest, all moves together (m)."""
+    ts = metrics.settling_times(e, fs, segments, e_b)
+    parts = [e[min(int(np.ceil(s[1] + t * fs)), s[2] - 1) : s[2]] for s, t in
+             zip(np.asarray(segments), ts, strict=True)]  # fmt: skip
+    return float(np.sqrt(sum(float(p @ p) for p in parts) / sum(p.size for p in parts)))
+
+
+def _validate(axis: Any, ctx: TuningContext, eid: str, ctrl: Any, seed: int) -> dict[str, Any]:
+    """One validation experiment of a controller description on the task: its worst settling
+    time (ms), RMS at rest and seed 002's RMSE after settling (nm)."""
+    req = ExperimentRequest(
+        experiment_id=eid, controller=to_controller_msg(ctrl, ctx.ff), trajectory=_trajectory(),
+        channels=["e"], seed=seed + VALIDATION_SEED_OFFSET,
+    )  # fmt: skip
+    res = axis.run_experiment(req)
+    out: dict[str, Any] = {"status": res.status}
+    if res.status == "ok":
+        fs = ctx.fs
+        ts = metrics.worst_settling_time(res.e, fs, res.segments, E_B_M)
+        out["worst_settling_ms"] = round(1e3 * ts, 3) if math.isfinite(ts) else None
+        out["rmse_nm"] = round(1e9 * metrics.rms_at_rest(res.e, res.segments), 2)
+        out["rmse_settled_nm"] = round(1e9 * rms_after_settling(res.e, fs, res.segments, E_B_M), 2)
+    return out
+
+
+def _reductions(out: dict[str, Any], key: str) -> None:
+    ref = out["linear"].get(key)
+    for seq in ("serial", "parallel"):
+        got = out[f"GFBI-{seq}"].get(key)
+        red = None if ref is None or got is None else round(100.0 * (1.0 - got / ref), 2)
+        out[f"reduction_{seq}" if key in USE_CASES.values() else f"reduction_{key}_{seq}"] = red
+
+
+def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None) -> dict:
+    """Both use cases on one machine: per use case and controller the design's GFA cost,
+    certificate, ``rmse_nm`` and ``worst_settling_ms``; the reductions vs linear (percent)."""
+    axis, ctx = _context(machine, seed)
+    row: dict[str, Any] = {"machine": machine, "mass_kg": round(ctx.mass_kg, 4)}
     for use_case in USE_CASES:
         gspec = GfbiSpec.model_validate({"family": "gfbi", "use_case": use_case, **(spec or {})})
         setup = GfbiTuning(gspec).setup(ctx)
@@ -96,28 +137,45 @@ def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None)
             th = np.asarray(d.theta, float)
             entry["certified"] = bool(d.gate(ctx.plant, d.family, th[None, :]).feasible[0])
             if entry["certified"]:
-                req = ExperimentRequest(
-                    experiment_id=f"{machine}-{use_case}-{d.name}",
-                    controller=to_controller_msg(d.family.to_description(th), ff),
-                    trajectory=_trajectory(), channels=["e"],
-                    seed=seed + VALIDATION_SEED_OFFSET,
-                )  # fmt: skip
-                res = axis.run_experiment(req)
-                entry["status"] = res.status
-                if res.status == "ok":
-                    ts = metrics.worst_settling_time(res.e, fs, res.segments, E_B_M)
-                    entry["worst_settling_ms"] = round(1e3 * ts, 3) if math.isfinite(ts) else None
-                    entry["rmse_nm"] = round(1e9 * metrics.rms_at_rest(res.e, res.segments), 2)
+                eid = f"{machine}-{use_case}-{d.name}"
+                entry.update(_validate(axis, ctx, eid, d.family.to_description(th), seed))
             out[d.name] = entry
-        key = USE_CASES[use_case]
-        ref = out["linear"].get(key)
-        for seq in ("serial", "parallel"):
-            got = out[f"GFBI-{seq}"].get(key)
-            out[f"reduction_{seq}"] = (
-                None if ref is None or got is None else round(100.0 * (1.0 - got / ref), 2)
-            )
+        _reductions(out, USE_CASES[use_case])
         row[use_case] = out
     return row
+
+
+def rescore(rows: list[dict], seed: int = 0) -> list[dict]:
+    """The logged designs of ``rows`` validated again (the same experiments: the same
+    ``rmse_nm`` and settling time, checked) with seed 002's RMSE after settling added
+    (``rmse_settled_nm``, its reductions ``reduction_rmse_settled_nm_<seq>``)."""
+    from optimizer.families.gfbi import GfbiFamily
+    from optimizer.families.industrial import IndustrialFamily
+
+    out = []
+    for row in rows:
+        axis, ctx = _context(row["machine"], seed)
+        fams = {"linear": IndustrialFamily(ctx.fs, 2), "GFBI-serial": GfbiFamily(ctx.fs, "serial"),
+                "GFBI-parallel": GfbiFamily(ctx.fs, "parallel")}  # fmt: skip
+        new = dict(row)
+        for use_case in USE_CASES:
+            uc = {k: dict(v) if isinstance(v, dict) else v for k, v in row[use_case].items()}
+            for name, fam in fams.items():
+                e = uc[name]
+                if not e.get("certified"):
+                    continue
+                th = np.asarray(e["theta"], float)
+                got = _validate(axis, ctx, f"{row['machine']}-{use_case}-{name}",
+                                fam.to_description(th), seed)  # fmt: skip
+                for k in ("rmse_nm", "worst_settling_ms"):
+                    if got.get(k) != e.get(k):
+                        raise RuntimeError(f"{row['machine']} {use_case} {name}: {k} "
+                                           f"{got.get(k)} != logged {e.get(k)}")  # fmt: skip
+                e.update(got)
+            _reductions(uc, "rmse_settled_nm")
+            new[use_case] = uc
+        out.append(new)
+    return out
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -179,9 +237,23 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--gfa-maxiter", type=int, default=10)
     ap.add_argument("--gfa-popsize", type=int, default=8)
     ap.add_argument("--out", default="runs/gfbi_population")
+    ap.add_argument("--rescore", action="store_true",
+                    help="validate the designs of <out>/rows.jsonl again, adding seed 002's "
+                         "RMSE after settling (rows_rescored.jsonl)")  # fmt: skip
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.rescore:
+        rows = [json.loads(x) for x in (out / "rows.jsonl").read_text().splitlines() if x]
+        again = rescore(rows, args.seed)
+        (out / "rows_rescored.jsonl").write_text("".join(json.dumps(r) + "\n" for r in again))
+        for use_case in USE_CASES:
+            for seq in ("serial", "parallel"):
+                v = [r[use_case][f"reduction_rmse_settled_nm_{seq}"] for r in again]
+                v = [x for x in v if x is not None]
+                print(json.dumps({"use_case": use_case, "sequence": seq, "metric": "rmse_settled",
+                                  "reductions": v, "median": float(np.median(v))}))  # fmt: skip
+        return
     spec = {"gfa_maxiter": args.gfa_maxiter, "gfa_popsize": args.gfa_popsize}
     rows = []
     t0 = time.perf_counter()
