@@ -22,6 +22,12 @@ THETA = np.array(
 def test_spec_fields_and_errors() -> None:
     spec = registry.parse_controller({"family": "gfbi", "sequence": "serial"})
     assert isinstance(spec, GfbiSpec) and spec.gfa_spec().target_bands_hz == ((15.0, 40.0),)
+    uc2 = registry.parse_controller({"family": "gfbi", "use_case": "settling"})
+    assert uc2.gfa_spec().target_bands_hz == ((18.0, 32.0),)
+    given = {"family": "gfbi", "use_case": "settling", "target_bands_hz": [[50.0, 90.0]]}
+    assert registry.parse_controller(given).gfa_spec().target_bands_hz == ((50.0, 90.0),)
+    with pytest.raises(ValidationError, match="use_case"):
+        registry.parse_controller({"family": "gfbi", "use_case": "bonding"})
     with pytest.raises(ValidationError, match="sequence"):
         registry.parse_controller({"family": "gfbi", "sequence": "ring"})
     with pytest.raises(ValidationError, match="target_bands_hz"):
@@ -61,7 +67,7 @@ def test_setup_centres_the_esc_box_on_a_certified_gfa_design() -> None:
     setup = registry.tuning_for(spec).setup(ctx)
     box = setup.search
     names = [m.name for m in setup.baseline_methods()]
-    assert names == ["linear", "GFBI-serial", "GFBI-parallel"]
+    assert names == ["linear", "GFBI-serial", "GFBI-parallel", "ESC-linear"]
     centre = np.r_[box.design[:4], box.design[-2:]]
     assert setup.certificate(plant, box, centre[None, :]).feasible[0]
     assert setup.tuner.name == "ESC-GFBI"
