@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from optimizer.describing.gfbi_loop import N_PHASE, plant_at_harmonics
+from optimizer.describing.gfbi_loop import N_PHASE
 from optimizer.describing.pseudo_sensitivity import (
     harmonic_grid,
     loop_sensitivities,
@@ -29,6 +29,20 @@ from optimizer.families.cglp import CglpFamily
 from optimizer.frf_data import Frd
 
 __all__ = ["CglpLoop"]
+
+
+def plant_on_harmonics(plant: Frd, f_hz: np.ndarray, n_max: int, fs: float) -> np.ndarray:
+    """``P(j n w)`` ``(n_max, n_f)``, linear interpolation in the FRF; 0 outside the measured
+    range and at or above ``fs/2`` (a harmonic the drive cannot sample adds no error). The
+    harmonics of FRF lines coincide where lines are integer multiples of one base frequency
+    (a multisine grid), so each distinct frequency is interpolated once."""
+    grid = harmonic_grid(2 * np.pi * np.asarray(f_hz, float), n_max) / (2 * np.pi)
+    f = plant.frequencies_hz
+    inside = (grid >= f[0]) & (grid <= f[-1]) & (grid < fs / 2.0)
+    out = np.zeros(grid.shape, dtype=complex)
+    uniq, inv = np.unique(grid[inside], return_inverse=True)
+    out[inside] = plant.interpolate(uniq).response[inv]
+    return out
 
 
 @dataclass
@@ -46,7 +60,7 @@ class CglpLoop:
         f = self.plant.frequencies_hz
         self.f_hz = f[f < self.family.fs / 2]
         self.p = self.plant.response[: self.f_hz.size]
-        self.plant_h = plant_at_harmonics(self.plant, self.f_hz, self.n_max, self.family.fs)
+        self.plant_h = plant_on_harmonics(self.plant, self.f_hz, self.n_max, self.family.fs)
         self.grid_hz = harmonic_grid(2 * np.pi * self.f_hz, self.n_max) / (2 * np.pi)
 
     def s_sidf(self, theta: np.ndarray) -> np.ndarray:
