@@ -41,7 +41,7 @@ from optimizer.fbff.ff_fit import FfFit, first_resonance_hz, fit_rigid, fit_rigi
 from optimizer.fbff.moves import DEFAULT_DISTANCES_M, rms_per_move, settling_per_move, twelve_moves
 from optimizer.frf_data import Frd
 
-__all__ = ["FbffConfig", "Fits", "fit_both", "error_bands", "controller_msg", "run_pipeline",
+__all__ = ["FbffConfig", "Fits", "fit_both", "error_bands", "controller_msg", "FbffPipeline",
            "LINEAR", "RESET"]  # fmt: skip
 
 LINEAR, RESET = "linear+rigid", "reset+filtered"
@@ -148,80 +148,120 @@ def _moves_report(res: ExperimentResult, fs: float, e_b: float) -> dict[str, Any
     }
 
 
-def run_pipeline(
-    client: ExperimentClient,
-    plant: Frd,
-    fs: float,
-    mass_kg: float,
-    cfg: FbffConfig,
-    job: str,
-    progress: Callable[[str], None] = lambda _msg: None,
-) -> dict[str, Any]:
-    """Steps 1-5 of the module docstring; returns a JSON-ready report plus the objects the
-    plots need under ``"_objects"`` (problems, designs, fits, traces)."""
-    traj: TrajectoryMsg = twelve_moves(cfg.distances_m, cfg.max_accel_m_s2, cfg.dwell_s, fs=fs)
-    fits = fit_both(plant, fs, mass_kg)
-    progress("designing linear feedback + rigid-body feedforward")
-    pa = _problem(CglpFamily(fs, fits.rigid.a3, reset=False), fits.rigid, False, plant, fs, cfg)
-    seq_a, sim_a = _pair(pa, cfg, LINEAR)
+class FbffPipeline:
+    """Steps 1-5 of the module docstring, run lazily: :meth:`linear` (steps 1-3) and
+    :meth:`reset` (steps 4-5, after :meth:`linear`); :meth:`report` the JSON-ready account.
+    Experiment ids are ``<job>-moves12-linear`` and ``<job>-moves12-reset``."""
 
-    def run(problem: FbffProblem, design: FbffDesign, tag: str) -> ExperimentResult:
+    def __init__(self, client: ExperimentClient, plant: Frd, fs: float, mass_kg: float,
+                 cfg: FbffConfig, job: str,
+                 progress: Callable[[str], None] = lambda _msg: None) -> None:  # fmt: skip
+        self.client, self.plant, self.fs, self.cfg, self.job = client, plant, fs, cfg, job
+        self.progress = progress
+        self.traj: TrajectoryMsg = twelve_moves(
+            cfg.distances_m, cfg.max_accel_m_s2, cfg.dwell_s, fs=fs
+        )
+        self.fits = fit_both(plant, fs, mass_kg)
+        self.pa = _problem(CglpFamily(fs, self.fits.rigid.a3, reset=False), self.fits.rigid,
+                           False, plant, fs, cfg)  # fmt: skip
+        self.pb: FbffProblem | None = None
+        self.a: dict[str, Any] | None = None
+        self.b: dict[str, Any] | None = None
+
+    def _run(self, problem: FbffProblem, design: FbffDesign, tag: str) -> ExperimentResult:
         req = ExperimentRequest(
-            experiment_id=f"{job}-moves12-{tag}", controller=controller_msg(problem, design),
-            trajectory=traj, channels=["r", "e", "u"], seed=cfg.seed + 10**6, limits=cfg.limits,
+            experiment_id=f"{self.job}-moves12-{tag}", controller=controller_msg(problem, design),
+            trajectory=self.traj, channels=["r", "e", "u"], seed=self.cfg.seed + 10**6,
+            limits=self.cfg.limits,
         )  # fmt: skip
-        return client.run_experiment(req)
+        return self.client.run_experiment(req)
 
-    if not sim_a.feasible:
-        raise ValueError("bound_points: no linear design meets the bound and |S_fb| limit")
-    progress("12 moves with linear + rigid")
-    res_a = run(pa, sim_a, "linear")
-    if res_a.status != "ok":
-        raise RuntimeError(f"the linear design's 12 moves ended {res_a.status}: {res_a.reason}")
-    hi = min(cfg.band_range_hz[1], 2.0 * sim_a.f1_hz)
-    bands = error_bands(res_a.e, fs, cfg.n_bands, (cfg.band_range_hz[0], hi))
-    progress(f"designing reset feedback + filtered feedforward (bands {bands} Hz)")
-    fam_b = CglpFamily(fs, fits.rigid.a3, reset=True, shape_boxes_hz=bands)
-    pb = _problem(fam_b, fits.filtered, True, plant, fs, cfg)
-    seq_b, sim_b = _pair(pb, cfg, RESET)
-    if not sim_b.feasible:
-        raise ValueError("bound_points: no reset design meets the bound and |S_fb| limit")
-    progress("12 moves with reset + filtered")
-    res_b = run(pb, sim_b, "reset")
-    ra, rb = _moves_report(res_a, fs, cfg.e_b_m), _moves_report(res_b, fs, cfg.e_b_m)
-    reduction = None
-    if ra["rms_nm"] is not None and rb["rms_nm"] is not None:
-        a, b = np.array(ra["rms_nm"]), np.array(rb["rms_nm"])
-        reduction = [round(float(x), 2) for x in 100.0 * (1.0 - b / a)]
-    return {
-        "controllers": {
-            LINEAR: {**sim_a.report(pa), **ra, "f1_sequential_hz": round(seq_a.f1_hz, 3)},
-            RESET: {
-                **sim_b.report(pb),
-                **rb,
-                "f1_sequential_hz": round(seq_b.f1_hz, 3),
-                "bands_hz": [list(b) for b in bands],
+    def linear(self) -> dict[str, Any]:
+        """(a): its sequential and simultaneous designs, its 12 moves, the error bands."""
+        if self.a is None:
+            cfg = self.cfg
+            self.progress("designing linear feedback + rigid-body feedforward")
+            seq, sim = _pair(self.pa, cfg, LINEAR)
+            if not sim.feasible:
+                raise ValueError(
+                    "bound_points: no linear design meets the bound and the |S_fb| limit"
+                )
+            self.progress("12 moves with linear + rigid")
+            res = self._run(self.pa, sim, "linear")
+            if res.status != "ok":
+                raise RuntimeError(f"the linear design's 12 moves ended {res.status}: {res.reason}")
+            hi = min(cfg.band_range_hz[1], 2.0 * sim.f1_hz)
+            bands = error_bands(res.e, self.fs, cfg.n_bands, (cfg.band_range_hz[0], hi))
+            self.a = {"seq": seq, "sim": sim, "result": res, "bands": bands,
+                      "moves": _moves_report(res, self.fs, cfg.e_b_m)}  # fmt: skip
+        return self.a
+
+    def reset(self) -> dict[str, Any]:
+        """(b): designed with a shaping filter in each band of (a)'s error, its 12 moves."""
+        if self.b is None:
+            a = self.linear()
+            self.progress(
+                f"designing reset feedback + filtered feedforward (bands {a['bands']} Hz)"
+            )
+            fam = CglpFamily(self.fs, self.fits.rigid.a3, reset=True, shape_boxes_hz=a["bands"])
+            self.pb = _problem(fam, self.fits.filtered, True, self.plant, self.fs, self.cfg)
+            seq, sim = _pair(self.pb, self.cfg, RESET)
+            if not sim.feasible:
+                raise ValueError(
+                    "bound_points: no reset design meets the bound and the |S_fb| limit"
+                )
+            self.progress("12 moves with reset + filtered")
+            res = self._run(self.pb, sim, "reset")
+            self.b = {"seq": seq, "sim": sim, "result": res,
+                      "moves": _moves_report(res, self.fs, self.cfg.e_b_m)}  # fmt: skip
+        return self.b
+
+    def linear_report(self) -> dict[str, Any]:
+        a = self.linear()
+        return {**a["sim"].report(self.pa), **a["moves"],
+                "f1_sequential_hz": round(a["seq"].f1_hz, 3)}  # fmt: skip
+
+    def reset_report(self) -> dict[str, Any]:
+        b = self.reset()
+        assert self.pb is not None
+        return {**b["sim"].report(self.pb), **b["moves"],
+                "f1_sequential_hz": round(b["seq"].f1_hz, 3),
+                "bands_hz": [list(x) for x in self.linear()["bands"]]}  # fmt: skip
+
+    def reduction(self) -> list[float] | None:
+        """RMS reduction of (b) vs (a) per move, percent."""
+        ra, rb = self.linear()["moves"]["rms_nm"], self.reset()["moves"]["rms_nm"]
+        if ra is None or rb is None:
+            return None
+        a, b = np.array(ra), np.array(rb)
+        return [round(float(x), 2) for x in 100.0 * (1.0 - b / a)]
+
+    def report(self) -> dict[str, Any]:
+        f = self.fits
+        return {
+            "controllers": {LINEAR: self.linear_report(), RESET: self.reset_report()},
+            "rms_reduction_per_move": self.reduction(),
+            "fits": {
+                "resonance_hz": list(f.resonance),
+                **{
+                    name: {
+                        "a2": x.a2,
+                        "a3": x.a3,
+                        "tau_s": x.tau_s,
+                        "filter": list(x.filter_params),
+                        "rms_residual": x.rms_residual,
+                    }
+                    for name, x in (("rigid", f.rigid), ("filtered", f.filtered))
+                },
             },  # fmt: skip
-        },
-        "rms_reduction_per_move": reduction,
-        "fits": {
-            "resonance_hz": list(fits.resonance),
-            **{
-                name: {
-                    "a2": f.a2,
-                    "a3": f.a3,
-                    "tau_s": f.tau_s,
-                    "filter": list(f.filter_params),
-                    "rms_residual": f.rms_residual,
-                }
-                for name, f in (("rigid", fits.rigid), ("filtered", fits.filtered))
-            },
-        },  # fmt: skip
-        "moves": [{"distance_m": m.distance_m, "move_time_s": m.move_time_s} for m in traj.moves],
-        "_objects": {
-            "fits": fits,
-            "problems": (pa, pb),
-            "designs": (seq_a, sim_a, seq_b, sim_b),
-            "results": (res_a, res_b),
-        },  # fmt: skip
-    }
+            "moves": [
+                {"distance_m": m.distance_m, "move_time_s": m.move_time_s} for m in self.traj.moves
+            ],  # fmt: skip
+        }
+
+    def objects(self) -> dict[str, Any]:
+        """What the figures need."""
+        a, b = self.linear(), self.reset()
+        return {"fits": self.fits, "problems": (self.pa, self.pb),
+                "designs": (a["seq"], a["sim"], b["seq"], b["sim"]),
+                "results": (a["result"], b["result"])}  # fmt: skip

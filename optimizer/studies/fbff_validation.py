@@ -1,7 +1,7 @@
 """Seed 004 on the simulated population: the 12-move comparison (issue 12).
 
 Per machine: the FRF measured through the HAL sim backend as a job measures it, then
-:func:`optimizer.fbff.pipeline.run_pipeline` — (a) linear feedback + rigid-body feedforward and
+:class:`optimizer.fbff.pipeline.FbffPipeline` — (a) linear feedback + rigid-body feedforward and
 (b) CgLp reset feedback + rigid-body with 2nd-order filter feedforward, both f1-maximised, and
 their sequential counterparts — and the 12 moves of each on the axis. Prints one JSON row per
 machine and writes seed Figs. 3-7 as PNGs (``--plots DIR``)::
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from optimizer.fbff.pipeline import LINEAR, RESET, FbffConfig, run_pipeline
+from optimizer.fbff.pipeline import LINEAR, RESET, FbffConfig, FbffPipeline
 from optimizer.frf_data import Frd
 from optimizer.identification import estimate_mass, identification_request
 
@@ -56,10 +56,11 @@ def run_machine(machine: str, cfg: FbffConfig, plots: Path | None = None) -> dic
             raise RuntimeError(f"FRF {res.status}: {res.reason}")
         plant = Frd(res.frequencies_hz, res.response, res.variance)
         mass = estimate_mass(plant, (40.0, 200.0))
-        out = run_pipeline(client, plant, fs, mass, cfg, f"study-{machine}")
+        pipe = FbffPipeline(client, plant, fs, mass, cfg, f"study-{machine}")
+        out = pipe.report()
+        objects = pipe.objects()
     finally:
         axis.shutdown()
-    objects = out.pop("_objects")
     if plots is not None:
         out["plots"] = [str(p) for p in write_figures(plots / machine, plant, fs, objects)]
     if out["rms_reduction_per_move"] is not None:

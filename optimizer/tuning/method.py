@@ -118,6 +118,7 @@ class Design:
     gate: Checker | None = None
     report: dict[str, Any] = field(default_factory=dict)
     summary: dict[str, Any] | None = None
+    ff: np.ndarray | None = None
 
 
 class TuningMethod(ABC):
@@ -227,3 +228,9 @@ class FamilyTuning(ABC):
     @abstractmethod
     def setup(self, ctx: TuningContext) -> TuningSetup:
         """Build the search family, certificate, tuner and baselines on ``ctx``'s FRF."""
+
+    @classmethod
+    def demo_line(cls, result: dict[str, Any]) -> dict[str, Any] | None:
+        """The family's own ``settle demo --json`` line from a job's result (``"log"`` is
+        added by the demo); None: the demo's generic line (settling times, reductions)."""
+        return None

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from optimizer.tuning.fbff import FbffTuning
 from optimizer.tuning.gfbi import GfbiTuning
 from optimizer.tuning.higs import HigsTuning
 from optimizer.tuning.method import ControllerSpecBase, FamilyTuning
@@ -58,3 +59,4 @@ def tuning_for(spec: ControllerSpecBase) -> FamilyTuning:
 register(PidTuning)
 register(HigsTuning)
 register(GfbiTuning)
+register(FbffTuning)

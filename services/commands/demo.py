@@ -71,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _main(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
+    from optimizer.tuning import registry
     from services.cli import UserError
     from services.commands.run import format_table, run_job
     from services.jobs.connectors import HalConnector
@@ -101,7 +102,10 @@ def _main(args: argparse.Namespace) -> int:
 
         for p in write_plots(log, result, modulus_margin_db=spec.feasibility.modulus_margin_db):
             print(f"plot: {p}", file=out)
-    if args.json:
+    own = registry.tuning_class(spec.controller.family).demo_line(result)
+    if args.json and own is not None:
+        print(json.dumps({**own, "log": str(log)}))
+    elif args.json:
         line = {
             "controllers": {
                 name: {

@@ -168,7 +168,7 @@ class JobRun(JobAxis):
                 "status": "none", "validation_id": None,
             }  # fmt: skip
         if design.gate is None:
-            return self._validate(design, ctx.ff)
+            return self._validate(design, ctx.ff if design.ff is None else design.ff)
         theta = np.asarray(design.theta, float)
         verdict = design.gate(ctx.plant, design.family, theta[None, :])
         status = None if verdict.status is None else str(verdict.status[0])
@@ -178,7 +178,7 @@ class JobRun(JobAxis):
             details={"certificate": status, "baseline": design.name},
         )  # fmt: skip
         if verdict.feasible[0]:
-            return self._validate(design, ctx.ff)
+            return self._validate(design, ctx.ff if design.ff is None else design.ff)
         return {
             "theta": [float(x) for x in theta], "pid": None, "censored": True,
             "worst_settling_ms": None, "status": "not run", "validation_id": None,
