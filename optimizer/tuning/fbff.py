@@ -89,11 +89,13 @@ class FbffSpec(ControllerSpecBase):
                 raise ValueError(f"every distance must be in (0, 0.04] m, got {d!r}")
         return v
 
-    @model_validator(mode="after")
-    def _no_box(self) -> FbffSpec:
-        if self.lower is not None:
+    @model_validator(mode="before")
+    @classmethod
+    def _no_box(cls, data: Any) -> Any:
+        if isinstance(data, dict) and (data.get("lower") is not None
+                                       or data.get("upper") is not None):  # fmt: skip
             raise ValueError("lower/upper: the fbff design sets its own box around the FRF fits")
-        return self
+        return data
 
     def config(self, seed: int, e_b_m: float, limits: Any) -> FbffConfig:
         return FbffConfig(
