@@ -13,6 +13,7 @@ code runs on an in-process axis (study) and through a job's logged axis link (jo
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +40,7 @@ from optimizer.fbff.design import (
 )
 from optimizer.fbff.ff_fit import FfFit, first_resonance_hz, fit_rigid, fit_rigid_filter
 from optimizer.fbff.moves import DEFAULT_DISTANCES_M, rms_per_move, settling_per_move, twelve_moves
+from optimizer.fbff.refine import refine_feedforward
 from optimizer.frf_data import Frd
 
 __all__ = ["FbffConfig", "Fits", "fit_both", "error_bands", "controller_msg", "FbffPipeline",
@@ -53,7 +55,9 @@ class FbffConfig:
     maximised), ``sensitivity`` model of ``|S_fb|`` (``"hosidf"`` / ``"sidf"``), its bound
     ``s_max_db``; the differential evolution's ``maxiter`` x ``popsize`` per design; the move
     set (``distances_m``, ``max_accel_m_s2``, ``dwell_s``), ``e_b_m`` for the settling
-    times; ``band_range_hz`` where the error bands are looked for, ``n_bands`` (<= 2)."""
+    times; ``band_range_hz`` where the error bands are looked for, ``n_bands`` (<= 2);
+    ``refine_experiments``: machine-in-the-loop refinement of (b)'s feedforward (0: off,
+    :mod:`optimizer.fbff.refine`)."""
 
     bound_points: tuple[tuple[float, float], ...] = DEFAULT_BOUND_POINTS
     f1_fixed_hz: float | None = None
@@ -68,6 +72,7 @@ class FbffConfig:
     e_b_m: float = 1e-6
     band_range_hz: tuple[float, float] = (5.0, 200.0)
     n_bands: int = 2
+    refine_experiments: int = 0
     limits: SafetyLimits = field(default_factory=SafetyLimits)
 
 
@@ -121,6 +126,10 @@ def controller_msg(problem: FbffProblem, design: FbffDesign) -> ControllerMsg:
     return msg.model_copy(update=update)
 
 
+def _first(sos: np.ndarray | None) -> np.ndarray | None:
+    return None if sos is None else sos[0]
+
+
 def _problem(family: CglpFamily, fit: FfFit, filtered: bool, plant: Frd, fs: float,
              cfg: FbffConfig) -> FbffProblem:  # fmt: skip
     return FbffProblem(family, FfSpace(fit, filtered, fs), plant, Bound(cfg.bound_points),
@@ -167,6 +176,7 @@ class FbffPipeline:
         self.pb: FbffProblem | None = None
         self.a: dict[str, Any] | None = None
         self.b: dict[str, Any] | None = None
+        self.r: dict[str, Any] | None = None
 
     def _run(self, problem: FbffProblem, design: FbffDesign, tag: str) -> ExperimentResult:
         req = ExperimentRequest(
@@ -216,6 +226,44 @@ class FbffPipeline:
                       "moves": _moves_report(res, self.fs, self.cfg.e_b_m)}  # fmt: skip
         return self.b
 
+    def refine(self) -> dict[str, Any] | None:
+        """(b)'s feedforward refined on the axis (None when ``refine_experiments`` is 0):
+        the refined design, its 12 moves and what the experiments added."""
+        if self.cfg.refine_experiments <= 0:
+            return None
+        if self.r is None:
+            b = self.reset()
+            pb = self.pb
+            assert pb is not None
+            sim: FbffDesign = b["sim"]
+            self.progress(f"refining the feedforward on the axis ({self.cfg.refine_experiments})")
+
+            def run(x_ff: np.ndarray, k: int) -> ExperimentResult:
+                d = dataclasses.replace(sim, x_ff=x_ff, gains=pb.ff.gains(x_ff[None, :])[0],
+                                        sos=_first(pb.ff.sos(x_ff[None, :])))  # fmt: skip
+                return self._run(pb, d, f"refine-{k}")
+
+            out = refine_feedforward(pb, sim.theta, sim.x_ff, run, self.cfg.refine_experiments)
+            design = dataclasses.replace(
+                sim, name=f"{RESET} refined", x_ff=out.x_ff,
+                gains=pb.ff.gains(out.x_ff[None, :])[0], sos=_first(pb.ff.sos(out.x_ff[None, :])),
+            )  # fmt: skip
+            ev = pb.evaluate(np.r_[design.theta, design.x_ff][None, :])
+            design = dataclasses.replace(design, f1_hz=float(ev["f1_hz"][0]))
+            rms_frf = np.array(b["moves"]["rms_nm"]) if b["moves"]["rms_nm"] else None
+            self.r = {"design": design, "result": out, "report": {
+                "experiments": out.experiments,
+                "rms_nm": [round(float(x) * 1e9, 3) for x in out.rms_m],
+                "rms_frf_design_nm": None if rms_frf is None else rms_frf.tolist(),
+                "rms_reduction_vs_frf_design_pct": None if rms_frf is None else [
+                    round(float(x), 2) for x in 100 * (1 - out.rms_m * 1e9 / rms_frf)],
+                "mean_rms_history_nm": [round(x * 1e9, 3) for x in out.best_history_m],
+                "feedforward": dict(zip(pb.ff.names, map(float, out.x_ff), strict=True)),
+                "ff_gains": [float(g) for g in design.gains],
+                "f1_hz": round(design.f1_hz, 3),
+            }}  # fmt: skip
+        return self.r["report"]
+
     def linear_report(self) -> dict[str, Any]:
         a = self.linear()
         return {**a["sim"].report(self.pa), **a["moves"],
@@ -241,6 +289,7 @@ class FbffPipeline:
         return {
             "controllers": {LINEAR: self.linear_report(), RESET: self.reset_report()},
             "rms_reduction_per_move": self.reduction(),
+            "refined": self.refine(),
             "fits": {
                 "resonance_hz": list(f.resonance),
                 **{

@@ -163,9 +163,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--maxiter", type=int, default=FbffConfig.maxiter)
     ap.add_argument("--popsize", type=int, default=FbffConfig.popsize)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--refine", type=int, default=0, help="feedforward refinement experiments")
+    ap.add_argument("--dwell", type=float, default=FbffConfig.dwell_s, help="dwell per move (s)")
+    ap.add_argument("--max-accel", type=float, default=FbffConfig.max_accel_m_s2,
+                    help="peak acceleration of the longest moves (m/s^2)")  # fmt: skip
     args = ap.parse_args(argv)
     cfg = FbffConfig(sensitivity=args.sensitivity, maxiter=args.maxiter, popsize=args.popsize,
-                     seed=args.seed)  # fmt: skip
+                     seed=args.seed, refine_experiments=args.refine, dwell_s=args.dwell,
+                     max_accel_m_s2=args.max_accel)  # fmt: skip
     for m in args.machines:
         print(json.dumps(run_machine(m, cfg, args.plots)), flush=True)
 
