@@ -42,7 +42,14 @@ from optimizer.fbff.ff_fit import FfFit
 from optimizer.feasibility.cglp_certificate import certify_cglp
 from optimizer.frf_data import Frd
 
-__all__ = ["FfSpace", "FbffProblem", "FbffDesign", "design_simultaneous", "design_sequential"]
+__all__ = [
+    "FfSpace",
+    "FbffProblem",
+    "FbffDesign",
+    "design_simultaneous",
+    "design_sequential",
+    "design_at",
+]
 
 FF_RIGID_NAMES = ("a2", "a3", "tau")
 FF_FILTER_NAMES = ("fz", "zeta_z", "fp", "zeta_p")
@@ -217,6 +224,12 @@ class FbffDesign:
             "design_evaluations": self.evaluations,
             "design_wall_s": round(self.wall_s, 2),
         }
+
+
+def design_at(problem: FbffProblem, name: str, x: np.ndarray) -> FbffDesign:
+    """The design at full parameters ``x`` (feedback then feedforward), judged on the
+    problem (e.g. rebuilt from a job's logged result)."""
+    return _design_of(problem, name, np.asarray(x, float), 0, time.perf_counter())
 
 
 def _design_of(problem: FbffProblem, name: str, x: np.ndarray, evals: int, t0: float) -> FbffDesign:

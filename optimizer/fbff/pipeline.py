@@ -68,7 +68,7 @@ class FbffConfig:
     seed: int = 0
     distances_m: tuple[float, ...] = DEFAULT_DISTANCES_M
     max_accel_m_s2: float = 120.0
-    dwell_s: float = 0.025
+    dwell_s: float = 0.06
     e_b_m: float = 1e-6
     band_range_hz: tuple[float, float] = (5.0, 200.0)
     n_bands: int = 2
@@ -274,7 +274,9 @@ class FbffPipeline:
         assert self.pb is not None
         return {**b["sim"].report(self.pb), **b["moves"],
                 "f1_sequential_hz": round(b["seq"].f1_hz, 3),
-                "bands_hz": [list(x) for x in self.linear()["bands"]]}  # fmt: skip
+                "bands_hz": [list(x) for x in self.linear()["bands"]],
+                "bound_points": [list(p) for p in self.cfg.bound_points],
+                "sensitivity": self.cfg.sensitivity}  # fmt: skip
 
     def reduction(self) -> list[float] | None:
         """RMS reduction of (b) vs (a) per move, percent."""

@@ -19,12 +19,14 @@ inside the design and gated again by the runner before its validation. The resul
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from hal.messages import ControllerMsg
+from hal.messages import ControllerMsg, ExperimentResult
 from optimizer.families.base import ControllerError, ControllerFamily
 from optimizer.families.cglp import CglpFamily
 from optimizer.fbff.bound import DEFAULT_BOUND_POINTS, Bound
@@ -53,8 +55,10 @@ class FbffSpec(ControllerSpecBase):
     ``sensitivity``: ``|S_fb|`` of the reset loop from the pseudo-sensitivity with HOSIDFs
     (``"hosidf"``) or the SIDF (``"sidf"``, the seed), bounded by ``s_fb_max_db``; the move set
     ``distances_m`` (each forward and back), ``max_accel_m_s2``, ``dwell_s``; the design
-    budget ``maxiter`` x ``popsize`` (differential evolution, per design). The box is the
-    method's, so ``lower``/``upper`` are refused."""
+    budget ``maxiter`` x ``popsize`` (differential evolution, per design);
+    ``refine_experiments`` > 0: the reset design's feedforward is then refined on the axis
+    with that many 12-move experiments (:mod:`optimizer.fbff.refine`) and the refined one is
+    the tuned controller. The box is the method's, so ``lower``/``upper`` are refused."""
 
     family: Literal["fbff"] = "fbff"
     bound_points: list[tuple[float, float]] = Field(
@@ -67,9 +71,10 @@ class FbffSpec(ControllerSpecBase):
         default_factory=lambda: list(DEFAULT_DISTANCES_M), min_length=1, max_length=20
     )
     max_accel_m_s2: float = Field(default=120.0, gt=0.0, le=1000.0, allow_inf_nan=False)
-    dwell_s: float = Field(default=0.025, gt=0.0, le=2.0, allow_inf_nan=False)
+    dwell_s: float = Field(default=0.06, gt=0.0, le=2.0, allow_inf_nan=False)
     maxiter: int = Field(default=30, ge=1, le=500)
     popsize: int = Field(default=6, ge=4, le=50)
+    refine_experiments: int = Field(default=0, ge=0, le=2000)
 
     @property
     def n_parameters(self) -> int:
@@ -104,6 +109,7 @@ class FbffSpec(ControllerSpecBase):
             s_max_db=self.s_fb_max_db, maxiter=self.maxiter, popsize=self.popsize, seed=seed,
             distances_m=tuple(self.distances_m), max_accel_m_s2=self.max_accel_m_s2,
             dwell_s=self.dwell_s, e_b_m=e_b_m, limits=limits,
+            refine_experiments=self.refine_experiments,
         )  # fmt: skip
 
 
@@ -182,8 +188,14 @@ class _Stage(TuningMethod):
             }  # fmt: skip
         assert problem is not None
         d = stage["sim"]
+        experiments = 1
+        refined = pipe.refine() if self.which == RESET else None
+        if refined is not None and summary is not None and pipe.r is not None:
+            d = pipe.r["design"]
+            experiments += int(refined["experiments"])
+            summary["refined"] = refined
         theta = np.r_[d.theta, d.x_ff]
-        return Design(self.name, FbffDesignFamily(problem), theta, experiments=1,
+        return Design(self.name, FbffDesignFamily(problem), theta, experiments=experiments,
                       gate=fbff_gate(), report={"moves12": report}, summary=summary,
                       ff=np.asarray(d.gains, float))  # fmt: skip
 
@@ -228,6 +240,42 @@ class FbffTuning(FamilyTuning):
             tuner=_Stage(self, RESET),
             baselines={"linear": (_Stage(self, LINEAR),)},
         )
+
+    @classmethod
+    def write_plots(
+        cls, result: dict[str, Any], plant: Frd, experiments: Mapping[str, ExperimentResult],
+        out_dir: Path,
+    ) -> list[Path]:  # fmt: skip
+        """Seed Figs. 3-7 of a finished fbff job, rebuilt from the logged FRF and 12-move
+        traces and the designs' parameters in the result."""
+        from optimizer.fbff.design import design_at
+        from optimizer.fbff.figures import write_figures
+
+        tuner = result.get("tuner") or {}
+        lin = tuner.get(LINEAR)
+        job = result.get("job_id", "")
+        res_a = experiments.get(f"{job}-moves12-linear")
+        res_b = experiments.get(f"{job}-moves12-reset")
+        if not lin or res_a is None or res_b is None:
+            return []
+        fs, mass = float(result["fs_hz"]), float(result["mass_kg"])
+        fits = fit_both(plant, fs, mass)
+        bound = Bound(tuple(tuple(p) for p in tuner["bound_points"]))
+        model = tuner.get("sensitivity", "hosidf")
+        pa = FbffProblem(CglpFamily(fs, fits.rigid.a3, reset=False),
+                         FfSpace(fits.rigid, False, fs), plant, bound, model)  # fmt: skip
+        bands = tuple(tuple(b) for b in tuner.get("bands_hz", []))
+        pb = FbffProblem(CglpFamily(fs, fits.rigid.a3, reset=True, shape_boxes_hz=bands),
+                         FfSpace(fits.filtered, True, fs), plant, bound, model)  # fmt: skip
+
+        def at(problem: FbffProblem, rep: dict[str, Any], name: str) -> Any:
+            x = [*rep["theta"].values(), *rep["feedforward"].values()]
+            return design_at(problem, name, np.array(x, float))
+
+        da, db = at(pa, lin, LINEAR), at(pb, tuner, RESET)
+        objects = {"fits": fits, "problems": (pa, pb), "designs": (da, da, db, db),
+                   "results": (res_a, res_b)}  # fmt: skip
+        return write_figures(out_dir, plant, fs, objects)
 
     @classmethod
     def demo_line(cls, result: dict[str, Any]) -> dict[str, Any] | None:

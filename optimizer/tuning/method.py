@@ -30,14 +30,15 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from hal.messages import TrajectoryMsg
+from hal.messages import ExperimentResult, TrajectoryMsg
 from optimizer.experiment_client import ExperimentClient
 from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker, lti_checker
@@ -234,3 +235,13 @@ class FamilyTuning(ABC):
         """The family's own ``settle demo --json`` line from a job's result (``"log"`` is
         added by the demo); None: the demo's generic line (settling times, reductions)."""
         return None
+
+    @classmethod
+    def write_plots(
+        cls, result: dict[str, Any], plant: Frd, experiments: Mapping[str, ExperimentResult],
+        out_dir: Path,
+    ) -> list[Path]:  # fmt: skip
+        """The family's own PNG figures of a finished job (besides the generic ones of
+        ``services.plots``) into ``out_dir``, from its result, the logged plant FRF and the
+        logged experiment results by id; their paths (default: none)."""
+        return []

@@ -102,6 +102,8 @@ def _main(args: argparse.Namespace) -> int:
 
         for p in write_plots(log, result, modulus_margin_db=spec.feasibility.modulus_margin_db):
             print(f"plot: {p}", file=out)
+        for p in _family_plots(spec.controller.family, log, result):
+            print(f"plot: {p}", file=out)
     own = registry.tuning_class(spec.controller.family).demo_line(result)
     if args.json and own is not None:
         print(json.dumps({**own, "log": str(log)}))
@@ -120,3 +122,18 @@ def _main(args: argparse.Namespace) -> int:
         }
         print(json.dumps(line))
     return 0
+
+
+def _family_plots(family: str, log: Path, result: dict) -> list[Path]:
+    """The family's own figures (:meth:`FamilyTuning.write_plots`) from the job's log."""
+    from optimizer.frf_data import Frd
+    from optimizer.tuning import registry
+    from services.mcap_log import read_log
+
+    contents = read_log(log)
+    if contents.frf is None:
+        return []
+    frf = contents.frf.result
+    plant = Frd(frf.frequencies_hz, frf.response)
+    experiments = {x.request.experiment_id: x.result for x in contents.experiments}
+    return registry.tuning_class(family).write_plots(result, plant, experiments, log.parent)
