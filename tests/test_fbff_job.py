@@ -62,6 +62,22 @@ def test_bad_fbff_specs_name_the_field() -> None:
             parse_spec({**SPEC, "controller": {"family": "fbff", **ctrl}})
 
 
+def test_rest_refuses_a_bad_fbff_section_with_its_path(tmp_path) -> None:
+    from fastapi.testclient import TestClient
+
+    from services.api.app import create_app
+    from services.api.settings import ApiSettings
+
+    app = create_app(ApiSettings(runs_dir=tmp_path, token=None))
+    with TestClient(app, base_url="http://127.0.0.1") as c:
+        body = {"axis": {"machine": "wb-ref"},
+                "controller": {"family": "fbff", "distances_m": [1.0]}}  # fmt: skip
+        r = c.post("/jobs", json=body)
+    assert r.status_code == 422
+    err = r.json()["detail"][0]
+    assert err["loc"] == ["body", "controller", "distances_m"] and "(0, 0.04] m" in err["msg"]
+
+
 def test_fbff_job_runs_logs_and_resumes(tmp_path) -> None:
     with EmbeddedAxis("wb-001") as node:
         mgr = JobManager(tmp_path / "runs", HalConnector(endpoint=node.endpoint))
