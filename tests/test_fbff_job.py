@@ -119,10 +119,12 @@ def test_fbff_job_runs_logs_and_resumes(tmp_path) -> None:
         assert len(rep["rms_nm"]) == 4 and rep["f1_hz"] > 0
         np.testing.assert_allclose(x.request.controller.ff_gains, rep["ff_gains"])
     assert np.any(by_id[f"{job_id}-moves12-reset"].request.controller.c_ff[0, 4:] != 0)
-    # the reset design's feedback is certified on the logged FRF (recomputed here)
+    # the reset design's feedback is certified on both logged FRFs (recomputed here)
     plant = Frd(log.frf.result.frequencies_hz, log.frf.result.response)
+    second = Frd(log.second_frf.result.frequencies_hz, log.second_frf.result.response)
     th = np.array(list(tuner["theta"].values()))
     fam = CglpFamily(result["fs_hz"], tuner["fits"]["rigid"]["a3"], reset=True,
                      shape_boxes_hz=tuple(map(tuple, tuner["bands_hz"])))  # fmt: skip
     assert certify_cglp(fam, th[None, :], plant).certified[0]
+    assert certify_cglp(fam, th[None, :], second).certified[0]
     assert result["controllers"]["reset-filtered"]["status"] == "ok"  # the runner's validation

@@ -117,7 +117,9 @@ class FfSpace:
 @dataclass
 class FbffProblem:
     """Everything a candidate is judged on; see the module docstring. ``f1_fixed_hz`` None:
-    maximise ``f1``. ``sensitivity``: ``"hosidf"`` (pseudo-sensitivity) or ``"sidf"``."""
+    maximise ``f1``. ``sensitivity``: ``"hosidf"`` (pseudo-sensitivity) or ``"sidf"``.
+    ``also_certify_on``: further FRFs of the axis (e.g. the job's second identification) on
+    which the certificate must hold too."""
 
     family: CglpFamily
     ff: FfSpace
@@ -126,6 +128,7 @@ class FbffProblem:
     sensitivity: str = "hosidf"
     s_max_db: float = 6.0
     f1_fixed_hz: float | None = None
+    also_certify_on: tuple[Frd, ...] = ()
     loop: CglpLoop = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -172,6 +175,8 @@ class FbffProblem:
         n = fb.shape[0]
         if certify:
             stable = certify_cglp(self.family, fb, self.plant).certified
+            for other in self.also_certify_on:
+                stable &= certify_cglp(self.family, fb, other).certified
         else:
             stable = np.ones(n, bool)
         stable &= valid

@@ -131,9 +131,10 @@ def _first(sos: np.ndarray | None) -> np.ndarray | None:
 
 
 def _problem(family: CglpFamily, fit: FfFit, filtered: bool, plant: Frd, fs: float,
-             cfg: FbffConfig) -> FbffProblem:  # fmt: skip
+             cfg: FbffConfig, second: Frd | None = None) -> FbffProblem:  # fmt: skip
     return FbffProblem(family, FfSpace(fit, filtered, fs), plant, Bound(cfg.bound_points),
-                       cfg.sensitivity, cfg.s_max_db, cfg.f1_fixed_hz)  # fmt: skip
+                       cfg.sensitivity, cfg.s_max_db, cfg.f1_fixed_hz,
+                       () if second is None else (second,))  # fmt: skip
 
 
 def _pair(problem: FbffProblem, cfg: FbffConfig, name: str) -> tuple[FbffDesign, FbffDesign]:
@@ -160,19 +161,22 @@ def _moves_report(res: ExperimentResult, fs: float, e_b: float) -> dict[str, Any
 class FbffPipeline:
     """Steps 1-5 of the module docstring, run lazily: :meth:`linear` (steps 1-3) and
     :meth:`reset` (steps 4-5, after :meth:`linear`); :meth:`report` the JSON-ready account.
+    ``second``: the axis identified at another amplitude; the certificate must hold on it too.
     Experiment ids are ``<job>-moves12-linear`` and ``<job>-moves12-reset``."""
 
     def __init__(self, client: ExperimentClient, plant: Frd, fs: float, mass_kg: float,
                  cfg: FbffConfig, job: str,
-                 progress: Callable[[str], None] = lambda _msg: None) -> None:  # fmt: skip
+                 progress: Callable[[str], None] = lambda _msg: None,
+                 second: Frd | None = None) -> None:  # fmt: skip
         self.client, self.plant, self.fs, self.cfg, self.job = client, plant, fs, cfg, job
+        self.second = second
         self.progress = progress
         self.traj: TrajectoryMsg = twelve_moves(
             cfg.distances_m, cfg.max_accel_m_s2, cfg.dwell_s, fs=fs
         )
         self.fits = fit_both(plant, fs, mass_kg)
         self.pa = _problem(CglpFamily(fs, self.fits.rigid.a3, reset=False), self.fits.rigid,
-                           False, plant, fs, cfg)  # fmt: skip
+                           False, plant, fs, cfg, second)  # fmt: skip
         self.pb: FbffProblem | None = None
         self.a: dict[str, Any] | None = None
         self.b: dict[str, Any] | None = None
@@ -214,7 +218,9 @@ class FbffPipeline:
                 f"designing reset feedback + filtered feedforward (bands {a['bands']} Hz)"
             )
             fam = CglpFamily(self.fs, self.fits.rigid.a3, reset=True, shape_boxes_hz=a["bands"])
-            self.pb = _problem(fam, self.fits.filtered, True, self.plant, self.fs, self.cfg)
+            self.pb = _problem(
+                fam, self.fits.filtered, True, self.plant, self.fs, self.cfg, self.second
+            )
             seq, sim = _pair(self.pb, self.cfg, RESET)
             if not sim.feasible:
                 raise ValueError(

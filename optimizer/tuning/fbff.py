@@ -149,13 +149,21 @@ class FbffDesignFamily(ControllerFamily):
         return msg.model_copy(update=update)
 
 
-def fbff_gate() -> Checker:
-    """The reset certificate on a design's feedback part."""
+def fbff_gate(second: Frd | None = None) -> Checker:
+    """The reset certificate on a design's feedback part, on the plant and (when given) on
+    the axis's second identification."""
     inner = cglp_checker()
 
     def check(plant: Frd, family: FbffDesignFamily, thetas: np.ndarray) -> Verdicts:
         fb, _ = family.problem.split(thetas)
-        return inner(plant, family.feedback, fb)
+        v = inner(plant, family.feedback, fb)
+        if second is None:
+            return v
+        w = inner(second, family.feedback, fb)
+        reasons = [a + [f"second FRF: {r}" for r in b]
+                   for a, b in zip(v.reasons, w.reasons, strict=True)]  # fmt: skip
+        status = None if v.status is None else np.where(w.feasible, v.status, w.status)
+        return Verdicts(v.feasible & w.feasible, reasons, status)
 
     return check
 
@@ -196,7 +204,7 @@ class _Stage(TuningMethod):
             summary["refined"] = refined
         theta = np.r_[d.theta, d.x_ff]
         return Design(self.name, FbffDesignFamily(problem), theta, experiments=experiments,
-                      gate=fbff_gate(), report={"moves12": report}, summary=summary,
+                      gate=fbff_gate(ctx.second), report={"moves12": report}, summary=summary,
                       ff=np.asarray(d.gains, float))  # fmt: skip
 
 
@@ -219,7 +227,8 @@ class FbffTuning(FamilyTuning):
             assert isinstance(spec, FbffSpec)
             cfg = spec.config(ctx.seed, lab.config.e_b_m, lab.config.limits)
             job = lab.config.job_id.removesuffix("-esc")
-            self._pipe = FbffPipeline(lab.client, ctx.plant, ctx.fs, ctx.mass_kg, cfg, job)
+            self._pipe = FbffPipeline(lab.client, ctx.plant, ctx.fs, ctx.mass_kg, cfg, job,
+                                      second=ctx.second)  # fmt: skip
         return self._pipe
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
@@ -236,7 +245,7 @@ class FbffTuning(FamilyTuning):
         )  # fmt: skip
         return TuningSetup(
             search=search,
-            certificate=fbff_gate(),
+            certificate=fbff_gate(ctx.second),
             tuner=_Stage(self, RESET),
             baselines={"linear": (_Stage(self, LINEAR),)},
         )
