@@ -264,12 +264,15 @@ def _search(
 
     init: Any = "latinhypercube"
     if x0 is not None:
+        starts = np.atleast_2d(np.asarray(x0, float))
+        units = unit_box.to_unit(np.clip(starts, lower, upper), lower, upper, log)
+        best = units[int(np.argmin(cost_of(starts)))] if len(starts) > 1 else units[0]
         rng = np.random.default_rng(seed)
         pop = rng.random((popsize * d, d))
-        pop[0] = unit_box.to_unit(x0[None, :], lower, upper, log)[0]
-        # half the population near the start point: the sequential design is a good basin
-        near = pop[0] + 0.05 * rng.standard_normal((popsize * d // 2, d))
-        pop[1 : 1 + near.shape[0]] = np.clip(near, 0.0, 1.0)
+        pop[: len(units)] = units
+        # half the population near the best start point: a good basin to begin with
+        near = best + 0.05 * rng.standard_normal((popsize * d // 2, d))
+        pop[len(units) : len(units) + near.shape[0]] = np.clip(near, 0.0, 1.0)
         init = np.clip(pop, 0.0, 1.0)
     res = differential_evolution(
         f, [(0.0, 1.0)] * d, maxiter=maxiter, popsize=popsize, init=init, seed=seed,
@@ -283,16 +286,18 @@ def design_simultaneous(
     problem: FbffProblem, x0: np.ndarray | None = None, maxiter: int = 40, popsize: int = 8,
     seed: int = 0, name: str = "simultaneous",
 ) -> FbffDesign:  # fmt: skip
-    """Feedback and feedforward together (module docstring); ``x0`` a start point (full
-    parameters, e.g. the sequential design's)."""
+    """Feedback and feedforward together (module docstring); ``x0`` start points ``(k, d)``
+    or one ``(d,)`` (full parameters, e.g. the sequential design's); the best feasible start
+    is returned if the search finds nothing better."""
     t0 = time.perf_counter()
     x, n = _search(lambda x: problem.evaluate(x)["cost"], problem.lower, problem.upper,
                    problem.log_scale, x0, maxiter, popsize, seed)  # fmt: skip
     best = _design_of(problem, name, x, n, t0)
-    if x0 is not None:
-        start = _design_of(problem, name, np.asarray(x0, float), n, t0)
+    for x_start in [] if x0 is None else np.atleast_2d(np.asarray(x0, float)):
+        lo, hi = problem.lower, problem.upper
+        start = _design_of(problem, name, np.clip(x_start, lo, hi), n, t0)
         if start.feasible and (not best.feasible or _better(problem, start, best)):
-            return start
+            best = start
     return best
 
 

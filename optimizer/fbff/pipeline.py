@@ -137,11 +137,35 @@ def _problem(family: CglpFamily, fit: FfFit, filtered: bool, plant: Frd, fs: flo
                        () if second is None else (second,))  # fmt: skip
 
 
-def _pair(problem: FbffProblem, cfg: FbffConfig, name: str) -> tuple[FbffDesign, FbffDesign]:
+def _pair(
+    problem: FbffProblem, cfg: FbffConfig, name: str, extra_start: np.ndarray | None = None
+) -> tuple[FbffDesign, FbffDesign]:
+    """The sequential design, then the simultaneous one started from it (and from
+    ``extra_start``, full parameters, when given)."""
     seq = design_sequential(problem, cfg.maxiter, cfg.popsize, cfg.seed, f"{name} sequential")
-    x0 = np.r_[seq.theta, seq.x_ff] if seq.feasible else None
+    starts = [np.r_[seq.theta, seq.x_ff]] if seq.feasible else []
+    if extra_start is not None:
+        starts.append(np.clip(extra_start, problem.lower, problem.upper))
+    x0 = np.array(starts) if starts else None
     sim = design_simultaneous(problem, x0, cfg.maxiter, cfg.popsize, cfg.seed, name)
     return seq, sim
+
+
+def _reset_start(pb: FbffProblem, a: FbffDesign, filtered: FfFit) -> np.ndarray:
+    """(b)'s parameters that start from the linear design (a): its linear part, a nearly
+    linear CgLp (gamma at its upper bound, corner at crossover, band 5), neutral shaping
+    filters (gain 1 at each band's centre), (a)'s rigid body with the filter fit's filter."""
+    fam = pb.family
+    fb = list(a.theta)
+    if fam.reset:
+        fb += [fam.upper[fam.i_gamma], 1.0, 5.0]
+    j = len(fb)
+    for _ in range(fam.n_shape):
+        lo, hi = fam.lower[j], fam.upper[j]
+        fb += [float(np.sqrt(lo * hi)), 1.0, 0.3]
+        j += 3
+    ff = [*a.x_ff[:3], *filtered.filter_params]
+    return np.array(fb + ff, float)
 
 
 def _moves_report(res: ExperimentResult, fs: float, e_b: float) -> dict[str, Any]:
@@ -221,7 +245,8 @@ class FbffPipeline:
             self.pb = _problem(
                 fam, self.fits.filtered, True, self.plant, self.fs, self.cfg, self.second
             )
-            seq, sim = _pair(self.pb, self.cfg, RESET)
+            start = _reset_start(self.pb, a["sim"], self.fits.filtered)
+            seq, sim = _pair(self.pb, self.cfg, RESET, start)
             if not sim.feasible:
                 raise ValueError(
                     "bound_points: no reset design meets the bound and the |S_fb| limit"
