@@ -7,5 +7,8 @@
   ``f1`` a design meets;
 * :mod:`~optimizer.fbff.design` — f1 maximised (or fixed) over feedback and feedforward
   together, and the sequential design it is compared with;
-* :mod:`~optimizer.fbff.moves` — the 12-move task and its RMS error per move.
+* :mod:`~optimizer.fbff.moves` — the 12-move task and its RMS error per move;
+* :mod:`~optimizer.fbff.pipeline` — the comparison of seed §4 as one pipeline (study and jobs);
+* :mod:`~optimizer.fbff.refine` — machine-in-the-loop refinement of the feedforward;
+* :mod:`~optimizer.fbff.figures` — seed Figs. 3-7 as PNGs.
 """
