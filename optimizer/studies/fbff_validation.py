@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -57,7 +58,11 @@ def run_machine(machine: str, cfg: FbffConfig, plots: Path | None = None) -> dic
             raise RuntimeError(f"FRF {res.status}: {res.reason}")
         plant = Frd(res.frequencies_hz, res.response, res.variance)
         mass = estimate_mass(plant, (40.0, 200.0))
-        pipe = FbffPipeline(client, plant, fs, mass, cfg, f"study-{machine}")
+
+        def say(msg: str) -> None:
+            print(f"{machine}: {msg}", file=sys.stderr)
+
+        pipe = FbffPipeline(client, plant, fs, mass, cfg, f"study-{machine}", progress=say)
         out = pipe.report()
         objects = pipe.objects()
     finally:
