@@ -78,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _main(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
+    from optimizer.tuning import registry
     from services.cli import UserError
     from services.commands.run import format_table, run_job
     from services.jobs.connectors import HalConnector
@@ -111,8 +112,16 @@ def _main(args: argparse.Namespace) -> int:
             print(f"plot: {p}", file=out)
         for p in write_describing_plots(log, result):  # seed 002's figures, when designs have them
             print(f"plot: {p}", file=out)
+        for p in _family_plots(spec.controller.family, log, result):
+            print(f"plot: {p}", file=out)
     if args.json:
-        print(json.dumps(_json_line(result, time.perf_counter() - t0, log)))
+        own = registry.tuning_class(spec.controller.family).demo_line(result)
+        line = (
+            _json_line(result, time.perf_counter() - t0, log)
+            if own is None
+            else {**own, "log": str(log)}
+        )
+        print(json.dumps(line))
     return 0
 
 
@@ -149,3 +158,18 @@ def _frf_design_time(result: dict) -> dict:
     GFA runs of seed 002), summed; nothing when none does."""
     times = [c["gfa_wall_s"] for c in result["controllers"].values() if "gfa_wall_s" in c]
     return {"gfa_wall_s": round(sum(times), 2)} if times else {}
+
+
+def _family_plots(family: str, log: Path, result: dict) -> list[Path]:
+    """The family's own figures (:meth:`FamilyTuning.write_plots`) from the job's log."""
+    from optimizer.frf_data import Frd
+    from optimizer.tuning import registry
+    from services.mcap_log import read_log
+
+    contents = read_log(log)
+    if contents.frf is None:
+        return []
+    frf = contents.frf.result
+    plant = Frd(frf.frequencies_hz, frf.response)
+    experiments = {x.request.experiment_id: x.result for x in contents.experiments}
+    return registry.tuning_class(family).write_plots(result, plant, experiments, log.parent)
