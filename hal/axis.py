@@ -14,6 +14,8 @@ When each hook is called:
 - ``_on_deactivate``: when the node stops serving (put the axis at rest, amplifier off).
 - ``_on_error``: after an experiment raised or a trip left the axis in an unknown state; must bring
   the axis to its safe state (identification controller, zero force) and return True if it did.
+  A backend whose device is unreachable returns False (or raises): the axis stays ERROR, the
+  guard answers :class:`AxisOffline` and the node retries ``recover`` with a backoff.
 - ``_on_shutdown``: at process exit.
 
 ``run_experiment`` / ``measure_frf`` are only called in ACTIVE, one at a time (the node's worker
@@ -40,6 +42,12 @@ class LifecycleState(enum.StrEnum):
 
 class LifecycleError(RuntimeError):
     """A transition or call that the current state does not allow."""
+
+
+class AxisOffline(RuntimeError):
+    """The backend cannot reach its device (a dead or unreachable drive): the request did not
+    run to its end and the axis could not be brought to its safe state. Not an experiment's
+    result: the node withdraws the axis until it reconnects, and the request is asked again."""
 
 
 class Axis(ABC):

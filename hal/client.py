@@ -243,6 +243,9 @@ class HalClient:
             raise HalError(f"{key}: error reply {text!r}") from None
         if err.code == "bad_request":
             raise ExperimentRejected(err.field, err.reason)
+        if err.code == "offline":
+            # the request did not run to its end: ask again once the axis is back
+            raise AxisLost(f"{key}: axis offline: {err.reason}")
         raise HalError(f"{key}: {err.code} ({err.field}): {err.reason}")
 
     # ---------------------------------------------------------------- calls

@@ -14,7 +14,7 @@ import time
 from typing import Literal
 
 from hal import safety
-from hal.axis import Axis, LifecycleState
+from hal.axis import Axis, AxisOffline, LifecycleState
 from hal.messages import ExperimentRequest, ExperimentResult, FrfRequest, FrfResult
 from hal.safety import Rejected
 
@@ -108,6 +108,11 @@ class AxisGuard:
                 result = self.axis.measure_frf(req)
         except Exception as exc:
             self.axis.error(f"{type(exc).__name__}: {exc}")
+            self._watchdog.disarm()
+            self._ensure_active()
+            if self.axis.state is not LifecycleState.ACTIVE:
+                # the device is gone, not the experiment wrong: no result; asked again later
+                raise AxisOffline(f"{type(exc).__name__}: {exc}") from None
             result = result_type(
                 experiment_id=req.experiment_id, status="error",
                 reason=f"backend raised {type(exc).__name__}: {exc}",

@@ -350,10 +350,12 @@ class AbortReply(_Model):
 
 
 class ErrorReply(_Model):
-    """Sent with ``reply_err`` for a request the node could not even parse."""
+    """Sent with ``reply_err`` for a request the node could not even parse, or could not run
+    (``busy``: another lease holder or a full queue; ``offline``: the axis's device is
+    unreachable and the node withdrew the axis until it reconnects)."""
 
     schema_version: int = SCHEMA_VERSION
-    code: Literal["bad_request", "busy", "internal"]
+    code: Literal["bad_request", "busy", "internal", "offline"]
     field: str
     reason: str
     experiment_id: str | None = None

@@ -19,6 +19,12 @@ liveliness token ``alive`` under ``settle/v1/axis/<machine>/<axis>/``.
   while it is held, experiment and FRF requests must name the holder (``?lease=<owner>``).
 - After a trip or a backend exception the axis goes to ERROR, is recovered to its safe state and
   re-activated; the node keeps serving.
+- An axis whose device is unreachable (:class:`~hal.axis.AxisOffline`: the backend failed and
+  could not be brought to its safe state, e.g. a dead ADS target) is withdrawn: the request in
+  flight is answered ``offline`` (not a result, not cached: the client asks again), the
+  liveliness token goes (clients and jobs wait for the axis as for a lost node), and the worker
+  retries ``recover`` + ``activate`` with a bounded, logged backoff
+  (:data:`RECONNECT_BACKOFF_S`); once the axis is ACTIVE again the token comes back.
 - Zenoh shared memory is off: our frames are ~1-25 KB, where it saves well under a millisecond,
   while its /dev/shm segments outlive a SIGKILLed node and eat Docker's 64 MB /dev/shm; the
   benchmark shows no gain at this size (details in :mod:`hal.zenoh_config`; ``--shm`` enables it).
@@ -38,7 +44,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from hal import keys
-from hal.axis import Axis, LifecycleState
+from hal.axis import Axis, AxisOffline, LifecycleState
 from hal.guard import AxisGuard, Kind
 from hal.lease import LeaseRequest, LeaseTable, busy_message
 from hal.messages import (
@@ -57,6 +63,8 @@ from hal.messages import (
 from hal.zenoh_config import DEFAULT_LEASE_MS, session_config
 
 _STOP = object()
+# first wait, growth factor and cap (s) between reconnect attempts of an offline axis
+RECONNECT_BACKOFF_S = (0.2, 1.5, 3.0)
 
 
 @dataclass
@@ -93,6 +101,9 @@ class AxisNode:
         self._entities: list = []
         self._aborted: set[str] = set()
         self.leases = LeaseTable()
+        self._token = None
+        self._stopping = threading.Event()
+        self.offline_reason = ""
         self._worker = threading.Thread(target=self._work, name="hal-node-worker", daemon=True)
 
     def key(self, leaf: keys.Leaf) -> str:
@@ -117,10 +128,12 @@ class AxisNode:
             s.declare_queryable(self.key("lease"), self._on_lease),
         ]
         # the token goes last: a client that sees it can query every key at once
-        self._entities.append(s.liveliness().declare_token(self.key("alive")))
+        self._token = s.liveliness().declare_token(self.key("alive"))
 
     def stop(self) -> None:
         """Withdraw the token first (clients see the axis go), stop the worker, park the axis."""
+        self._stopping.set()
+        self._withdraw_token()
         for ent in reversed(self._entities):
             try:
                 ent.undeclare()
@@ -133,6 +146,43 @@ class AxisNode:
             self._queue.put(_STOP)
             self._worker.join(timeout=5.0)
         self.axis.shutdown()
+
+    def _withdraw_token(self) -> None:
+        token, self._token = self._token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except zenoh.ZError:
+                pass
+
+    def _reconnect(self) -> None:
+        """The axis is offline: withdraw it, then retry ``recover`` + ``activate`` with a
+        growing wait (:data:`RECONNECT_BACKOFF_S`), logging each failure, until it is ACTIVE
+        again (token back) or the node stops."""
+        self._withdraw_token()
+        first, factor, cap = RECONNECT_BACKOFF_S
+        delay, attempt = first, 0
+        name = f"{self.machine}/{self.axis_name}"
+        print(f"hal.node: axis {name} offline: {self.offline_reason}", file=sys.stderr, flush=True)
+        while not self._stopping.wait(delay):
+            attempt += 1
+            if self.axis.state is LifecycleState.ERROR:
+                self.axis.recover()
+            if self.axis.state is LifecycleState.INACTIVE:
+                try:
+                    self.axis.activate()
+                except Exception as exc:
+                    self.axis.error(f"activate: {exc}")
+            if self.axis.state is LifecycleState.ACTIVE:
+                print(f"hal.node: axis {name} back after {attempt} reconnect attempt(s)",
+                      file=sys.stderr, flush=True)  # fmt: skip
+                self.offline_reason = ""
+                self._token = self.session.liveliness().declare_token(self.key("alive"))
+                return
+            delay = min(delay * factor, cap)
+            print(f"hal.node: axis {name} reconnect attempt {attempt} failed "
+                  f"({self.axis.last_error}); next in {delay:g} s", file=sys.stderr,
+                  flush=True)  # fmt: skip
 
     # ---------------------------------------------------------------- callbacks (zenoh threads)
     def _on_info(self, query: zenoh.Query) -> None:
@@ -224,9 +274,13 @@ class AxisNode:
                 return
             with self._lock:
                 self._running = job
+            code = "internal"
             try:
                 result = self.execute(job.kind, job.req)
                 frame = encode(result)
+            except AxisOffline as exc:
+                frame, code, reason = None, "offline", str(exc)
+                self.offline_reason = reason
             except Exception as exc:  # execute() already maps faults; this is the last resort
                 frame = None
                 reason = f"{type(exc).__name__}: {exc}"
@@ -241,11 +295,18 @@ class AxisNode:
                     while len(self._cache) > self.cache_size:
                         self._cache.popitem(last=False)
                 waiters, job.waiters = job.waiters, []
+            if code == "offline" or self.axis.state is not LifecycleState.ACTIVE:
+                # the token goes before the answer: a client never sees an answer from an axis
+                # still announced as up, and waits for it to come back
+                self.offline_reason = self.offline_reason or self.axis.last_error
+                self._withdraw_token()
             for q in waiters:
                 if frame is not None:
                     _reply(q, self.key(job.kind), frame)
                 else:
-                    _reply_error(q, "internal", "node", reason, job.req.experiment_id)
+                    _reply_error(q, code, "node", reason, job.req.experiment_id)
+            if self._token is None and not self._stopping.is_set():
+                self._reconnect()
 
     def execute(
         self, kind: Kind, req: ExperimentRequest | FrfRequest

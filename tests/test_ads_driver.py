@@ -18,7 +18,8 @@ import pyads
 import pytest
 
 from hal.backends import ads_contract as ct
-from hal.backends.ads import AdsDriver, AdsTarget
+from hal.backends.ads import FALLBACK_POLL_S, AdsDriver, AdsTarget
+from hal.backends.driver import DriverAxis
 from hal.backends.sim import SimAxis
 from hal.client import ExperimentRejected, HalClient, HalError
 from hal.messages import FrfRequest
@@ -138,7 +139,9 @@ def test_driver_refuses_a_target_of_another_contract_version(rig):
     old = ct.VERSION
     try:
         ct.VERSION = old + 1
-        with pytest.raises(RuntimeError, match=r"nContractVersion.*contract 1, this driver 2"):
+        with pytest.raises(
+            RuntimeError, match=rf"nContractVersion.*contract {old}, this driver {old + 1}"
+        ):
             AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1")).connect()
     finally:
         ct.VERSION = old
@@ -185,21 +188,70 @@ def _run_in_thread(client: HalClient, req) -> dict:
     return out
 
 
-# the kill goes last: it restarts the shared target
-@pytest.mark.parametrize("fault", ["drop", "stall", "kill"])
+def test_the_driver_waits_on_status_notifications_not_polls(rig, local):
+    """The emulated target pushes stStatus as ADS device notifications: a 1 s run at real
+    time ends on a notification, with the fallback status reads (one per 0.1 s without a
+    notification) the only polls, and equals the sim."""
+    target, _ = rig
+    drv = AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1"))
+    axis = DriverAxis(drv, MACHINE)
+    axis.configure()
+    axis.activate()
+    reads = []
+    status = drv.status
+    drv.status = lambda: reads.append(1) or status()
+    try:
+        before = drv.notifications
+        req = _ref(local, "note-1", repetitions=19, seed=4)  # 19 x 52 ms at real time
+        t0 = time.monotonic()
+        res = axis.run_experiment(req)
+        took = time.monotonic() - t0
+    finally:
+        axis.shutdown()  # closes the driver's connection: its route is this process's too
+    assert res.status == "ok"
+    np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
+    assert drv.notifications - before >= 2  # RUNNING, DONE
+    # polling at 0.5 ms (no notifications) would read ~2000 times in that second
+    assert len(reads) <= took / FALLBACK_POLL_S + 1, (len(reads), took)
+
+
+def test_a_target_without_notifications_is_polled(rig, local):
+    """A target that refuses AddDeviceNotification: the driver polls stStatus (fallback)."""
+    target, _ = rig
+    drv = AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1"))
+    refuse = pyads.Connection.add_device_notification
+
+    def refused(*_a, **_k):
+        raise pyads.ADSError(err_code=0x701)
+
+    pyads.Connection.add_device_notification = refused
+    try:
+        axis = DriverAxis(drv, MACHINE)
+        axis.configure()
+        axis.activate()
+    finally:
+        pyads.Connection.add_device_notification = refuse
+    try:
+        assert drv._notes is None
+        req = _ref(local, "poll-1", seed=6)
+        res = axis.run_experiment(req)
+    finally:
+        axis.shutdown()
+    assert res.status == "ok" and drv.notifications == 0
+    np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
+
+
+@pytest.mark.parametrize("fault", ["drop", "stall"])
 def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, local, fault):
-    """A 1 s experiment at real time; the fault hits at START (drop, stall) or ~0.3 s in (kill).
-    The answer is an error naming the ADS symbol (never ok); the next experiment, once the
-    target answers again, runs and equals the sim."""
+    """A 1 s experiment at real time; the fault hits at START. The target is still there
+    (dropped connection; a stall shorter than the reconnect): the answer is an error naming
+    the ADS symbol (never ok); the next experiment runs and equals the sim."""
     target, node = rig
     if fault == "drop":
         set_faults(target, nDropAfterStart=1)
-    elif fault == "stall":
+    else:
         set_faults(target, nStallMs=2500)
     run = _run_in_thread(node.client, _ref(local, f"{fault}-1", repetitions=19))  # 19 x 52 ms
-    time.sleep(0.3)
-    if fault == "kill":
-        target.stop()
     t0 = time.monotonic()
     run["thread"].join(15)
     assert "result" not in run, run.get("result")
@@ -207,9 +259,7 @@ def test_transport_fault_mid_experiment_fails_it_then_the_axis_recovers(rig, loc
     assert err.result is not None and err.result.status == "error"
     assert "ADS GVL_Settle." in err.result.reason
     assert time.monotonic() - t0 < 5.0
-    if fault == "kill":
-        target.__init__(MACHINE, pace=1.0, port=target.port)
-    elif fault == "stall":
+    if fault == "stall":
         time.sleep(1.5)
     req = _ref(local, f"{fault}-2", seed=5)
     res = node.client.run_experiment(MACHINE, "x", req, timeout=20.0)
@@ -236,27 +286,76 @@ def frf_file(local, tmp_path_factory) -> str:
     return str(path)
 
 
-def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, frf_file, tmp_path):
-    """The same short job (FRF from a file, 4 tuning experiments + validation) against the ADS
-    node and against a sim node: the same result and the same logged traces."""
-    _, node = rig
-    frf = frf_file
+@pytest.fixture(scope="module")
+def sim_job(frf_file, tmp_path_factory):
+    """The short job (FRF from a file, 4 tuning experiments + validation) over a sim node:
+    its comparable result and logged experiments."""
     with EmbeddedAxis(MACHINE) as sim:
-        results, logs = [], []
-        for name, endpoint in (("sim", sim.endpoint), ("ads", node.endpoint)):
-            mgr = JobManager(tmp_path / name, HalConnector(endpoint=endpoint))
-            job_id = mgr.create(_job_spec(4, str(frf)))
+        mgr = JobManager(tmp_path_factory.mktemp("sim-job"), HalConnector(endpoint=sim.endpoint))
+        try:
+            job_id = mgr.create(_job_spec(4, frf_file))
             assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-            results.append(mgr.get(job_id)["result"])
-            logs.append(read_log(mgr.log_path(job_id)).experiments)
+            rec = mgr.get(job_id)
+            return _comparable(rec["result"]), read_log(mgr.log_path(job_id)), job_id
+        finally:
             mgr.close()
-    sim_res, ads_res = (_comparable(r) for r in results)
-    assert ads_res == sim_res
-    assert len(logs[0]) == len(logs[1]) >= 5
-    for a, b in zip(*logs, strict=True):
-        assert a.result.status == b.result.status == "ok"
-        np.testing.assert_array_equal(a.result.e, b.result.e)
-        np.testing.assert_array_equal(a.result.u, b.result.u)
+
+
+def _same_experiments(ads_log, ads_job: str, sim_job) -> None:
+    """The same experiments, once each, in the same order (ids without the job id), all
+    finished, with equal traces."""
+    a, b = ads_log.experiments, sim_job[1].experiments
+    ids = [x.request.experiment_id.removeprefix(ads_job) for x in a]
+    assert ids == [x.request.experiment_id.removeprefix(sim_job[2]) for x in b]
+    assert len(set(ids)) == len(ids)
+    assert len(a) >= 5
+    for x, y in zip(a, b, strict=True):
+        assert x.result.status == y.result.status == "ok"
+        np.testing.assert_array_equal(x.result.e, y.result.e)
+        np.testing.assert_array_equal(x.result.u, y.result.u)
+
+
+def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, frf_file, sim_job, tmp_path):
+    """The same short job against the ADS node and against a sim node: the same result and
+    the same logged traces."""
+    _, node = rig
+    mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+    try:
+        job_id = mgr.create(_job_spec(4, frf_file))
+        assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+        assert _comparable(mgr.get(job_id)["result"]) == sim_job[0]
+        _same_experiments(read_log(mgr.log_path(job_id)), job_id, sim_job)
+    finally:
+        mgr.close()
+
+
+def test_target_killed_and_restarted_mid_job_loses_and_repeats_nothing(
+    rig, frf_file, sim_job, tmp_path
+):
+    """The target is SIGKILLed after two logged experiments and restarted 1.5 s later on the
+    same port: the node withdraws the axis until its driver reconnects, the job waits for it
+    (``waiting_for_axis``, an ``axis_lost`` event),
+    runs the interrupted experiment again and ends ``done`` with the sim job's result; its
+    log holds every experiment once, all finished (none ``error``), equal to the sim's."""
+    target, node = rig
+    mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+    try:
+        job_id = mgr.create(_job_spec(4, frf_file))
+        until(lambda: mgr.get(job_id)["progress"]["executed"] >= 2, 60, "two experiments")
+        target.stop()
+        # the node withdraws the axis (liveliness token) and reconnects with a backoff
+        until(lambda: (MACHINE, "x") not in node.client.axes(), 10, "the axis withdrawn")
+        until(lambda: mgr.get(job_id)["state"] == "waiting_for_axis", 15, "the job to wait")
+        time.sleep(1.5)
+        target.__init__(MACHINE, pace=1.0, port=target.port)
+        assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+        rec = mgr.get(job_id)
+        assert _comparable(rec["result"]) == sim_job[0]
+        log = read_log(mgr.log_path(job_id))
+    finally:
+        mgr.close()
+    _same_experiments(log, job_id, sim_job)
+    assert any(e.kind == "axis_lost" for e in log.events), [e.kind for e in log.events]
 
 
 def test_a_stall_mid_job_is_logged_as_an_error_and_the_job_goes_on(rig, frf_file, tmp_path):

@@ -2,9 +2,14 @@
 
 The target implements :mod:`hal.backends.ads_contract`; :class:`AdsDriver` connects to it by AMS
 Net ID, AMS port and IP (``host[:tcp_port]``), looks every contract symbol up by name (type names
-checked), reads the identity and refuses a target of another contract version, then drives the
-handshake ``LOAD -> ARM -> START``, polls ``stStatus`` until DONE / TRIPPED, and reads the capture
-in chunks of at most :data:`~hal.backends.ads_contract.CHUNK_BYTES`.
+checked), reads the identity and refuses a target of another contract version, registers an ADS
+device notification on ``stStatus``, then runs each experiment as one ``RUN`` command (LOAD, ARM
+and START in one sum request with the controller and the setpoints), waits for the DONE /
+TRIPPED notification and reads the capture in chunks of at most
+:data:`~hal.backends.ads_contract.CHUNK_BYTES`: two round trips and one notification per
+experiment. Polling is the fallback: while it waits the driver reads ``stStatus`` itself after
+:data:`FALLBACK_POLL_S` without a notification (or all the time, at :data:`_POLL_S`, on a target
+that refused the notification), so a lost notification costs that delay, never the experiment.
 
 Errors:
 
@@ -37,8 +42,10 @@ from hal.safety import Rejected
 
 _SUMUP_READWRITE = 0xF082  # ADS sum command: n sub-requests (read and/or write) in one
 _ERR_SYMBOL_NOT_FOUND = 0x710
-_POLL_S = 0.0005  # status poll while waiting for an ack or the end of a run
+_POLL_S = 0.0005  # status poll while waiting for an ack or the end of a run (no notifications)
 _ACK_TIMEOUT_S = 2.0
+FALLBACK_POLL_S = 0.1  # with notifications: read stStatus ourselves after this long without one
+_TERMINAL = (ct.State.DONE, ct.State.TRIPPED)
 
 
 class AdsTransportError(RuntimeError):
@@ -110,6 +117,15 @@ class AdsDriver:
         self._running = False
         self._started = 0.0
         self._status: np.ndarray | None = None
+        self._pending: tuple[bytes, int, SafetyLimits | None, int] | None = None
+        self._run_seq = 0
+        # stStatus pushed by the target (ADS notification thread) and when it came
+        self._cond = threading.Condition()
+        self._pushed: np.ndarray | None = None
+        self._pushed_at = 0.0
+        self._polled_at = 0.0
+        self._notes: tuple[int, int] | None = None
+        self.notifications = 0  # received, for tests and the bench
         if target.local_net_id:
             pyads.open_port()
             pyads.set_local_address(target.local_net_id)
@@ -158,12 +174,45 @@ class AdsDriver:
                 max_duration_s=float(rec["fMaxDuration"]),
                 max_accel_m_s2=float(rec["fMaxAccel"]) or None,
             )  # fmt: skip
+            self._subscribe()
+
+    def _subscribe(self) -> None:
+        """An on-change notification of ``stStatus``; without one (a target that refuses it)
+        the driver polls."""
+        s = self._syms[ct.STATUS.path]
+        attr = pyads.NotificationAttrib(ct.STATUS.size, pyads.constants.ADSTRANS_SERVERONCHA)
+        with self._cond:
+            self._pushed = None
+        try:
+            self._notes = self._conn.add_device_notification(
+                (s.group, s.offset), attr, self._on_status
+            )
+        except pyads.ADSError:
+            self._notes = None
+
+    def _on_status(self, notification, _data) -> None:
+        """ADS notification thread: keep the pushed ``stStatus``, wake the waiter."""
+        head = notification.contents
+        if head.cbSampleSize != ct.STATUS.size:
+            return
+        at = ctypes.addressof(head) + pyads.structs.SAdsNotificationHeader.data.offset
+        st = np.frombuffer(ctypes.string_at(at, ct.STATUS.size), ct.STATUS.row_dtype, count=1)[0]
+        with self._cond:
+            self._pushed, self._pushed_at = st, time.monotonic()
+            self.notifications += 1
+            self._cond.notify_all()
 
     def close(self) -> None:
         with self._lock:
             conn, self._conn = self._conn, None
+            notes, self._notes = self._notes, None
             self._syms = {}
             if conn is not None:
+                try:
+                    if notes is not None:
+                        conn.del_device_notification(*notes)
+                except pyads.ADSError:
+                    pass  # the target is gone; its side of the notification with it
                 try:
                     conn.close()
                 except pyads.ADSError:
@@ -263,19 +312,51 @@ class AdsDriver:
             cmd["nSeq"], cmd["nCode"] = self._seq, code
             for k, v in params.items():
                 cmd[k] = v
+            seq = self._seq
             raw = self.transact([*before, (ct.COMMAND, cmd.tobytes())], ct.STATUS)
             st = np.frombuffer(raw, ct.STATUS.row_dtype, count=1)[0]
-            deadline = time.monotonic() + _ACK_TIMEOUT_S
-            while int(st["nAckSeq"]) != self._seq:
-                if time.monotonic() > deadline:
+            if int(st["nAckSeq"]) != seq:
+                st = self._await_status(lambda s: int(s["nAckSeq"]) == seq, _ACK_TIMEOUT_S)
+                if st is None:
                     raise AdsTransportError(ct.STATUS.path, f"no ack of {code.name} in "
                                             f"{_ACK_TIMEOUT_S} s")  # fmt: skip
-                time.sleep(_POLL_S)
-                st = self.status()
         if int(st["nResult"]):
             field = ct.decode_str(st["sField"]) or ct.COMMAND.path
             raise Rejected(field, ct.decode_str(st["sReason"]) or f"{code.name} refused")
         return st
+
+    def _await_status(self, done, timeout_s: float) -> np.ndarray | None:
+        """The first ``stStatus`` with ``done(status)`` within ``timeout_s``, or None: from a
+        notification, or read here once :data:`FALLBACK_POLL_S` passed without one (nor a
+        read), every :data:`_POLL_S` when the target sends none. Transport errors raise."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self._notes is not None:
+                with self._cond:
+                    self._cond.wait_for(
+                        lambda: self._pushed is not None and done(self._pushed),
+                        max(0.0, min(deadline, self._heard() + FALLBACK_POLL_S) - time.monotonic()),
+                    )
+                    st, heard = self._pushed, self._heard()
+                if st is not None and done(st):
+                    return st
+                now = time.monotonic()
+                if now - heard < FALLBACK_POLL_S:
+                    if now >= deadline:
+                        return None
+                    continue
+            else:
+                time.sleep(min(_POLL_S, max(0.0, deadline - time.monotonic())))
+            st = self.status()
+            self._polled_at = time.monotonic()
+            if done(st):
+                return st
+            if self._polled_at >= deadline:
+                return None
+
+    def _heard(self) -> float:
+        """When the target last told us its status (a notification or our own read)."""
+        return max(self._pushed_at, self._polled_at)
 
     # ---------------------------------------------------------------- AxisDriver
     def identity(self) -> DriverIdentity:
@@ -295,6 +376,7 @@ class AdsDriver:
         self._controller = ct.pack_controller(ctrl)
 
     def upload_trajectory(self, sp: Setpoints) -> None:
+        """Packed now; sent with the RUN (setpoints beyond one request's chunk: written now)."""
         n = sp.r.size
         if not 1 <= n <= self._max_samples:
             raise Rejected("setpoints", f"{n} samples, the target holds 1..{self._max_samples}")
@@ -302,43 +384,53 @@ class AdsDriver:
         for c in ct.SETPOINT_CHANNELS:
             rows[c] = getattr(sp, c)
         raw = rows.tobytes()
-        before = [(ct.CONTROLLER, self._controller)]
-        if len(raw) + len(self._controller) <= ct.CHUNK_BYTES:
-            before.append((ct.SETPOINTS, raw))  # one request for all of it
-        else:
+        if len(raw) + len(self._controller) > ct.CHUNK_BYTES:
             self._write(ct.SETPOINTS, 0, raw)
-        self.command(ct.Command.LOAD, before, nSamples=n)
+            raw = b""
+        self._pending = (raw, n, None, 0)
 
     def arm(self, limits: SafetyLimits, seed: int = 0) -> None:
-        self.command(ct.Command.ARM, fTripAbsE=limits.max_abs_e_m, fTripAbsU=limits.max_abs_u_n,
-                     fTripDuration=limits.max_duration_s, nSeed=seed)  # fmt: skip
+        if self._pending is None:
+            raise Rejected("arm", "upload a trajectory first")
+        self._pending = (*self._pending[:2], limits, seed)
 
     def run(self) -> None:
-        self.command(ct.Command.START)
+        """One request: controller, setpoints and ``RUN`` (LOAD + ARM + START at the target);
+        :class:`Rejected` with the target's field and reason if it refuses any of them."""
+        pending, self._pending = self._pending, None
+        if pending is None or pending[2] is None:
+            raise Rejected("run", "upload a trajectory and arm first")
+        raw, n, limits, seed = pending
+        before = [(ct.CONTROLLER, self._controller)]
+        if raw:
+            before.append((ct.SETPOINTS, raw))
+        self.command(ct.Command.RUN, before, nSamples=n, fTripAbsE=limits.max_abs_e_m,
+                     fTripAbsU=limits.max_abs_u_n, fTripDuration=limits.max_duration_s,
+                     nSeed=seed)  # fmt: skip
+        self._run_seq = self._seq
         self._started = time.monotonic()
         self._running = True
         self._status = None
 
+    def _run_over(self, st: np.ndarray) -> bool:
+        """``st`` says the run started by ``RUN`` #``_run_seq`` ended (an ABORT after it, a
+        later seq, ends it too)."""
+        since = (int(st["nAckSeq"]) - self._run_seq) & 0xFFFFFFFF
+        return since < 0x80000000 and int(st["nState"]) in _TERMINAL
+
     def wait(self, timeout_s: float) -> bool:
         if not self._running:
             return True
-        now = time.monotonic()
-        deadline = now + timeout_s
-        while True:
-            try:
-                st = self.status()
-            except AdsTransportError:
-                self._running = False
-                self.abort()
-                raise
-            if int(st["nState"]) in (ct.State.DONE, ct.State.TRIPPED):
-                self._running, self._status = False, st
-                return True
-            now = time.monotonic()
-            if now >= deadline:
-                return False
-            # poll fast while a run may just be ending, then at most 500 times a second
-            time.sleep(min(max(0.1 * (now - self._started), _POLL_S), 0.002))
+        try:
+            st = self._await_status(self._run_over, timeout_s)
+        except AdsTransportError:
+            self._running = False
+            self.abort()
+            raise
+        if st is None:
+            return False
+        self._running, self._status = False, st
+        return True
 
     def read_capture(self) -> Capture:
         st = self._status if self._status is not None else self.status()
@@ -362,7 +454,7 @@ class AdsDriver:
             pass
 
     def load_safe_controller(self) -> None:
-        self._running = False
+        self._running, self._pending = False, None
         self.command(ct.Command.LOAD_SAFE)
 
 

@@ -1,4 +1,4 @@
-"""The ADS target contract: the symbols a TwinCAT PLC exposes for Settle, version 1.
+"""The ADS target contract: the symbols a TwinCAT PLC exposes for Settle, version 2.
 
 The single source of truth for the driver (:mod:`hal.backends.ads`), the emulated target
 (:mod:`hal.backends.ads_target`) and the README table (:func:`markdown`, checked by a test).
@@ -22,6 +22,12 @@ its next cycle and copies ``nSeq`` to ``stStatus.nAckSeq`` with ``nResult`` (0 a
     LOAD from IDLE, LOADED, ARMED, DONE, TRIPPED (a refused LOAD leaves IDLE)
     ABORT in RUNNING -> TRIPPED (reason code ABORTED); elsewhere accepted, no change
     LOAD_SAFE from any state -> IDLE with the identification controller (aborts a run first)
+    RUN = LOAD, ARM and START executed in one cycle (nSamples and the ARM fields of the same
+        command); refused as a whole when any of the three would be (version 2)
+
+``stStatus`` changes are pushed to the host as ADS device notifications (on change,
+``ADSTRANS_SERVERONCHA``) when the host registers one; the host also reads ``stStatus``
+(at least every 0.1 s while it waits), so a target without notifications works too.
 
 A run captures ``nSamples`` rows into ``aCapture`` and stops early on a trip (``|e|``, ``|u|``,
 non-finite values, duration) with ``nTripSample`` and the reason.
@@ -30,6 +36,7 @@ non-finite values, duration) with ``nTripSample`` and the reason.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +45,7 @@ from pydantic import ValidationError
 from hal.messages import ControllerMsg, HigsParams, NonlinearElement, ResetParams
 from hal.safety import Rejected
 
-VERSION = 1
+VERSION = 2  # 2: the RUN command
 ADS_PORT = 851  # TwinCAT 3 PLC runtime 1
 TCP_PORT = 48898  # the ADS/AMS TCP port
 PREFIX = "GVL_Settle."
@@ -67,6 +74,7 @@ class Command(enum.IntEnum):
     START = 3
     ABORT = 4
     LOAD_SAFE = 5
+    RUN = 6  # LOAD + ARM + START in one command: one host round trip per experiment
 
 
 class TripReason(enum.IntEnum):
@@ -92,7 +100,7 @@ class Field:
     doc: str
     shape: tuple[int, ...] = ()
 
-    @property
+    @functools.cached_property
     def dtype(self) -> np.dtype:
         if self.plc.startswith("STRING("):
             return np.dtype(f"S{int(self.plc[7:-1]) + 1}")
@@ -125,11 +133,12 @@ class Symbol:
     def path(self) -> str:
         return PREFIX + self.name
 
-    @property
+    # cached: the target and the driver look these up several times per experiment
+    @functools.cached_property
     def row_dtype(self) -> np.dtype:
         return np.dtype([(f.name, f.dtype, f.shape) for f in self.fields])
 
-    @property
+    @functools.cached_property
     def size(self) -> int:
         return self.row_dtype.itemsize * max(self.rows, 1)
 
@@ -202,16 +211,18 @@ COMMAND = Symbol(
     "one command; a new nSeq triggers it",
     (
         Field("nSeq", "UDINT", "-", "incremented by the host for every command"),
-        Field("nCode", "UDINT", "-", "1 LOAD, 2 ARM, 3 START, 4 ABORT, 5 LOAD_SAFE"),
-        Field("nSamples", "UDINT", "-", "LOAD: rows of aSetpoints to run"),
-        Field("fTripAbsE", "LREAL", "m", "ARM: trip on abs(e) above"),
-        Field("fTripAbsU", "LREAL", "N", "ARM: trip on abs(u) above"),
-        Field("fTripDuration", "LREAL", "s", "ARM: trip when the run lasts longer"),
-        Field("nSeed", "ULINT", "-", "ARM: noise seed (simulated targets only)"),
+        Field(
+            "nCode", "UDINT", "-", "1 LOAD, 2 ARM, 3 START, 4 ABORT, 5 LOAD_SAFE, 6 RUN (= 1, 2, 3)"
+        ),
+        Field("nSamples", "UDINT", "-", "LOAD, RUN: rows of aSetpoints to run"),
+        Field("fTripAbsE", "LREAL", "m", "ARM, RUN: trip on abs(e) above"),
+        Field("fTripAbsU", "LREAL", "N", "ARM, RUN: trip on abs(u) above"),
+        Field("fTripDuration", "LREAL", "s", "ARM, RUN: trip when the run lasts longer"),
+        Field("nSeed", "ULINT", "-", "ARM, RUN: noise seed (simulated targets only)"),
     ),
 )
 STATUS = Symbol(
-    "stStatus", "ST_SettleStatus", "plc", "handshake and run state; polled",
+    "stStatus", "ST_SettleStatus", "plc", "handshake and run state; notified on change, polled",
     (
         Field("nState", "UDINT", "-", "0 IDLE, 1 LOADED, 2 ARMED, 3 RUNNING, 4 DONE, 5 TRIPPED"),
         Field("nAckSeq", "UDINT", "-", "nSeq of the last executed command"),

@@ -15,6 +15,12 @@ each run for ``pace`` x its machine time (1.0 = real time, 0 = as fast as it com
 Fault switches (``stFault``, settable over ADS or from the command line): refuse every LOAD, trip
 at a sample, stop answering for a while after START (a stalled PLC), drop every connection after
 START. A run whose connection closes is aborted, as a PLC's host watchdog would.
+
+Device notifications (which ``pyads.testserver`` only fakes inside one process): a host's
+``AddDeviceNotification`` on any symbol range registers a :class:`Subscription`; after every
+request and at the end of every run (a watcher thread, the PLC cycle that notices the run is
+over) a changed range is sent to its host as an ADS ``DeviceNotification`` frame on that host's
+connection. A stalled target sends none until the stall is over.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import struct
 import threading
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pyads import constants
@@ -51,6 +57,8 @@ ERR_INVALIDACCESS = 0x704
 ERR_INVALIDSIZE = 0x705
 ERR_SYMBOLNOTFOUND = 0x710
 _TERMINAL = (ct.State.DONE, ct.State.TRIPPED)
+ADS_STATE_FLAGS_REQUEST = 0x0004  # an ADS command (not a response) over TCP
+_FILETIME_EPOCH_S = 11_644_473_600  # 1601-01-01 to 1970-01-01
 
 
 @dataclass(frozen=True)
@@ -60,6 +68,21 @@ class Placed:
     symbol: ct.Symbol
     offset: int
     handle: int
+
+
+@dataclass
+class Subscription:
+    """A host's device notification on ``length`` bytes at ``base`` of the memory image, sent
+    on connection ``conn`` to the AMS port of ``route`` as ``handle`` whenever they differ from
+    ``last`` sent. (One TCP connection carries every AMS port of a host: the route is the
+    subscriber's, not the connection's.)"""
+
+    conn: object
+    route: bytes
+    handle: int
+    base: int
+    length: int
+    last: bytes | None = field(default=None, repr=False)
 
 
 def _trip_code(reason: str) -> ct.TripReason:
@@ -96,6 +119,15 @@ class EmulatedTarget:
         self.run_owner: object | None = None
         self.aborted = False
         self._trip_at = -1
+        self._start_pending = False
+        self.subs: dict[int, Subscription] = {}
+        self._next_handle = 1
+        self.on_change = None  # set by the server: push the changed notifications
+        self._run_started = threading.Event()
+        self._closed = threading.Event()
+        self._watcher = threading.Thread(target=self._watch_runs, name="ads-target-cycle",
+                                         daemon=True)  # fmt: skip
+        self._watcher.start()
         self._write_identity()
         self.status(nState=ct.State.IDLE, nTripSample=-1)
         self.faults(nTripAtSample=-1)
@@ -214,6 +246,14 @@ class EmulatedTarget:
             if state is not S.ARMED:
                 raise Rejected("stCommand.nCode", f"START in {state.name}, needs ARMED")
             self._start(owner)
+        elif code is ct.Command.RUN:
+            # LOAD, ARM and START in one cycle; a refusal of any leaves IDLE
+            for step in (ct.Command.LOAD, ct.Command.ARM, ct.Command.START):
+                try:
+                    self._execute(step, cmd, owner)
+                except Rejected:
+                    self.status(nState=S.IDLE)
+                    raise
         elif code is ct.Command.ABORT:
             if state is S.RUNNING:
                 self._abort()
@@ -244,7 +284,9 @@ class EmulatedTarget:
         self._trip_at = int(faults["nTripAtSample"])
         self.run_owner = owner
         self.status(nState=ct.State.RUNNING)
-        self.sim.run()
+        # the run starts once the answer is out (begin_run): the simulated loop holds the GIL
+        # while it computes, so started here it would delay the answer by its whole duration
+        self._start_pending = True
         if int(faults["nStallMs"]):
             self.stall_until = time.monotonic() + int(faults["nStallMs"]) / 1e3
             self.faults(nStallMs=0)
@@ -252,10 +294,19 @@ class EmulatedTarget:
             self.faults(nDropAfterStart=0)
             self.drop_requested.set()
 
+    def begin_run(self) -> None:
+        """Start the run a START / RUN accepted (after its answer was sent): the next cycle."""
+        with self.lock:
+            if not self._start_pending:
+                return
+            self._start_pending = False
+            self.sim.run()
+            self._run_started.set()
+
     def poll_run(self) -> None:
-        """The PLC cycle's end-of-run step, done when the host reads ``stStatus`` (no thread of
-        our own: starting one per run waited out the GIL switch interval behind the run)."""
-        if self._state() is not ct.State.RUNNING or not self.sim.wait(0.0):
+        """The PLC cycle's end-of-run step, done when the host reads ``stStatus`` and by the
+        watcher thread at the end of each run."""
+        if self._state() is not ct.State.RUNNING or self._start_pending or not self.sim.wait(0.0):
             return
         cap = self.sim.read_capture()
         status, reason, trip = cap.status, cap.reason, cap.trip_sample
@@ -277,13 +328,68 @@ class EmulatedTarget:
         self.run_owner = None
 
     def connection_lost(self, owner: object) -> None:
-        """The host that started the running experiment is gone: abort it."""
+        """The host that started the running experiment is gone: abort it (and forget the
+        host's notifications)."""
         with self.lock:
+            self.subs = {h: sub for h, sub in self.subs.items() if sub.conn is not owner}
             if self.run_owner is owner and self._state() is ct.State.RUNNING:
                 self._abort()
 
+    # ---------------------------------------------------------------- notifications
+    def subscribe(self, owner: object, route: bytes, group: int, offset: int, length: int) -> int:
+        """A device notification on ``length`` bytes at ``group``/``offset`` for the host
+        port that asked (``route``: the AMS addresses of its frames): its handle."""
+        with self.lock:
+            p, start = self.locate(group, offset, length)
+            handle, self._next_handle = self._next_handle, self._next_handle + 1
+            self.subs[handle] = Subscription(owner, route, handle, p.offset + start, length)
+            return handle
+
+    def unsubscribe(self, handle: int) -> None:
+        with self.lock:
+            if self.subs.pop(handle, None) is None:
+                raise AdsFault(ERR_INVALIDOFFSET, f"unknown notification handle {handle}")
+
+    def changed(self) -> list[tuple[Subscription, bytes]]:
+        """``(subscription, bytes)`` of every subscription whose bytes changed since
+        they were last sent (a new one: its first value); none while the target stalls."""
+        if self.stall_until > time.monotonic():
+            return []
+        out = []
+        with self.lock:
+            for sub in self.subs.values():
+                now = self.mem[sub.base : sub.base + sub.length].tobytes()
+                if now != sub.last:
+                    sub.last = now
+                    out.append((sub, now))
+        return out
+
+    def _watch_runs(self) -> None:
+        """The PLC cycle that notices a run's end without a host asking (for notifications)."""
+        while not self._closed.is_set():
+            if not self._run_started.wait(0.5):
+                continue
+            self._run_started.clear()
+            while not self.sim.wait(0.05):
+                if self._closed.is_set():
+                    return
+            with self.lock:
+                self.poll_run()
+            if self.on_change is not None:
+                self.on_change()
+
+    def close(self) -> None:
+        self._closed.set()
+
     def _abort(self) -> None:
         self.aborted = True
+        if self._start_pending:  # accepted but never started: over at once
+            self._start_pending = False
+            self.status(nState=ct.State.TRIPPED, nSamplesCaptured=0, nTripSample=-1,
+                        nTripReason=ct.TripReason.ABORTED,
+                        sReason=b"aborted by request")  # fmt: skip
+            self.run_owner = None
+            return
         self.sim.abort()
 
 
@@ -306,8 +412,10 @@ class TargetHandler(AbstractHandler):
         hdr = request.ams_header
         command = struct.unpack("<H", hdr.command_id)[0]
         flags = struct.pack("<H", struct.unpack("<H", hdr.state_flags)[0] | 0x0001)
+        # a notification goes back to the asking host port, from the address it talked to
+        route = hdr.source_net_id + hdr.source_port + hdr.target_net_id + hdr.target_port
         try:
-            body = self._dispatch(command, hdr.data, owner)
+            body = self._dispatch(command, hdr.data, owner, route)
             code = ADS_OK
         except AdsFault as exc:
             body, code = b"", exc.code
@@ -316,12 +424,20 @@ class TargetHandler(AbstractHandler):
     def handle_request(self, request: AmsPacket) -> AmsResponseData:
         return self.handle(request, None)
 
-    def _dispatch(self, command: int, data: bytes, owner: object) -> bytes:
+    def _dispatch(self, command: int, data: bytes, owner: object, route: bytes) -> bytes:
         t = self.target
         if command == constants.ADSCOMMAND_READDEVICEINFO:
             return b"\x03\x01\x00\x00" + b"Settle emulated target".ljust(16, b"\0")[:16]
         if command == constants.ADSCOMMAND_READSTATE:
             return struct.pack("<HH", constants.ADSSTATE_RUN, 0)
+        if command == constants.ADSCOMMAND_ADDDEVICENOTE:
+            # group, offset, length, transmission mode, max delay, cycle time: every mode is
+            # served as "on change", checked after each request and at the end of each run
+            group, offset, length = struct.unpack("<III", data[:12])
+            return struct.pack("<I", t.subscribe(owner, route, group, offset, length))
+        if command == constants.ADSCOMMAND_DELDEVICENOTE:
+            t.unsubscribe(struct.unpack("<I", data[:4])[0])
+            return b""
         if command == constants.ADSCOMMAND_READ:
             group, offset, length = struct.unpack("<III", data[:12])
             value = t.read(group, offset, length)
@@ -380,7 +496,30 @@ def _symbol_info(p: Placed) -> bytes:
 
 
 class _Connection(AdsClientConnection):
-    """One host connection: AMS/TCP frames read by their length, answered in order."""
+    """One host connection: AMS/TCP frames read by their length, answered in order; device
+    notifications sent on it between the answers."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self._send_lock = threading.Lock()
+
+    def send(self, frame: bytes) -> None:
+        with self._send_lock:
+            self.client.sendall(frame)
+
+    def notify(self, route: bytes, handle: int, data: bytes) -> None:
+        """One ``DeviceNotification`` to ``route`` (target then source AMS address): one
+        stamp, one sample (``handle``, ``data``)."""
+        stamp = int((time.time() + _FILETIME_EPOCH_S) * 1e7)
+        sample = struct.pack("<II", handle, len(data)) + data
+        stamps = struct.pack("<IQI", 1, stamp, 1) + sample
+        body = struct.pack("<I", len(stamps)) + stamps
+        head = route + struct.pack("<HHIII", constants.ADSCOMMAND_DEVICENOTE,
+                                         ADS_STATE_FLAGS_REQUEST, len(body), 0, 0)  # fmt: skip
+        try:
+            self.send(struct.pack("<HI", 0, len(head) + len(body)) + head + body)
+        except OSError:
+            pass  # the connection is going; its thread cleans up
 
     def run(self) -> None:
         srv: TargetServer = self.server
@@ -412,7 +551,7 @@ class _Connection(AdsClientConnection):
                     flags = struct.unpack("<H", request.ams_header.state_flags)[0] | 0x0001
                     response = AmsResponseData(struct.pack("<H", flags), b"\0\0\0\0",
                                                struct.pack("<I", ERR_DEVICE))  # fmt: skip
-                self.client.sendall(self.construct_response(response, request))
+                self.send(self.construct_response(response, request))
                 srv.after_request()
         except OSError:
             return
@@ -438,13 +577,21 @@ class TargetServer(AdsTestServer):
         super().__init__(TargetHandler(target), ip_address, port, logging=False)
         self.port = self.server.getsockname()[1]  # the bound one when asked for port 0
         self.server.listen(5)  # now, so a host may connect as soon as this returns
+        target.on_change = self.push
 
     def hold_while_stalled(self) -> None:
         """A stalled PLC answers nothing: hold every request until the stall is over."""
         while (left := self.target.stall_until - time.monotonic()) > 0:
             time.sleep(min(left, 0.05))
 
+    def push(self) -> None:
+        """Send every changed notification to its host."""
+        for sub, data in self.target.changed():
+            sub.conn.notify(sub.route, sub.handle, data)
+
     def after_request(self) -> None:
+        self.push()
+        self.target.begin_run()
         if self.target.drop_requested.is_set():
             self.target.drop_requested.clear()
             self.drop_connections()
@@ -501,5 +648,6 @@ def serve(args) -> int:
         while not stop.wait(0.5):
             pass
     finally:
+        target.close()
         server.close()
     return 0

@@ -140,6 +140,11 @@ class DriverAxis(Axis):
         self.driver.load_safe_controller()
         return True
 
+    def _on_shutdown(self) -> None:
+        close = getattr(self.driver, "close", None)  # a connection to let go, if it has one
+        if close is not None:
+            close()
+
     def info(self) -> AxisInfo:
         ident, limits = self._ident, self._limits
         if ident is None or limits is None:
