@@ -38,7 +38,7 @@ from hal.messages import (
     decode,
     encode,
 )
-from hal.zenoh_config import DEFAULT_LEASE_MS, session_config
+from hal.zenoh_config import DEFAULT_LEASE_MS, TlsFiles, session_config
 
 M = TypeVar("M", bound=BaseModel)
 AxisId = tuple[str, str]
@@ -85,7 +85,8 @@ _DONE = object()
 class HalClient:
     """A Zenoh session connected to HAL nodes at ``connect`` endpoints.
 
-    ``connect`` lists the nodes' (or a router's) endpoints, e.g. ``["tcp/127.0.0.1:7447"]``.
+    ``connect`` lists the nodes' (or a router's) endpoints, e.g. ``["tcp/127.0.0.1:7447"]``;
+    ``tls`` the certificate files for ``tls/`` endpoints (:class:`hal.zenoh_config.TlsFiles`).
     """
 
     def __init__(
@@ -94,11 +95,12 @@ class HalClient:
         listen: Sequence[str] = (),
         lease_ms: int = DEFAULT_LEASE_MS,
         shm: bool = False,
+        tls: TlsFiles | None = None,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         # named in every "not found" / "went away" message: which node the caller meant
         self.where = ", ".join(endpoints) or "(no endpoint: listening only)"
-        self.session = zenoh.open(session_config(listen, endpoints, lease_ms, shm))
+        self.session = zenoh.open(session_config(listen, endpoints, lease_ms, shm, tls))
         self._alive: set[AxisId] = set()
         self._cond = threading.Condition()
         self._pending: dict[AxisId, set[queue.SimpleQueue]] = {}

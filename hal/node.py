@@ -60,7 +60,13 @@ from hal.messages import (
     decode,
     encode,
 )
-from hal.zenoh_config import DEFAULT_LEASE_MS, session_config
+from hal.zenoh_config import (
+    DEFAULT_LEASE_MS,
+    TlsFiles,
+    add_tls_arguments,
+    session_config,
+    tls_from_args,
+)
 
 _STOP = object()
 # first wait, growth factor and cap (s) between reconnect attempts of an offline axis
@@ -378,6 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--parent-fd", type=int, default=None, metavar="FD",
         help="read end of a pipe from the launching process: stop when it closes (EOF)",
     )  # fmt: skip
+    add_tls_arguments(p)
     from hal.backends.ads_options import add_arguments
 
     add_arguments(p)
@@ -412,12 +419,14 @@ def serve(
     cache: int = 64,
     banner: str = "",
     parent_fd: int | None = None,
+    tls: TlsFiles | None = None,
 ) -> int:
     """Serve ``axis`` until SIGINT/SIGTERM; returns the process exit code.
 
     Prints ``hal.node ready <alive key>`` (plus ``banner``) once the liveliness token is out,
     which is what launchers wait for. A bad endpoint or a port in use is exit code 1.
-    ``parent_fd``: stop also when this pipe closes (:func:`watch_parent`).
+    ``parent_fd``: stop also when this pipe closes (:func:`watch_parent`). ``tls``: the
+    certificate files of ``tls/`` endpoints.
     """
     stop = threading.Event()
     if parent_fd is not None:
@@ -426,7 +435,7 @@ def serve(
         sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
     }
     try:
-        conf = session_config(listen, connect, lease_ms, shm)
+        conf = session_config(listen, connect, lease_ms, shm, tls)
         with zenoh.open(conf) as session:
             node = AxisNode(axis, machine, axis_name, session, cache_size=cache)
             try:
@@ -453,13 +462,14 @@ def main(argv: list[str] | None = None) -> int:
         print("hal.node: give --listen and/or --connect endpoints", file=sys.stderr)
         return 2
     try:
+        tls = tls_from_args(args)
         axis = _make_axis(args)
     except (ValueError, RuntimeError) as exc:
         print(f"hal.node: {exc}", file=sys.stderr)
         return 1
     return serve(
         axis, args.machine, args.axis, args.listen, args.connect, args.lease_ms, args.shm,
-        args.cache, parent_fd=args.parent_fd,
+        args.cache, parent_fd=args.parent_fd, tls=tls,
     )  # fmt: skip
 
 

@@ -29,6 +29,7 @@ class ServeProcess:
         machine: str = "wb-ref",
         token: str | None = None,
         endpoint: str | None = None,
+        extra: tuple[str, ...] = (),
     ) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -42,7 +43,7 @@ class ServeProcess:
             env["SETTLE_API_TOKEN"] = token
         axis = ["--endpoint", endpoint] if endpoint else ["--embedded-axis", machine]
         cmd = [sys.executable, "-m", "services.cli", "serve", "--port", str(self.port), *axis,
-               "--runs-dir", str(runs_dir), "--log-level", "warning"]  # fmt: skip
+               "--runs-dir", str(runs_dir), "--log-level", "warning", *extra]  # fmt: skip
         self.proc = subprocess.Popen(
             cmd, cwd=REPO_ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT,
             start_new_session=True,

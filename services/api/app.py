@@ -44,7 +44,9 @@ def open_job_manager(settings: ApiSettings, hal: HalClient):
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: ApiSettings = app.state.settings
-    hal = HalClient(list(settings.connect), list(settings.listen), settings.lease_ms)
+    hal = HalClient(
+        list(settings.connect), list(settings.listen), settings.lease_ms, tls=settings.tls
+    )
     try:
         jobs = open_job_manager(settings, hal)
         try:

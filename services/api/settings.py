@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hal.zenoh_config import DEFAULT_LEASE_MS
+from hal.zenoh_config import DEFAULT_LEASE_MS, TlsFiles
 
 TOKEN_ENV = "SETTLE_API_TOKEN"
 
@@ -20,7 +20,8 @@ def token_from_env() -> str | None:
 class ApiSettings:
     """``connect``: HAL node / router endpoints (``tcp/127.0.0.1:7447``); ``runs_dir``: where
     job logs and the job store live — the data directory, the only place a spec's file paths
-    may point into; ``token``: bearer token, None = no auth."""
+    may point into; ``token``: bearer token, None = no auth; ``tls``: certificate files for
+    ``tls/`` Zenoh endpoints."""
 
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
@@ -36,3 +37,4 @@ class ApiSettings:
     # Host: a page from elsewhere cannot reach us through a rebound DNS name
     allowed_hosts: tuple[str, ...] = ()
     max_live_jobs: int = 16
+    tls: TlsFiles | None = None

@@ -124,6 +124,9 @@ def measure(n: int = 60, machine: str = "wb-ref", warmup: int = 5) -> dict[str, 
         "backend_ads_ms_median": 1e3 * node_ads,
         "backend_sim_ms_median": 1e3 * node_sim,
         "backend_overhead_ms_median": 1e3 * (node_ads - node_sim),
+        # the same run, as ratios: what a loaded machine scales alike on both paths
+        "via_ads_over_sim": med_ads / med_sim,
+        "backend_ads_over_sim": node_ads / node_sim,
         "status_roundtrip_ms_median": status_ms,
     }
 

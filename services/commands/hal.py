@@ -50,7 +50,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def build_replay_parser() -> argparse.ArgumentParser:
-    from hal.zenoh_config import DEFAULT_LEASE_MS
+    from hal.zenoh_config import DEFAULT_LEASE_MS, add_tls_arguments
 
     p = argparse.ArgumentParser(
         prog="settle hal replay", description="Serve the experiments of a job log over Zenoh"
@@ -65,12 +65,14 @@ def build_replay_parser() -> argparse.ArgumentParser:
     p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="link lease (ms)")
     p.add_argument("--cache", type=int, default=64, help="results kept by experiment id")
     p.add_argument("--shm", action="store_true", help="enable zenoh shared memory")
+    add_tls_arguments(p)
     return p
 
 
 def replay_main(argv: list[str]) -> int:
     """Run a replay node until SIGINT/SIGTERM; user errors raise :class:`UserError`."""
     from hal.node import serve
+    from hal.zenoh_config import tls_from_args
     from services.cli import UserError
     from services.replay import ReplayError, load
     from services.replay_axis import replay_axis
@@ -79,6 +81,7 @@ def replay_main(argv: list[str]) -> int:
     if not args.listen and not args.connect:
         raise UserError("replay: give --listen and/or --connect endpoints")
     try:
+        tls = tls_from_args(args)
         path, log = load(args.log)
         axis = replay_axis(log, args.machine, args.axis)
     except (ReplayError, ValueError) as exc:
@@ -87,11 +90,13 @@ def replay_main(argv: list[str]) -> int:
     banner = f" (replay of {path}, {info.meta['replay_experiments']} experiments)"
     return serve(
         axis, info.machine_id, info.axis, args.listen, args.connect, args.lease_ms, args.shm,
-        args.cache, banner,
+        args.cache, banner, tls=tls,
     )  # fmt: skip
 
 
 def build_ping_parser() -> argparse.ArgumentParser:
+    from hal.zenoh_config import add_tls_arguments
+
     p = argparse.ArgumentParser(
         prog="settle hal ping", description="Exit 0 if the axis's node is alive (liveliness)"
     )
@@ -99,16 +104,18 @@ def build_ping_parser() -> argparse.ArgumentParser:
     p.add_argument("--axis", default="x")
     p.add_argument("--connect", action="append", required=True, help="node or router endpoint")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the token")
+    add_tls_arguments(p)
     return p
 
 
 def ping_main(argv: list[str]) -> int:
     from hal.client import HalClient
+    from hal.zenoh_config import tls_from_args
     from services.cli import UserError
 
     args = build_ping_parser().parse_args(argv)
     try:
-        client = HalClient(args.connect)
+        client = HalClient(args.connect, tls=tls_from_args(args))
     except ValueError as exc:
         raise UserError(str(exc)) from None
     with client:

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hal.zenoh_config import check_endpoint
+from hal.zenoh_config import add_tls_arguments, check_endpoint, tls_from_args
 
 __all__ = ["register", "run_job", "format_table"]
 
@@ -34,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", metavar="DIR", help="resume the job logged in DIR (runs/<job>)")
     p.add_argument("--runs-dir", default="runs", help="where logs and jobs.sqlite live")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
+    add_tls_arguments(p)
     p.set_defaults(func=_main)
 
 
@@ -119,6 +120,12 @@ def _main(args: argparse.Namespace) -> int:
 
     if bool(args.spec) == bool(args.resume):
         raise UserError("give a job file or --resume DIR (one of them)")
+    try:
+        if args.endpoint is not None:
+            check_endpoint("--endpoint", args.endpoint)
+        tls = tls_from_args(args)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     spec = None
     runs_dir = Path(args.runs_dir)
     if args.spec:
@@ -130,12 +137,7 @@ def _main(args: argparse.Namespace) -> int:
         runs_dir = Path(args.resume).resolve().parent
         if not Path(args.resume).exists():
             raise UserError(f"--resume: {args.resume} does not exist")
-    if args.endpoint is not None:
-        try:
-            check_endpoint("--endpoint", args.endpoint)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-    mgr = JobManager(runs_dir, HalConnector(endpoint=args.endpoint))
+    mgr = JobManager(runs_dir, HalConnector(endpoint=args.endpoint, tls=tls))
     try:
         job_id, rec = run_job(mgr, spec, args.resume)
     finally:

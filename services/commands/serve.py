@@ -12,7 +12,7 @@ import contextlib
 import sys
 from pathlib import Path
 
-from hal.zenoh_config import check_endpoint
+from hal.zenoh_config import add_tls_arguments, check_endpoint, tls_from_args
 from services.cli import UserError
 from services.signals import stop_signals
 
@@ -48,6 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--max-live-jobs", type=int, default=16, help="cap on jobs alive at once")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info"])
+    add_tls_arguments(p)
     p.set_defaults(func=_run)
 
 
@@ -60,11 +61,12 @@ def _run(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:
         raise UserError(f"--port: expected 1..65535, got {args.port}")
-    for ep in args.endpoint:
-        try:
+    try:
+        for ep in args.endpoint:
             check_endpoint("--endpoint", ep)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
+        tls = tls_from_args(args)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     machines = args.embedded_axis or ([] if args.endpoint else ["wb-ref"])
     try:
         args.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -85,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"settle serve: embedded axis {machine}/x on {emb.endpoint}", file=sys.stderr)
         settings = ApiSettings(
             connect=tuple(endpoints), runs_dir=args.runs_dir,
-            allowed_hosts=tuple(args.allowed_host), max_live_jobs=args.max_live_jobs,
+            allowed_hosts=tuple(args.allowed_host), max_live_jobs=args.max_live_jobs, tls=tls,
         )  # fmt: skip
         if args.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
             print(

@@ -49,13 +49,19 @@ class HalConnector:
 
     ``endpoint`` overrides every spec's ``axis.endpoint``. ``"embedded"`` starts a simulated node
     subprocess per ``(machine, axis)`` (:class:`services.embedded.EmbeddedAxis`) on first use,
-    stopped by :meth:`close`. ``timeout_s``: per experiment call (s).
+    stopped by :meth:`close`. ``timeout_s``: per experiment call (s). ``tls``: certificate files
+    for ``tls/`` endpoints (:class:`hal.zenoh_config.TlsFiles`).
     """
 
     def __init__(
-        self, endpoint: str | None = None, timeout_s: float = 30.0, find_timeout_s: float = 10.0
+        self,
+        endpoint: str | None = None,
+        timeout_s: float = 30.0,
+        find_timeout_s: float = 10.0,
+        tls: Any = None,
     ) -> None:
         self.endpoint = endpoint
+        self.tls = tls
         self.timeout_s = float(timeout_s)
         self.find_timeout_s = float(find_timeout_s)
         self._clients: dict[str, Any] = {}
@@ -86,7 +92,7 @@ class HalConnector:
         with self._lock:
             hal = self._clients.get(endpoint)
             if hal is None:
-                hal = self._clients[endpoint] = HalClient(endpoint)
+                hal = self._clients[endpoint] = HalClient(endpoint, tls=self.tls)
         if not hal.wait_for_axis(axis.machine, axis.axis, self.find_timeout_s):
             raise AxisUnavailable(
                 f"axis {axis.machine}/{axis.axis}: no node answers at {endpoint} (no liveliness "
