@@ -162,3 +162,39 @@ def test_the_check_rejects_an_option_the_cli_does_not_have():
         _parse(["serve", "--runs-directory", "/data/runs"])
     with pytest.raises(_ParseError, match="--mashine"):
         _parse(["hal", "sim", "--mashine", "wb-001"])
+
+
+TLS_COMPOSE = COMPOSE.parent / "compose.tls.yaml"
+ROUTER_TLS = COMPOSE.parent / "zenoh-router-tls.json5"
+
+
+def test_the_tls_override_runs_every_process_on_mutual_tls(compose):
+    """docker/compose.tls.yaml over compose.yaml: every Settle command and node healthcheck is
+    accepted by the CLI, connects to tls/router:7447 with its own certificate under mutual TLS
+    (the names docker/make-certs.sh is told to make), and only then is the router published;
+    the router config serves tls/ alone and requires client certificates."""
+    tls = yaml.safe_load(TLS_COMPOSE.read_text())
+    assert set(tls["services"]) == set(compose["services"])
+    names = re.search(r"make-certs\.sh docker/certs ([\w\- ]+)\n", TLS_COMPOSE.read_text())
+    made = set(names.group(1).split())
+    for name, svc in tls["services"].items():
+        if name == "router":
+            assert svc["ports"] == ["7447:7447"] and "./certs:/certs:ro" in svc["volumes"]
+            continue
+        runs = [_parse(svc["command"])]
+        if "healthcheck" in svc:
+            runs.append(_parse(svc["healthcheck"]["test"][2:]))
+        for args in runs:
+            endpoints = args.endpoint if name == "service" and args is runs[0] else args.connect
+            assert endpoints == ["tls/router:7447"], name
+            assert args.tls_mtls and str(args.tls_ca) == "/certs/ca.pem", name
+            assert str(args.tls_cert) == f"/certs/{name}.pem", name
+            assert str(args.tls_key) == f"/certs/{name}.key", name
+        assert name in made, (name, made)
+        assert any(v.startswith("./certs:/certs") for v in svc.get("volumes", [])), name
+    assert "router" in made
+    router = ROUTER_TLS.read_text()
+    assert '["tls/0.0.0.0:7447"]' in router and "enable_mtls: true" in router
+    for f in ("ca.pem", "router.pem", "router.key"):
+        assert f"/certs/{f}" in router
+    assert "docker/certs/" in (COMPOSE.parents[1] / ".gitignore").read_text().split()

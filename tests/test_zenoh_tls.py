@@ -1,4 +1,4 @@
-"""Zenoh over TLS between real processes, with certificates made here by ``openssl``.
+"""Zenoh over TLS between real processes, with certificates made by ``docker/make-certs.sh``.
 
 A CA signs a node certificate and a client certificate (subjectAltName 127.0.0.1); a second,
 unrelated CA signs a rogue client. A ``hal.node`` listening on ``tls/`` is reached by
@@ -23,36 +23,18 @@ from services.embedded import PACKAGE_ROOT, free_port, spawn_node
 from tests.api_server import serving
 
 MACHINE = "wb-ref"
-
-
-def _openssl(*args: str) -> None:
-    subprocess.run(["openssl", *args], check=True, capture_output=True)
-
-
-def _ca(d: Path, name: str) -> None:
-    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj",
-             f"/CN=settle test {name}", "-keyout", str(d / f"{name}.key"),
-             "-out", str(d / f"{name}.pem"))  # fmt: skip
-
-
-def _signed(d: Path, name: str, ca: str) -> None:
-    ext = d / f"{name}.ext"
-    ext.write_text("subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth,clientAuth\n")
-    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={name}",
-             "-keyout", str(d / f"{name}.key"), "-out", str(d / f"{name}.csr"))  # fmt: skip
-    _openssl("x509", "-req", "-in", str(d / f"{name}.csr"), "-CA", str(d / f"{ca}.pem"),
-             "-CAkey", str(d / f"{ca}.key"), "-CAcreateserial", "-days", "2",
-             "-extfile", str(ext), "-out", str(d / f"{name}.pem"))  # fmt: skip
+MAKE_CERTS = PACKAGE_ROOT / "docker" / "make-certs.sh"
 
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
+    """Certificates made by docker/make-certs.sh (what the README tells an operator to run):
+    ``ca`` signs ``node`` and ``client``; ``other-ca`` (another run: another CA) ``rogue``."""
     d = tmp_path_factory.mktemp("pki")
-    _ca(d, "ca")
-    _ca(d, "other-ca")
-    _signed(d, "node", "ca")
-    _signed(d, "client", "ca")
-    _signed(d, "rogue", "other-ca")
+    subprocess.run([str(MAKE_CERTS), str(d), "node", "client"], check=True)
+    subprocess.run([str(MAKE_CERTS), str(d / "other"), "rogue"], check=True)
+    for f in ("ca.pem", "rogue.pem", "rogue.key"):
+        (d / "other" / f).rename(d / ("other-ca.pem" if f == "ca.pem" else f))
     return d
 
 
