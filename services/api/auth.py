@@ -20,10 +20,12 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 _bearer = HTTPBearer(auto_error=False, description="the value of SETTLE_API_TOKEN")
 
 
-def require_token(
+async def require_token(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 ) -> None:
-    """Dependency for every protected router; a no-op when no token is configured."""
+    """Dependency for every protected router; a no-op when no token is configured. ``async``
+    (it never blocks): a sync dependency is a thread-pool round trip per request, and each hop
+    waits for the GIL behind the job thread."""
     expected: str | None = request.app.state.settings.token
     if expected is None:
         return
@@ -50,8 +52,9 @@ def _hostname(netloc: str) -> str:
     return (urlsplit(f"//{netloc}").hostname or "").lower()
 
 
-def require_same_origin(request: Request) -> None:
-    """Dependency for every protected router; a no-op with a token or for safe methods."""
+async def require_same_origin(request: Request) -> None:
+    """Dependency for every protected router; a no-op with a token or for safe methods
+    (``async`` for the reason of :func:`require_token`)."""
     settings = request.app.state.settings
     if settings.token is not None or request.method not in _UNSAFE:
         return

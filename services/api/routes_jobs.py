@@ -61,8 +61,9 @@ def _get(state: State, job_id: str) -> dict[str, Any]:
         raise _not_found(exc) from None
 
 
-def _known_job(job_id: str, state: State) -> str:
-    """Dependency: 404 before a streaming response has sent its 200."""
+async def _known_job(job_id: str, state: State) -> str:
+    """Dependency: 404 before a streaming response has sent its 200 (``async``: a store read,
+    no thread-pool round trip)."""
     _get(state, job_id)
     return job_id
 
@@ -104,7 +105,9 @@ def list_jobs(state: State) -> list[JobOut]:
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=_ERRORS, summary="one job")
-def get_job(job_id: str, state: State) -> JobOut:
+async def get_job(job_id: str, state: State) -> JobOut:
+    # the dashboard's 1 Hz poll: on the event loop (a store read of ~0.2 ms), no thread-pool
+    # round trip that would queue for the GIL behind the job thread
     return _job_out(_get(state, job_id))
 
 

@@ -52,7 +52,8 @@ class ServiceState:
         return None
 
 
-def get_state(request: Request) -> ServiceState:
+async def get_state(request: Request) -> ServiceState:
+    """``async``: a plain attribute read, not worth a thread-pool round trip per request."""
     return request.app.state.service
 
 
