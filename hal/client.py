@@ -86,6 +86,8 @@ class HalClient:
     """A Zenoh session connected to HAL nodes at ``connect`` endpoints.
 
     ``connect`` lists the nodes' (or a router's) endpoints, e.g. ``["tcp/127.0.0.1:7447"]``.
+    ``mode="client"`` for a session that connects to routers only (``settle router``): a router
+    brokers between its clients and the nodes connected to it.
     """
 
     def __init__(
@@ -94,11 +96,12 @@ class HalClient:
         listen: Sequence[str] = (),
         lease_ms: int = DEFAULT_LEASE_MS,
         shm: bool = False,
+        mode: str = "peer",
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         # named in every "not found" / "went away" message: which node the caller meant
         self.where = ", ".join(endpoints) or "(no endpoint: listening only)"
-        self.session = zenoh.open(session_config(listen, endpoints, lease_ms, shm))
+        self.session = zenoh.open(session_config(listen, endpoints, lease_ms, shm, mode))
         self._alive: set[AxisId] = set()
         self._cond = threading.Condition()
         self._pending: dict[AxisId, set[queue.SimpleQueue]] = {}

@@ -40,18 +40,26 @@ def session_config(
     connect: Sequence[str] = (),
     lease_ms: int = DEFAULT_LEASE_MS,
     shm: bool = False,
+    mode: str = "peer",
 ) -> zenoh.Config:
     """A peer-mode config on exactly these endpoints (``tcp/127.0.0.1:7447`` style).
+
+    ``mode="client"``: a session that only connects to routers (``settle router``, zenohd),
+    which broker between their clients and the peers connected to them; it cannot listen.
 
     Raises ``ValueError`` naming ``listen``/``connect`` for an endpoint zenoh cannot parse, so
     callers report one line instead of zenoh's JSON5 error."""
     for name, endpoints in (("listen", listen), ("connect", connect)):
         for ep in endpoints:
             check_endpoint(name, ep)
+    if mode not in ("peer", "client"):
+        raise ValueError(f"mode: expected 'peer' or 'client', got {mode!r}")
+    if mode == "client" and listen:
+        raise ValueError("listen: a client session connects to routers only, it cannot listen")
     if lease_ms < 100:
         raise ValueError(f"lease_ms: {lease_ms} is too short (>= 100 ms)")
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")

@@ -1,0 +1,43 @@
+"""``settle router --listen tcp/127.0.0.1:7447 [--connect tcp/other:7447]``: a Zenoh router.
+
+For hosts without the ``zenohd`` binary (:mod:`hal.router`): HAL nodes (``settle hal sim
+--connect tcp/<router>:7447``) and services (``settle serve --endpoint tcp/<router>:7447``)
+connect to it and reach each other through it. Runs until SIGINT / SIGTERM; exit 0 on a clean
+stop, 1 when the endpoint cannot be opened (port in use), 2 for a bad endpoint. On a LAN address
+put zenoh's own protection in front (README, "Deployment": TLS, authentication, ACL).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from hal.zenoh_config import check_endpoint
+from services.cli import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from hal.router import build_parser
+
+    parent = build_parser("settle router")
+    p = sub.add_parser(
+        "router",
+        help="run a Zenoh router that nodes and services connect to",
+        description=__doc__.splitlines()[0],
+        parents=[parent],
+        add_help=False,
+    )
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from hal.router import serve_router
+
+    if not args.listen:
+        raise UserError("--listen: give at least one endpoint, e.g. tcp/127.0.0.1:7447")
+    for name, eps in (("--listen", args.listen), ("--connect", args.connect)):
+        for ep in eps:
+            try:
+                check_endpoint(name, ep)
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
+    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd)
