@@ -13,7 +13,7 @@ import importlib
 import json
 import sys
 
-COMMANDS = ("demo", "run", "serve", "hal", "target", "replay", "bench", "router")
+COMMANDS = ("demo", "run", "serve", "hal", "target", "replay", "bench", "router", "fleet")
 
 
 class UserError(Exception):

@@ -94,6 +94,14 @@ FINAL_STATES = frozenset({"done", "failed", "cancelled", "interrupted"})
 RESUMABLE_STATES = frozenset({"interrupted", "failed"})
 
 
+def new_instance_id() -> str:
+    """``<host>-<pid>-<4 hex>``: one service instance (process) in a shared store."""
+    import os
+    import socket
+
+    return f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
 def new_job_id(machine: str) -> str:
     """``<machine>-<yyyymmdd-HHMMSS>-<4 hex>``: sortable, unique enough, valid in experiment ids."""
     return f"{machine}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
@@ -169,6 +177,8 @@ class JobManager:
         progress_every_s: float = 0.5,
         lease_ttl_s: float = DEFAULT_TTL_S,
         max_live_jobs: int = 16,
+        instance_id: str | None = None,
+        heartbeat_s: float = 1.0,
     ) -> None:
         self.runs_dir = Path(runs_dir)
         self.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -182,6 +192,21 @@ class JobManager:
         self._listeners: list[Callable[[dict], None]] = []
         self._lock = threading.Lock()
         self._read: tuple[Path, tuple[int, int], LogContents] | None = None
+        # this process in a store several instances share: it owns the jobs it runs and
+        # tells the others it is alive (their jobs are picked up when it stops telling)
+        self.instance = instance_id or new_instance_id()
+        self.heartbeat_s = float(heartbeat_s)
+        self._beating = threading.Event()
+        self.store.heartbeat(self.instance)
+        self._heart = threading.Thread(target=self._beat, name="store-heartbeat", daemon=True)
+        self._heart.start()
+
+    def _beat(self) -> None:
+        while not self._beating.wait(self.heartbeat_s):
+            try:
+                self.store.heartbeat(self.instance)
+            except Exception:  # the database is away: the next beat tries again
+                pass
 
     def _contents(self, path: Path) -> LogContents:
         """``read_log(path)``, decoded once per version of the file: the dashboard asks for one
@@ -210,7 +235,8 @@ class JobManager:
         job = _Job(job_id, spec, log_path)
         self._take_axis(job)
         try:
-            self.store.add(job_id, spec.model_dump(mode="json"), str(log_path))
+            self.store.add(job_id, spec.model_dump(mode="json"), str(log_path),
+                           owner=self.instance)  # fmt: skip
         except BaseException:
             self._release_axis(job)
             raise
@@ -263,7 +289,27 @@ class JobManager:
         spec = parse_logged_spec(read_log(rec.log_path).spec or rec.spec)
         job = _Job(job_id, spec, Path(rec.log_path))
         self._take_axis(job)
+        self.store.update(job_id, owner=self.instance)
         self._start(job, resume=True)
+
+    def start_stored(self, job_id: str) -> None:
+        """Run the stored job ``job_id`` that this instance claimed (a fleet's job, or the job of
+        a dead instance): from its log when there is one (resumed, no experiment repeated),
+        else from the start. Raises as :meth:`create` (AxisBusy, AxisUnavailable, ...)."""
+        rec = self.store.get(job_id)
+        if rec is None:
+            raise JobNotFound(f"job_id: no job {job_id!r}")
+        log = Path(rec.log_path)
+        resume = log.exists() and read_log(log).spec is not None
+        spec = parse_logged_spec(read_log(log).spec) if resume else parse_spec(rec.spec)
+        job = _Job(job_id, spec, log)
+        self._take_axis(job)
+        self._start(job, resume=resume)
+
+    def live_count(self) -> int:
+        """Jobs whose thread runs in this process now."""
+        with self._lock:
+            return sum(1 for j in self._jobs.values() if j.thread and j.thread.is_alive())
 
     def cancel(self, job_id: str) -> None:
         """Stop the job; a running experiment is aborted on the axis."""
@@ -390,7 +436,10 @@ class JobManager:
         job = _Job(job_id, spec, log)
         self._take_axis(job)
         if rec is None:
-            self.store.add(job_id, spec.model_dump(mode="json"), str(log), state="interrupted")
+            self.store.add(job_id, spec.model_dump(mode="json"), str(log), state="interrupted",
+                           owner=self.instance)  # fmt: skip
+        else:
+            self.store.update(job_id, owner=self.instance)
         self._start(job, resume=True)
         return job_id
 
@@ -409,6 +458,8 @@ class JobManager:
         for job in live:
             job.thread.join(max(deadline - time.monotonic(), 0.1))
         self.connector.close()
+        self._beating.set()
+        self._heart.join()
         self.store.close()
 
     def _interrupt(self, job: _Job) -> None:

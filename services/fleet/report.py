@@ -1,0 +1,115 @@
+"""The fleet report: per machine the validated worst-case settling time (ms) of the individually
+tuned controller (``ESC``), the common designs (``common``: machine in the loop; ``common-frf``:
+FRF only) and the job's FBA; the fleet's worst and median of each; and ``fleet.png`` (one bar
+group per machine, the medians as lines).
+
+A controller that did not settle within the validation window counts as not settled (None in
+the table, and as worse than any settled one in the worst / median: the median of a fleet
+where most machines did not settle is "not settled" too).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["fleet_report", "DESIGNS", "individual_times"]
+
+DESIGNS = ("ESC", "common", "common-frf", "FBA")
+
+
+def individual_times(result: dict[str, Any] | None) -> dict[str, float | None]:
+    """``ESC`` (the job's tuned controller: listed first in its result) and ``FBA`` (the first
+    baseline whose name starts with FBA) of one job's result, in ms."""
+    controllers = (result or {}).get("controllers") or {}
+    names = list(controllers)
+    out: dict[str, float | None] = {"ESC": None, "FBA": None}
+    if names:
+        out["ESC"] = _settled(controllers[names[0]])
+        fba = next((n for n in names[1:] if n.upper().startswith("FBA")), None)
+        if fba is not None:
+            out["FBA"] = _settled(controllers[fba])
+    return out
+
+
+def _settled(c: dict[str, Any]) -> float | None:
+    return None if c.get("censored") else c.get("worst_settling_ms")
+
+
+def _stats(values: list[float | None]) -> dict[str, float | None]:
+    """Worst and median (ms) with not settled as +inf; None where that is the answer."""
+    if not values:
+        return {"worst_ms": None, "median_ms": None, "settled": 0}
+    x = np.array([math.inf if v is None else v for v in values], float)
+
+    def fin(v: float) -> float | None:
+        return round(float(v), 3) if math.isfinite(v) else None
+
+    return {"worst_ms": fin(x.max()), "median_ms": fin(np.median(x)),
+            "settled": int(np.isfinite(x).sum())}  # fmt: skip
+
+
+def fleet_report(
+    fleet_id: str, jobs: list[Any], common: dict[str, dict[str, float | None]],
+    info: dict[str, Any], run_dir: Path,
+) -> dict[str, Any]:  # fmt: skip
+    """The report (module docstring); ``common`` maps a common design to its per-machine
+    times, ``info`` what the common design did (theta, subset, log)."""
+    machines: dict[str, dict[str, Any]] = {}
+    for j in jobs:
+        m = (j.spec.get("axis") or {}).get("machine", j.id)
+        times = individual_times(j.result) if j.state == "done" else {"ESC": None, "FBA": None}
+        for name, per in common.items():
+            times[name] = per.get(m)
+        machines[m] = {"job_id": j.id, "state": j.state, "worst_settling_ms": times}
+    designs = [d for d in DESIGNS if d in ("ESC", "FBA") or d in common]
+    summary = {d: _stats([v["worst_settling_ms"].get(d) for v in machines.values()])
+               for d in designs}  # fmt: skip
+    esc, com = summary["ESC"]["median_ms"], summary.get("common", {}).get("median_ms")
+    reduction = None if esc is None or com is None or com <= 0 else round(100 * (1 - esc / com), 1)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    png = _plot(machines, designs, summary, run_dir / "fleet.png")
+    return {
+        "fleet_id": fleet_id, "machines": machines, "summary": summary,
+        "median_reduction_individual_vs_common": reduction, "common_design": info,
+        "plot": str(png),
+    }  # fmt: skip
+
+
+def _plot(
+    machines: dict[str, dict[str, Any]], designs: list[str], summary: dict[str, Any], path: Path
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(machines)
+    x = np.arange(len(names))
+    width = 0.8 / len(designs)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(names) + 2), 4.0))
+    top = max([v for m in machines.values() for v in m["worst_settling_ms"].values()
+               if v is not None] or [1.0])  # fmt: skip
+    for i, d in enumerate(designs):
+        vals = [machines[n]["worst_settling_ms"].get(d) for n in names]
+        h = [top * 1.05 if v is None else v for v in vals]
+        bars = ax.bar(x + (i - (len(designs) - 1) / 2) * width, h, width, label=d)
+        for b, v in zip(bars, vals, strict=True):
+            if v is None:  # not settled within the validation window
+                b.set_hatch("//")
+                b.set_alpha(0.4)
+        med = summary[d]["median_ms"]
+        if med is not None:
+            ax.axhline(med, color=bars[0].get_facecolor(), lw=1, ls="--")
+    ax.set_xticks(x, names, rotation=45, ha="right")
+    ax.set_ylabel("worst-case settling time (ms)")
+    ax.set_title("individual ESC vs common vs FBA (dashed: medians; hatched: not settled)",
+                 fontsize=9)  # fmt: skip
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
