@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from swagger_ui_bundle import swagger_ui_path
 
 from hal.client import HalClient
-from services.api import routes_axes, routes_dashboard, routes_health, routes_jobs
+from services.api import routes_axes, routes_dashboard, routes_fleets, routes_health, routes_jobs
 from services.api.auth import require_same_origin, require_token
 from services.api.errors import validation_handler
 from services.api.settings import ApiSettings
@@ -33,24 +33,40 @@ def open_job_manager(settings: ApiSettings, hal: HalClient):
     """The job manager over ``hal`` with its store and logs under ``settings.runs_dir``."""
     from services.api.connector import SharedHalConnector
     from services.jobs.manager import JobManager
+    from services.jobs.store import open_store
 
     where = ", ".join(settings.connect) or "the service's Zenoh session"
     connector = SharedHalConnector(hal, timeout_s=settings.hal_timeout_s, endpoint=where)
+    store = open_store(settings.store or settings.runs_dir / "jobs.sqlite")
     return JobManager(
-        runs_dir=settings.runs_dir, connector=connector, max_live_jobs=settings.max_live_jobs
-    )
+        runs_dir=settings.runs_dir, connector=connector, max_live_jobs=settings.max_live_jobs,
+        store=store, instance_id=settings.instance,
+    )  # fmt: skip
+
+
+def open_fleet_manager(settings: ApiSettings, hal: HalClient, jobs):
+    """The fleet scheduler of this instance (:mod:`services.fleet.manager`)."""
+    from services.fleet.manager import FleetManager
+
+    endpoint = settings.connect[0] if settings.connect else "tcp/127.0.0.1:7447"
+    return FleetManager(jobs, live_machines=lambda: [m for m, _ in hal.axes()],
+                        endpoint=endpoint, capacity=settings.max_live_jobs)  # fmt: skip
 
 
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: ApiSettings = app.state.settings
-    hal = HalClient(list(settings.connect), list(settings.listen), settings.lease_ms)
+    hal = HalClient(list(settings.connect), list(settings.listen), settings.lease_ms,
+                    mode=settings.zenoh_mode)  # fmt: skip
     try:
         jobs = open_job_manager(settings, hal)
+        fleets = open_fleet_manager(settings, hal, jobs)
         try:
             app.state.service = ServiceState(settings=settings, hal=hal, jobs=jobs)
+            app.state.fleets = fleets
             yield
         finally:
+            fleets.close()
             jobs.close()
     finally:
         hal.close()
@@ -79,6 +95,7 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
     # before routes_jobs: its /jobs/{job_id} would take /jobs/search
     app.include_router(routes_dashboard.router, dependencies=protected)
     app.include_router(routes_jobs.router, dependencies=protected)
+    app.include_router(routes_fleets.router, dependencies=protected)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     app.mount("/docs-assets", StaticFiles(directory=swagger_ui_path), name="docs-assets")

@@ -36,3 +36,9 @@ class ApiSettings:
     # Host: a page from elsewhere cannot reach us through a rebound DNS name
     allowed_hosts: tuple[str, ...] = ()
     max_live_jobs: int = 16
+    # several instances (issue 16): the job store (None: <runs_dir>/jobs.sqlite, or a
+    # postgresql:// URL shared by the instances), the Zenoh session's mode ("client" when
+    # ``connect`` lists routers) and this instance's id in the store (None: host-pid-random)
+    store: str | None = None
+    zenoh_mode: str = "peer"
+    instance: str | None = None

@@ -47,6 +47,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="a Host name (besides loopback) that may change state without SETTLE_API_TOKEN",
     )
     p.add_argument("--max-live-jobs", type=int, default=16, help="cap on jobs alive at once")
+    p.add_argument(
+        "--router", action="append", default=[], metavar="ENDPOINT",
+        help="connect as a Zenoh client to this router (settle router, zenohd; repeatable)",
+    )  # fmt: skip
+    p.add_argument(
+        "--store", default=None, metavar="URL",
+        help="job store: postgresql://... shared by several instances (default: SQLite in "
+        "--runs-dir)",
+    )  # fmt: skip
+    p.add_argument("--instance", default=None, help="this instance's id in a shared store")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info"])
     p.set_defaults(func=_run)
 
@@ -60,18 +70,29 @@ def _run(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:
         raise UserError(f"--port: expected 1..65535, got {args.port}")
-    for ep in args.endpoint:
+    if args.router and args.endpoint:
+        raise UserError("--router: give routers or --endpoint peers, not both")
+    for ep in args.endpoint + args.router:
         try:
-            check_endpoint("--endpoint", ep)
+            check_endpoint("--router" if ep in args.router else "--endpoint", ep)
         except ValueError as exc:
             raise UserError(str(exc)) from None
-    machines = args.embedded_axis or ([] if args.endpoint else ["wb-ref"])
+    machines = args.embedded_axis or ([] if args.endpoint or args.router else ["wb-ref"])
+    if args.router and machines:
+        raise UserError("--embedded-axis: not with --router (start nodes against the router)")
     try:
         args.runs_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--runs-dir: {exc.strerror or exc}") from None
+    if args.store is not None:
+        from services.jobs.store import open_store
+
+        try:
+            open_store(args.store).close()  # reachable now: a wrong URL is one line, not a trace
+        except (ValueError, OSError) as exc:
+            raise UserError(f"--store: {exc}") from None
     with stop_signals(), contextlib.ExitStack() as stack:
-        endpoints = list(args.endpoint)
+        endpoints = list(args.endpoint or args.router)
         for machine in machines:
             emb = EmbeddedAxis(machine)
             try:
@@ -86,6 +107,8 @@ def _run(args: argparse.Namespace) -> int:
         settings = ApiSettings(
             connect=tuple(endpoints), runs_dir=args.runs_dir,
             allowed_hosts=tuple(args.allowed_host), max_live_jobs=args.max_live_jobs,
+            store=args.store, zenoh_mode="client" if args.router else "peer",
+            instance=args.instance,
         )  # fmt: skip
         if args.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
             print(

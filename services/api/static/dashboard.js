@@ -779,3 +779,37 @@ route();
 setInterval(refreshAll, 4000);
 // for tests and the curious: the render cost and how many events arrived
 window.settleDashboard = { model, charts };
+
+// ------------------------------------------------------------------ fleets (issue 16)
+// newest first from GET /fleets; a row links to the fleet's record and, once reported, its PNG
+async function refreshFleets() {
+  const body = $("fleets").querySelector("tbody");
+  let fleets = [];
+  try { fleets = await api("/fleets"); $("fleets-status").textContent = ""; }
+  catch (e) { $("fleets-status").textContent = e.message; return; }
+  $("fleets-total").textContent = fleets.length ? `(${fleets.length})` : "";
+  const rows = await Promise.all(fleets.slice(0, 20).map(async (f) => {
+    const tr = document.createElement("tr");
+    const a = el("a", f.name ? `${f.name} · ${f.id}` : f.id);
+    a.href = `/fleets/${enc(f.id)}`;
+    const first = el("td"); first.appendChild(a);
+    const p = f.progress || {};
+    let medians = "—";
+    if (f.state === "done") {
+      try {
+        const s = (await api(`/fleets/${enc(f.id)}`)).report.summary;
+        const m = (d) => (s[d] && s[d].median_ms != null ? s[d].median_ms.toFixed(2) : "not settled");
+        medians = `${m("ESC")} / ${s.common ? m("common") : "—"} ms`;
+      } catch (e) { medians = e.message; }
+    }
+    const last = el("td", medians);
+    if (f.state === "done") {
+      const img = el("a", " plot"); img.href = `/fleets/${enc(f.id)}/plot`; last.appendChild(img);
+    }
+    tr.append(first, el("td", f.state + (p.phase ? ` (${p.phase})` : "")), el("td", `${p.done || 0}/${p.jobs || 0}`), last);
+    return tr;
+  }));
+  body.replaceChildren(...rows);
+}
+refreshFleets();
+setInterval(refreshFleets, 4000);
