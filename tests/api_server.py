@@ -29,6 +29,7 @@ class ServeProcess:
         machine: str = "wb-ref",
         token: str | None = None,
         endpoint: str | None = None,
+        axis_args: list[str] | None = None,
     ) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -41,6 +42,8 @@ class ServeProcess:
         if token is not None:
             env["SETTLE_API_TOKEN"] = token
         axis = ["--endpoint", endpoint] if endpoint else ["--embedded-axis", machine]
+        if axis_args is not None:  # e.g. --router R --store postgresql://... (issue 16)
+            axis = list(axis_args)
         cmd = [sys.executable, "-m", "services.cli", "serve", "--port", str(self.port), *axis,
                "--runs-dir", str(runs_dir), "--log-level", "warning"]  # fmt: skip
         self.proc = subprocess.Popen(

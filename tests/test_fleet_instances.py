@@ -1,0 +1,102 @@
+"""Fleets end to end with real processes: a router, simulated nodes connected only to it, two
+``settle serve`` instances sharing a real PostgreSQL store. The first instance is killed with
+SIGKILL while it runs the fleet's jobs; the second picks them up from the store and the logs,
+finishes the fleet (its common design and report), and no experiment is repeated or lost: every
+execution the nodes counted is in exactly one log, and every logged experiment ran once. The
+nodes run in real time (pace 1), as on machines."""
+
+from __future__ import annotations
+
+import httpx
+
+from hal.client import HalClient
+from services.fleet.embedded import EmbeddedFleet
+from services.mcap_log import read_log
+from tests.api_server import ServeProcess
+from tests.postgres_server import postgres_server
+from tests.process_helpers import until
+
+MACHINES = ["wb-001", "wb-002"]
+FLEET = {
+    "name": "two instances", "machines": MACHINES, "max_concurrent": 2,
+    # a given box and one baseline: the box estimate and LS cost ~20 s of CPU per job here
+    "job": {"budget": {"max_experiments": 40, "max_experiments_per_tau": 20}, "baselines": ["fba"],
+            "controller": {"lower": [50, 0.01, 0.1, 1], "upper": [300, 1, 1.7, 16]}},
+    "common": {"subset": 2, "max_experiments": 6, "max_experiments_per_tau": 6},
+}  # fmt: skip
+
+
+def _serve(runs, router: str, store: str, name: str) -> ServeProcess:
+    args = ["--router", router, "--store", store, "--instance", name, "--max-live-jobs", "4"]
+    srv = ServeProcess(runs, axis_args=args)
+    srv.wait_ready(120)
+    return srv
+
+
+def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
+    with postgres_server() as store, EmbeddedFleet(MACHINES, pace=1.0) as fleet:
+        runs = tmp_path / "runs"
+        a = _serve(runs, fleet.router.endpoint, store, "A")
+        b = None
+        try:
+            with httpx.Client(base_url=a.url, timeout=30) as http:
+                # bad input: 422 naming the field
+                bad = http.post("/fleets", json={**FLEET, "job": {"task": {"e_b_m": -1}}})
+                assert bad.status_code == 422
+                assert bad.json()["detail"][0]["loc"] == ["body", "job", "task", "e_b_m"]
+                none = http.post("/fleets", json={"select": "wb-9*"})
+                assert none.status_code == 422 and none.json()["detail"][0]["loc"] == [
+                    "body", "select"]  # fmt: skip
+                fleet_id = http.post("/fleets", json=FLEET).json()["id"]
+
+                def a_running(experiments: int) -> list[dict]:
+                    jobs = http.get(f"/fleets/{fleet_id}").json()["jobs"]
+                    mine = [j for j in jobs if j["owner"] == "A" and j["state"] == "running"]
+                    done = len(mine) == 2 and min(j["experiments"] for j in mine) >= experiments
+                    return mine if done else []
+
+                # A holds the fleet's bound (2 live jobs): B, started now, finds nothing to take
+                until(lambda: a_running(0), 60, "two jobs taken by instance A")
+                b = _serve(runs, fleet.router.endpoint, store, "B")
+                on_a = until(lambda: a_running(3), 180, "A's jobs to run experiments")
+            a.kill9()
+            with httpx.Client(base_url=b.url, timeout=30) as http:
+
+                def finished() -> dict | None:
+                    rec = http.get(f"/fleets/{fleet_id}").json()
+                    return rec if rec["state"] in ("done", "failed") else None
+
+                rec = until(finished, 240, "the fleet to finish on instance B", poll_s=0.5)
+                assert rec["state"] == "done", rec["error"]
+                assert {j["id"]: j["owner"] for j in rec["jobs"]} == {
+                    j["id"]: "B" for j in rec["jobs"]}  # fmt: skip
+                assert [f["id"] for f in http.get("/fleets").json()] == [fleet_id]
+                png = http.get(f"/fleets/{fleet_id}/plot")
+                assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+                report = rec["report"]
+                for m in MACHINES:
+                    assert set(report["machines"][m]["worst_settling_ms"]) == {
+                        "ESC", "common", "common-frf", "FBA"}  # fmt: skip
+                # A's jobs were resumed from their logs: the experiments A logged were replayed
+                for j in on_a:
+                    job = http.get(f"/jobs/{j['id']}").json()
+                    assert job["state"] == "done"
+                    assert job["progress"]["replayed"] >= 3
+            # nothing repeated or lost: the nodes' execution counters equal the logged runs
+            logged = 0
+            for m in MACHINES:
+                log = read_log(runs / f"{fleet_id}-{m}" / "job.mcap")
+                assert log.complete and log.result is not None
+                ids = [x.request.experiment_id for x in log.experiments]
+                assert len(ids) == len(set(ids))
+                logged += len(ids) + len(log.frfs)
+            common = read_log(runs / fleet_id / "common.mcap")
+            logged += len(common.experiments)
+            with HalClient([fleet.router.endpoint], mode="client") as hal:
+                executed = sum(hal.info(m, "x").executions for m in MACHINES)
+            assert executed == logged
+        finally:
+            if a.proc.poll() is None:
+                a.kill9()
+            if b is not None:
+                assert b.stop() == 0, b.output()
