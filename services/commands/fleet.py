@@ -50,6 +50,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="ESC budget of every job and of the common design (overrides the file)",
     )
     p.add_argument("--max-concurrent", type=int, default=None, help="jobs at once (fleet-wide)")
+    p.add_argument(
+        "--job",
+        metavar="FILE",
+        default=None,
+        help="the job every axis gets: a job file (.toml/.json) without [axis]",
+    )
+    p.add_argument(
+        "--common-subset",
+        type=int,
+        default=None,
+        help="machines the common design is tuned on in the loop (default 3)",
+    )
     p.add_argument("--capacity", type=int, default=16, help="jobs this instance runs at once")
     p.add_argument(
         "--store",
@@ -90,6 +102,10 @@ def _spec(args: argparse.Namespace, router: str | None) -> Any:
         else:
             data = load_fleet_spec(args.spec).model_dump(mode="json")
             data = {k: v for k, v in data.items() if v is not None}
+        if args.job is not None:
+            data["job"] = _job_file(args.job)
+        if args.common_subset is not None:
+            data["common"] = {**(data.get("common") or {}), "subset": args.common_subset}
         if args.max_experiments is not None:
             n = args.max_experiments
             job = dict(data.get("job") or {})
@@ -104,6 +120,20 @@ def _spec(args: argparse.Namespace, router: str | None) -> Any:
         return parse_fleet_spec(data, args.spec or "--embedded")
     except SpecError as exc:
         raise UserError(str(exc)) from None
+
+
+def _job_file(path: str) -> dict[str, Any]:
+    import tomllib
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+        data = json.loads(text) if p.suffix.lower() == ".json" else tomllib.loads(text)
+    except OSError as exc:
+        raise UserError(f"--job: {path}: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise UserError(f"--job: {path}: invalid file: {exc}") from None
+    return data
 
 
 def _main(args: argparse.Namespace) -> int:
