@@ -50,7 +50,7 @@ def test_embedded_fleet_json_line_matches_store_and_logs(tmp_path) -> None:
     assert len(children) >= 3  # the router and the two nodes ran ...
     assert not [c for c in children if alive(c)]  # ... and none is left
     store = JobStore(runs / "jobs.sqlite")
-    for m, row in line["machines"].items():
+    for row in line["machines"].values():
         times = row["worst_settling_ms"]
         assert set(times) == {"ESC", "common", "common-frf", "FBA"}
         rec = store.get(row["job_id"])
