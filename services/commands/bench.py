@@ -1,7 +1,8 @@
 """``settle bench [--json] [--only sim,hal,ads,optimizer,service,clients,reset]``: the speed
 figures of the README (``ads``: an experiment over the ADS driver vs the sim backend;
 ``clients``: 16 pollers + 4 SSE readers against a flat-out job, :mod:`services.bench.clients`;
-``reset``: HOSIDF throughput and one GFA run)."""
+``reset``: HOSIDF throughput and one GFA run; ``fleet``: 1/4/8/16 paced axes through a router,
+experiments/s and service CPU per experiment, a router outage, :mod:`services.bench.fleet`)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "ads", "optimizer", "service", "clients", "reset")
+SECTIONS = ("sim", "hal", "ads", "optimizer", "service", "clients", "reset", "fleet")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +41,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "clients":
         from services.bench.clients import measure
+
+        return measure()
+    if name == "fleet":
+        from services.bench.fleet import measure
 
         return measure()
     if name == "reset":
