@@ -10,10 +10,10 @@ from __future__ import annotations
 import httpx
 
 from hal.client import HalClient
+from services.bench.postgres_server import postgres_server
 from services.fleet.embedded import EmbeddedFleet
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
-from tests.postgres_server import postgres_server
 from tests.process_helpers import until
 
 MACHINES = ["wb-001", "wb-002"]

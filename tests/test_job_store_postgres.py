@@ -10,9 +10,9 @@ from collections.abc import Iterator
 
 import pytest
 
+from services.bench.postgres_server import postgres_server
 from services.jobs.postgres_store import PostgresJobStore
 from services.jobs.store import JobStore, SqlJobStore, open_store
-from tests.postgres_server import postgres_server
 
 
 @pytest.fixture(scope="module")

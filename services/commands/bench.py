@@ -2,7 +2,9 @@
 figures of the README (``ads``: an experiment over the ADS driver vs the sim backend;
 ``clients``: 16 pollers + 4 SSE readers against a flat-out job, :mod:`services.bench.clients`;
 ``reset``: HOSIDF throughput and one GFA run; ``fleet``: 1/4/8/16 paced axes through a router,
-experiments/s and service CPU per experiment, a router outage, :mod:`services.bench.fleet`)."""
+experiments/s and service CPU per experiment, a router outage, :mod:`services.bench.fleet`;
+``fleet-instances``: 16 paced nodes, two instances on PostgreSQL, one SIGKILLed mid-fleet, a
+router restart, :mod:`services.bench.fleet_instances`)."""
 
 from __future__ import annotations
 
@@ -12,13 +14,25 @@ import os
 import platform
 import time
 
-SECTIONS = ("sim", "hal", "ads", "optimizer", "service", "clients", "reset", "fleet")
+SECTIONS = (
+    "sim",
+    "hal",
+    "ads",
+    "optimizer",
+    "service",
+    "clients",
+    "reset",
+    "fleet",
+    "fleet-instances",
+)
+# sections a bare `settle bench` runs: fleet-instances needs PostgreSQL and ~10 min
+DEFAULT_SECTIONS = tuple(s for s in SECTIONS if s != "fleet-instances")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="measure simulator, HAL, optimiser and service speed")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
+    p.add_argument("--only", default=",".join(DEFAULT_SECTIONS), help="comma-separated sections")
     p.set_defaults(func=_run)
 
 
@@ -41,6 +55,10 @@ def _section(name: str) -> dict:
         return measure()
     if name == "clients":
         from services.bench.clients import measure
+
+        return measure()
+    if name == "fleet-instances":
+        from services.bench.fleet_instances import measure
 
         return measure()
     if name == "fleet":

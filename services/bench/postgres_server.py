@@ -1,5 +1,6 @@
-"""A real PostgreSQL server for tests, from Debian's package (``apt-get install postgresql``:
-``/usr/lib/postgresql/<v>/bin/{initdb,pg_ctl}``), in a temporary directory on a free port.
+"""A real PostgreSQL server for tests and the fleet bench, from Debian's package (``apt-get
+install postgresql``: ``/usr/lib/postgresql/<v>/bin/{initdb,pg_ctl}``), in a temporary directory
+on a free port.
 
 PostgreSQL refuses to run as root, so as root the server runs as the ``postgres`` user the
 package creates (``runuser``). Missing binaries are an error, never a skip (``.ci/run`` and
