@@ -167,7 +167,7 @@ class FleetManager:
 
     def _adopt_orphans(self) -> None:
         for rec in self.store.orphans(self.stale_s):
-            if rec.owner == self.instance and rec.id in self.jobs._jobs:
+            if rec.owner == self.instance and self.jobs.runs_here(rec.id):
                 continue  # ours and known here: it ended interrupted by our own close
             if self.store.claim(rec.id, self.instance, rec.owner, rec.state):
                 self._start(rec.id, back_to=("queued", ""))

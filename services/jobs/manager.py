@@ -306,6 +306,11 @@ class JobManager:
         self._take_axis(job)
         self._start(job, resume=resume)
 
+    def runs_here(self, job_id: str) -> bool:
+        """Whether this process has run (or runs) ``job_id`` since it started."""
+        with self._lock:
+            return job_id in self._jobs
+
     def live_count(self) -> int:
         """Jobs whose thread runs in this process now."""
         with self._lock:
