@@ -32,6 +32,11 @@ thread renews the lease every third of ``lease_ttl_s`` and releases it when the 
 crashed owner stops renewing and the axis is free after ``lease_ttl_s``. ``max_live_jobs`` caps
 the jobs alive in this process (:class:`QueueFull`).
 
+Several instances on one store (``instance_id``; PostgreSQL, :mod:`services.jobs.postgres_store`):
+a job's row names the instance that runs it (``owner``) and every instance beats a heartbeat
+into the store every ``heartbeat_s``; :meth:`start_stored` runs a job another instance left (it
+died, or stopped) or a fleet's pending job, once :mod:`services.fleet.manager` has claimed it.
+
 Stopping the process: :meth:`close` (SIGTERM / SIGINT of ``settle serve`` and ``settle run``)
 *interrupts* live jobs: the log is shut first (nothing more is written but the ``interrupted``
 event), the experiment in flight is aborted at the axis — the node does not cache an aborted
