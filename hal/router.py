@@ -32,11 +32,24 @@ __all__ = ["router_config", "serve_router", "build_parser", "main"]
 
 
 def router_config(
-    listen: Sequence[str], connect: Sequence[str] = (), lease_ms: int = DEFAULT_LEASE_MS
-) -> zenoh.Config:
+    listen: Sequence[str], connect: Sequence[str] = (), lease_ms: int = DEFAULT_LEASE_MS,
+    config_file: str | None = None,
+) -> zenoh.Config:  # fmt: skip
     """The peers' config (:func:`hal.zenoh_config.session_config`: endpoints checked, scouting
-    off, link lease ``lease_ms`` ms) in ``mode: "router"``."""
+    off, link lease ``lease_ms`` ms) in ``mode: "router"``. ``config_file``: a zenoh JSON5 file
+    whose settings come first — zenoh's own protection for a LAN address: TLS
+    (``transport.link.tls``), user/password (``transport.auth.usrpwd``), an access-control list
+    (``access_control``) — then the endpoints, mode and scouting above are set on it."""
     conf = session_config(listen, connect, lease_ms)
+    if config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(config_file)
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            raise ValueError(f"--config: {config_file}: {exc}") from None
+        base = session_config(listen, connect, lease_ms)  # the endpoint checks and settings
+        for key in ("listen/endpoints", "connect/endpoints", "scouting/multicast/enabled",
+                    "scouting/gossip/enabled", "transport/link/tx/lease"):  # fmt: skip
+            conf.insert_json5(key, base.get_json(key))
     conf.insert_json5("mode", json.dumps("router"))
     return conf
 
@@ -46,6 +59,7 @@ def serve_router(
     connect: Sequence[str] = (),
     lease_ms: int = DEFAULT_LEASE_MS,
     parent_fd: int | None = None,
+    config_file: str | None = None,
 ) -> int:
     """Route until SIGINT / SIGTERM (or EOF on ``parent_fd``); the process exit code."""
     stop = threading.Event()
@@ -55,7 +69,7 @@ def serve_router(
         sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
     }
     try:
-        conf = router_config(listen, connect, lease_ms)
+        conf = router_config(listen, connect, lease_ms, config_file)
         with zenoh.open(conf) as session:
             print(f"hal.router ready {' '.join(listen) or '-'} zid {session.zid()}", flush=True)
             while not stop.wait(0.5):
@@ -81,6 +95,10 @@ def build_parser(prog: str = "python -m hal.router") -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="link lease (ms)")
     p.add_argument(
+        "--config", default=None, metavar="FILE",
+        help="zenoh JSON5 config with TLS, authentication or access control (README)",
+    )  # fmt: skip
+    p.add_argument(
         "--parent-fd", type=int, default=None, metavar="FD",
         help="stop when this pipe (held open by the parent) reaches EOF",
     )  # fmt: skip
@@ -92,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.listen:
         print("hal.router: give at least one --listen endpoint", file=sys.stderr)
         return 2
-    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd)
+    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd, args.config)
 
 
 if __name__ == "__main__":

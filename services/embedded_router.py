@@ -24,16 +24,21 @@ from services.embedded import EmbeddedAxisError, free_port, spawn_node
 __all__ = ["EmbeddedRouter", "router_command"]
 
 
-def router_command(port: int) -> list[str]:
-    """``python -m hal.router --listen tcp/127.0.0.1:<port>``."""
-    return [sys.executable, "-m", "hal.router", "--listen", f"tcp/127.0.0.1:{port}"]
+def router_command(port: int, config_file: str | None = None) -> list[str]:
+    """``python -m hal.router --listen tcp/127.0.0.1:<port> [--config FILE]``."""
+    extra = [] if config_file is None else ["--config", config_file]
+    return [sys.executable, "-m", "hal.router", "--listen", f"tcp/127.0.0.1:{port}", *extra]
 
 
 class EmbeddedRouter:
     """Start a router on ``port`` (default: a free one) and wait until it accepts TCP
     connections (``start_timeout_s``, s). :meth:`restart` starts it again on the same port."""
 
-    def __init__(self, port: int | None = None, start_timeout_s: float = 20.0) -> None:
+    def __init__(
+        self, port: int | None = None, start_timeout_s: float = 20.0,
+        config_file: str | None = None,
+    ) -> None:  # fmt: skip
+        self.config_file = config_file
         self.port = free_port() if port is None else int(port)
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.start_timeout_s = float(start_timeout_s)
@@ -43,7 +48,8 @@ class EmbeddedRouter:
 
     def start(self) -> EmbeddedRouter:
         self._stderr = tempfile.TemporaryFile()
-        self.proc, self._pipe = spawn_node(router_command(self.port), stderr=self._stderr)
+        cmd = router_command(self.port, self.config_file)
+        self.proc, self._pipe = spawn_node(cmd, stderr=self._stderr)
         deadline = time.monotonic() + self.start_timeout_s
         while not _accepts(self.port):
             code = self.proc.poll()

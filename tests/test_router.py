@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from hal.client import HalClient
 from hal.lease import LeaseRequest
 from services.embedded import PACKAGE_ROOT, spawn_node
@@ -74,3 +76,27 @@ def test_settle_router_command_stops_cleanly_and_rejects_bad_endpoint() -> None:
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+@pytest.mark.parametrize("permission", ["allow", "deny"])
+def test_router_config_file_access_control(tmp_path, permission: str) -> None:
+    """``--config``: zenoh's own access control on the router. With ``deny`` by default and no
+    rule a client connected to it sees no node, although the node is up and connected too; the
+    same file with ``allow`` (the control) lets it through."""
+    conf = tmp_path / "router.json5"
+    conf.write_text(
+        f'{{access_control: {{enabled: true, default_permission: "{permission}", rules: [], '
+        "subjects: [], policies: []}}"
+    )
+    router = EmbeddedRouter(config_file=str(conf)).start()
+    proc, pipe = _node(router.endpoint, "wb-002")
+    try:
+        with HalClient([router.endpoint], mode="client") as hal:
+            assert hal.wait_for_axis("wb-002", "x", 30 if permission == "allow" else 8) == (
+                permission == "allow"
+            )
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        os.close(pipe)
+        assert router.stop() == 0

@@ -10,6 +10,7 @@ put zenoh's own protection in front (README, "Deployment": TLS, authentication, 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from hal.zenoh_config import check_endpoint
 from services.cli import UserError
@@ -40,4 +41,6 @@ def _run(args: argparse.Namespace) -> int:
                 check_endpoint(name, ep)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
-    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd)
+    if args.config is not None and not Path(args.config).is_file():
+        raise UserError(f"--config: {args.config}: no such file")
+    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd, args.config)
