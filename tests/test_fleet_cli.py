@@ -98,3 +98,13 @@ def test_fleet_user_errors_are_one_line(tmp_path) -> None:
     assert r.returncode == 2 and json.loads(r.stdout)["error"].endswith(
         "routers: give the routers the nodes connect to"
     )
+    from services.embedded import free_port
+
+    dead = tmp_path / "dead.toml"
+    dead.write_text(f'machines = ["wb-001"]\nrouters = ["tcp/127.0.0.1:{free_port()}"]\n')
+    r = _settle("fleet", str(dead), "--runs-dir", str(tmp_path / "runs"))
+    assert r.returncode == 2
+    assert r.stderr.startswith("settle fleet: routers: no router answers at tcp/127.0.0.1:")
+    r = _settle("fleet", "--resume", "fleet-x", "--runs-dir", str(tmp_path / "runs"))
+    assert (r.returncode, r.stderr.strip()) == (
+        2, "settle fleet: --resume: no fleet 'fleet-x' in this store")  # fmt: skip

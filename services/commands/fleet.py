@@ -9,8 +9,9 @@ and stops them after. ``--store postgresql://...`` shares the job store with oth
 (``settle serve --store``): each takes pending jobs and picks up those of a dead instance.
 ``--json``: stdout carries one JSON line ``{"fleet_id", "machines": {<machine>:
 {"worst_settling_ms": {"ESC", "common", "common-frf", "FBA"}}}, "summary", "wall_s", ...}``.
-Exit codes as ``settle run``: 0 done, 1 failed, 2 a user error, 130 interrupted (resumable: the
-fleet's jobs are picked up again by the next instance on the same store).
+Exit codes as ``settle run``: 0 done, 1 failed, 2 a user error, 130 interrupted: ``settle fleet
+--resume FLEET_ID`` (with ``--embedded`` and the same machines for an embedded fleet) continues
+it, each job from its log (any instance on the same store picks the jobs up as well).
 """
 
 from __future__ import annotations
@@ -70,6 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--runs-dir", default="runs", help="where logs (and the SQLite store) live")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.add_argument("--resume", metavar="FLEET_ID", default=None,
+                   help="continue an interrupted fleet of this store (with --embedded: on new "
+                        "simulated nodes for its machines)")  # fmt: skip
     p.set_defaults(func=_main)
 
 
@@ -95,6 +99,8 @@ def _spec(args: argparse.Namespace, router: str | None) -> Any:
     from services.fleet.spec import load_fleet_spec, parse_fleet_spec
     from services.jobs.spec import SpecError
 
+    if args.resume is not None:
+        return _stored_spec(args, router)
     try:
         if args.embedded:
             data: dict[str, Any] = {"name": "embedded", "machines": args.embedded,
@@ -122,6 +128,30 @@ def _spec(args: argparse.Namespace, router: str | None) -> Any:
         raise UserError(str(exc)) from None
 
 
+def _stored_spec(args: argparse.Namespace, router: str | None) -> Any:
+    """The spec of the stored fleet ``args.resume`` (its machines as resolved when it was
+    created), on ``router`` when given (new embedded nodes)."""
+    from services.fleet.spec import parse_fleet_spec
+    from services.jobs.store import open_store
+
+    try:
+        store = open_store(args.store or Path(args.runs_dir) / "jobs.sqlite")
+    except ValueError as exc:
+        raise UserError(f"--store: {exc}") from None
+    try:
+        rec = store.get_fleet(args.resume)
+    finally:
+        store.close()
+    if rec is None:
+        raise UserError(f"--resume: no fleet {args.resume!r} in this store")
+    data = {k: v for k, v in rec.spec.items() if k != "selected_by"}
+    if router is not None:
+        data["routers"] = [router]
+    if args.embedded and sorted(args.embedded) != sorted(data.get("machines") or []):
+        raise UserError(f"--embedded: fleet {args.resume} has the machines {data['machines']}")
+    return parse_fleet_spec(data, f"fleet {args.resume}")
+
+
 def _job_file(path: str) -> dict[str, Any]:
     import tomllib
 
@@ -140,7 +170,9 @@ def _main(args: argparse.Namespace) -> int:
     from services.fleet.embedded import EmbeddedFleet
     from services.signals import stop_signals
 
-    if bool(args.spec) == bool(args.embedded):
+    if args.resume is not None and args.spec:
+        raise UserError("--resume: give the fleet id alone (or with --embedded), not a file")
+    if args.resume is None and bool(args.spec) == bool(args.embedded):
         raise UserError("give a fleet file or --embedded MACHINE... (one of them)")
     t0 = time.perf_counter()
     emb = None
@@ -162,8 +194,9 @@ def _main(args: argparse.Namespace) -> int:
                     raise UserError(f"{args.spec}: routers: give the routers the nodes connect to")
             report = _run(args, spec)
         except KeyboardInterrupt:
-            raise UserError("interrupted; the fleet's jobs resume on the next instance of "
-                            "its store", code=130) from None  # fmt: skip
+            fid = getattr(args, "fleet_id", None)
+            how = "" if fid is None else f"; continue with settle fleet --resume {fid}"
+            raise UserError(f"interrupted{how}", code=130) from None
         finally:
             if emb is not None:
                 emb.stop()
@@ -198,7 +231,14 @@ def _run(args: argparse.Namespace, spec: Any) -> dict[str, Any]:
         store = open_store(args.store or runs / "jobs.sqlite")
     except ValueError as exc:
         raise UserError(f"--store: {exc}") from None
-    hal = HalClient(spec.routers, mode="client")
+    try:
+        hal = HalClient(spec.routers, mode="client")
+    except Exception as exc:  # zenoh.ZError: a client session needs a router at open
+        store.close()
+        where = ", ".join(spec.routers)
+        raise UserError(
+            f"routers: no router answers at {where}: {str(exc).split('!')[0]}"
+        ) from None
     mgr = JobManager(runs, SharedHalConnector(hal, endpoint=", ".join(spec.routers)), store=store,
                      max_live_jobs=max(args.capacity, 1))  # fmt: skip
     fm = FleetManager(mgr, live_machines=lambda: [m for m, _ in hal.axes()],
@@ -207,9 +247,10 @@ def _run(args: argparse.Namespace, spec: Any) -> dict[str, Any]:
         if spec.select is not None:
             time.sleep(1.0)  # liveliness tokens arrive within the first second
         try:
-            fleet_id = fm.create(spec)
+            fleet_id = args.resume or fm.create(spec)
         except ValueError as exc:
             raise UserError(str(exc)) from None
+        args.fleet_id = fleet_id  # named by the interrupt message
         print(f"fleet {fleet_id}: {len(fm.get(fleet_id)['jobs'])} jobs, logs in {runs}",
               file=sys.stderr, flush=True)  # fmt: skip
         rec = fm.get(fleet_id)

@@ -84,6 +84,13 @@ def _run(args: argparse.Namespace) -> int:
         args.runs_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--runs-dir: {exc.strerror or exc}") from None
+    if args.router:
+        from hal.client import HalClient
+
+        try:  # a client session needs a router at open: say so in one line, not in uvicorn's
+            HalClient(args.router, mode="client").close()
+        except Exception:
+            raise UserError(f"--router: no router answers at {', '.join(args.router)}") from None
     if args.store is not None:
         from services.jobs.store import open_store
 
