@@ -38,3 +38,9 @@ class ApiSettings:
     allowed_hosts: tuple[str, ...] = ()
     max_live_jobs: int = 16
     tls: TlsFiles | None = None
+    # several instances (issue 16): the job store (None: <runs_dir>/jobs.sqlite, or a
+    # postgresql:// URL shared by the instances), the Zenoh session's mode ("client" when
+    # ``connect`` lists routers) and this instance's id in the store (None: host-pid-random)
+    store: str | None = None
+    zenoh_mode: str = "peer"
+    instance: str | None = None
