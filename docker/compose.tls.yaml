@@ -28,7 +28,7 @@ services:
               "--tls-mtls"]
     healthcheck:
       test: ["CMD", "settle", "hal", "ping", "--machine", "wb-001", "--axis", "x",
-             "--connect", "tls/router:7447", "--timeout", "5", "--tls-ca", "/certs/ca.pem",
+             "--router", "tls/router:7447", "--timeout", "5", "--tls-ca", "/certs/ca.pem",
              "--tls-cert", "/certs/hal-wb-001.pem", "--tls-key", "/certs/hal-wb-001.key",
              "--tls-mtls"]
 
@@ -40,13 +40,13 @@ services:
               "--tls-mtls"]
     healthcheck:
       test: ["CMD", "settle", "hal", "ping", "--machine", "wb-002", "--axis", "x",
-             "--connect", "tls/router:7447", "--timeout", "5", "--tls-ca", "/certs/ca.pem",
+             "--router", "tls/router:7447", "--timeout", "5", "--tls-ca", "/certs/ca.pem",
              "--tls-cert", "/certs/hal-wb-002.pem", "--tls-key", "/certs/hal-wb-002.key",
              "--tls-mtls"]
 
   service:
     command: ["serve", "--host", "0.0.0.0", "--port", "8000",
-              "--endpoint", "tls/router:7447", "--runs-dir", "/data/runs",
+              "--router", "tls/router:7447", "--runs-dir", "/data/runs",
               "--tls-ca", "/certs/ca.pem", "--tls-cert", "/certs/service.pem",
               "--tls-key", "/certs/service.key", "--tls-mtls"]
     volumes: ["settle-runs:/data/runs", "./certs:/certs:ro"]

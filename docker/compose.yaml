@@ -27,7 +27,7 @@ services:
               "--connect", "tcp/router:7447", "--listen", "tcp/0.0.0.0:7448"]
     healthcheck:
       test: ["CMD", "settle", "hal", "ping", "--machine", "wb-001", "--axis", "x",
-             "--connect", "tcp/router:7447", "--timeout", "5"]
+             "--router", "tcp/router:7447", "--timeout", "5"]
       interval: 15s
       timeout: 10s
       retries: 3
@@ -40,7 +40,7 @@ services:
               "--connect", "tcp/router:7447", "--listen", "tcp/0.0.0.0:7448"]
     healthcheck:
       test: ["CMD", "settle", "hal", "ping", "--machine", "wb-002", "--axis", "x",
-             "--connect", "tcp/router:7447", "--timeout", "5"]
+             "--router", "tcp/router:7447", "--timeout", "5"]
       interval: 15s
       timeout: 10s
       retries: 3
@@ -50,7 +50,7 @@ services:
   service:
     <<: *settle
     command: ["serve", "--host", "0.0.0.0", "--port", "8000",
-              "--endpoint", "tcp/router:7447", "--runs-dir", "/data/runs"]
+              "--router", "tcp/router:7447", "--runs-dir", "/data/runs"]
     environment:
       SETTLE_API_TOKEN: ${SETTLE_API_TOKEN:-}
     ports: ["127.0.0.1:8000:8000"]

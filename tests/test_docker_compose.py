@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -74,7 +76,7 @@ def test_compose_parses_into_router_two_nodes_and_the_service(compose):
     assert "settle-runs" in compose["volumes"]
     # every Settle process connects to the router explicitly (no multicast across the bridge)
     for name, cmd in cmds.items():
-        flag = "--connect" if name.startswith("hal-") else "--endpoint"
+        flag = "--connect" if name.startswith("hal-") else "--router"
         assert cmd[cmd.index(flag) + 1] == "tcp/router:7447", name
         assert "router" in compose["services"][name]["depends_on"]
 
@@ -111,7 +113,7 @@ def test_one_image_restarts_healthchecks_and_no_port_beyond_loopback(compose):
     for node in ("hal-wb-001", "hal-wb-002"):
         check = _parse(services[node]["healthcheck"]["test"][2:])
         assert check.machine == settle[node][settle[node].index("--machine") + 1]
-        assert check.connect == ["tcp/router:7447"]
+        assert check.router == ["tcp/router:7447"]
     probe = services["service"]["healthcheck"]["test"]
     assert probe[1] == "python" and "http://127.0.0.1:8000/health" in probe[-1]
 
@@ -126,6 +128,45 @@ def test_the_node_healthcheck_sees_a_live_node_and_fails_without_one():
     dead = f"tcp/127.0.0.1:{free_port()}"
     gone = _settle_cli(["hal", "ping", "--machine", "wb-ref", "--connect", dead, "--timeout", "1"])
     assert gone.returncode == 1
+
+
+def test_compose_topology_with_real_processes(compose, tmp_path):
+    """The compose lines themselves, router host replaced by a real router on loopback: the
+    node connects to it, and the healthcheck and the service reach the node only through it
+    (a peer session given only the router's endpoint never sees the node's token)."""
+    from services.embedded_router import EmbeddedRouter
+    from tests.api_server import http_client, serving
+
+    services = compose["services"]
+    with EmbeddedRouter() as router:
+
+        def local(argv: list[str]) -> list[str]:
+            listen = argv.index("--listen") + 1 if "--listen" in argv else None
+            return [f"tcp/127.0.0.1:{free_port()}" if i == listen
+                    else a.replace("tcp/router:7447", router.endpoint)
+                    for i, a in enumerate(argv)]  # fmt: skip
+
+        node = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *local(services["hal-wb-001"]["command"])],
+            cwd=COMPOSE.parents[1], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        try:
+            check = local(services["hal-wb-001"]["healthcheck"]["test"][2:])
+            check[check.index("--timeout") + 1] = "20"
+            ok = _settle_cli(check)
+            assert ok.returncode == 0 and "wb-001/x: alive" in ok.stdout, ok.stdout + ok.stderr
+            peer = [("--connect" if a == "--router" else a) for a in check]
+            peer[peer.index("--timeout") + 1] = "3"
+            assert _settle_cli(peer).returncode == 1  # why compose uses --router
+            cmd = local(services["service"]["command"])
+            router_ep = cmd[cmd.index("--router") + 1]
+            # ready = /health counts the node's axis alive, seen through the router
+            with serving(tmp_path, axis_args=["--router", router_ep]) as srv, http_client(srv) as c:
+                axes = c.get("/axes").json()
+                assert "wb-001" in str(axes), axes
+        finally:
+            node.terminate()
+            node.wait(timeout=30)
 
 
 def _settle_cli(argv: list[str]):
@@ -151,7 +192,7 @@ def test_every_compose_command_is_accepted_by_the_cli(compose):
         assert seen[node].connect == ["tcp/router:7447"]
     svc = seen["service"]
     assert svc.command == "serve" and svc.host == "0.0.0.0" and svc.port == 8000
-    assert svc.endpoint == ["tcp/router:7447"] and str(svc.runs_dir) == "/data/runs"
+    assert svc.router == ["tcp/router:7447"] and str(svc.runs_dir) == "/data/runs"
     # the service's runs dir is the named volume: jobs and logs outlive the container
     assert "settle-runs:/data/runs" in compose["services"]["service"]["volumes"]
 
@@ -185,7 +226,7 @@ def test_the_tls_override_runs_every_process_on_mutual_tls(compose):
         if "healthcheck" in svc:
             runs.append(_parse(svc["healthcheck"]["test"][2:]))
         for args in runs:
-            endpoints = args.endpoint if name == "service" and args is runs[0] else args.connect
+            endpoints = args.connect if name.startswith("hal-") and args is runs[0] else args.router
             assert endpoints == ["tls/router:7447"], name
             assert args.tls_mtls and str(args.tls_ca) == "/certs/ca.pem", name
             assert str(args.tls_cert) == f"/certs/{name}.pem", name

@@ -1,7 +1,8 @@
 """``settle hal sim|sim-driver|ads ...``: serve one axis over Zenoh (see :mod:`hal.node`), and
 ``settle hal replay --log LOG [--machine M --axis A] --listen tcp/...``: serve a job's log, and
-``settle hal ping --machine M --axis A --connect tcp/...``: exit 0 when the axis's liveliness
-token is seen within ``--timeout`` s, 1 otherwise (the container healthcheck of a node).
+``settle hal ping --machine M --axis A --connect tcp/...`` (a node) or ``--router tcp/...`` (a
+router the node is connected to): exit 0 when the axis's liveliness token is seen within
+``--timeout`` s, 1 otherwise (the container healthcheck of a node).
 
 The replay node is an ordinary :class:`hal.node.AxisNode` whose backend is a
 :class:`hal.backends.replay.ReplayAxis` built from the log (:mod:`services.replay_axis`): it
@@ -102,7 +103,11 @@ def build_ping_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--machine", required=True, help="machine id, e.g. wb-001")
     p.add_argument("--axis", default="x")
-    p.add_argument("--connect", action="append", required=True, help="node or router endpoint")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--connect", action="append", help="node endpoint (peer session)")
+    # a router brokers between its clients and the nodes connected to it, not for a peer that
+    # has only the router's endpoint (measured: the token is never seen that way)
+    where.add_argument("--router", action="append", help="router endpoint (client session)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the token")
     add_tls_arguments(p)
     return p
@@ -115,13 +120,14 @@ def ping_main(argv: list[str]) -> int:
 
     args = build_ping_parser().parse_args(argv)
     try:
-        client = HalClient(args.connect, tls=tls_from_args(args))
+        endpoints, mode = (args.router, "client") if args.router else (args.connect, "peer")
+        client = HalClient(endpoints, tls=tls_from_args(args), mode=mode)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     with client:
         if client.wait_for_axis(args.machine, args.axis, args.timeout):
             print(f"{args.machine}/{args.axis}: alive")
             return 0
-    where = ", ".join(args.connect)
+    where = ", ".join(endpoints)
     print(f"{args.machine}/{args.axis}: no liveliness token at {where} within {args.timeout:g} s")
     return 1
