@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from hal.messages import ExperimentRequest, ExperimentResult, SafetyLimits, TrajectoryMsg
-from optimizer import metrics
+from optimizer import metrics, unit_box
 from optimizer.direct import STOP_MAX_EVALS, STOP_MAX_ITERS, ModifiedDirect
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
 from optimizer.feasibility.checkers import Checker, lti_checker
@@ -92,6 +92,17 @@ class TunerConfig:
     the cache), until it reaches ``e_b`` or the total budget ends.
     tau_probe_ratio: how far above ``e_b`` the best measured ``J(tau)`` may be at a probed ``tau``
     (dimensionless, >= 1; ``inf`` = plain bisection); see the module docstring.
+    inner: the search inside a tau level: ``"model"`` (a Gaussian process of ``log J(tau, .)``
+    fitted to every measured trace proposes the candidate most likely to reach ``e_b``; the
+    level ends once no candidate is likely to, see :meth:`SettlingTuner.search_model`) or
+    ``"direct"`` (seed 000's modified DIRECT).
+    model_initial: space-filling experiments before the first model fit (``"model"`` only).
+    model_stop_probability: a ``"model"`` level ends undecided-as-unreachable once the highest
+    probability of ``J(tau, theta) <= e_b`` over the candidates is below this (0..1), after at
+    least ``model_min_level`` experiments of that level.
+    tau_rel_tol: the job stops once the bisection interval is within this fraction of
+    ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
+    and a level that only ran out of budget is not retried then.
     """
 
     e_b_m: float = 1e-6
@@ -107,6 +118,11 @@ class TunerConfig:
     tau_probe_ratio: float = math.inf
     tau_hi_from_cache: bool = True
     retry_starved_tau: bool = True
+    inner: str = "model"
+    model_initial: int = 10
+    model_stop_probability: float = 0.05
+    model_min_level: int = 3
+    tau_rel_tol: float = 0.01
     ff_gains: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     repetitions: int = 1
     seed: int = 0
@@ -130,6 +146,16 @@ class TunerConfig:
             raise ValueError(f"max_wall_s: must be > 0 s, got {self.max_wall_s}")
         if not self.tau_probe_ratio >= 1.0:
             raise ValueError(f"tau_probe_ratio: must be >= 1, got {self.tau_probe_ratio}")
+        if self.inner not in ("model", "direct"):
+            raise ValueError(f"inner: expected 'model' or 'direct', got {self.inner!r}")
+        if self.model_initial < 2:
+            raise ValueError(f"model_initial: must be >= 2 experiments, got {self.model_initial}")
+        if not 0.0 <= self.model_stop_probability < 1.0:
+            raise ValueError(
+                f"model_stop_probability: must be in [0, 1), got {self.model_stop_probability}"
+            )
+        if not 0.0 <= self.tau_rel_tol < 1.0:
+            raise ValueError(f"tau_rel_tol: must be in [0, 1), got {self.tau_rel_tol}")
         if len(self.ff_gains) != 5:
             raise ValueError("ff_gains: expected 5 gains a1..a5")
 
@@ -194,6 +220,27 @@ class TunerResult:
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
 _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 
+# the model-based level search (search_model): global candidates, candidates certified per call,
+# perturbations of the best points (unit-cube standard deviations), points the hyperparameters
+# are fitted to (the lowest J: the fit costs O(n^3 d)) and how often they are refitted
+_POOL_SIZE = 4096
+_POOL_BATCH = 1024
+_CERTIFY_CHUNK = 32
+_LOCAL_CENTRES = 5
+_LOCAL_SCALES = np.array([0.01, 0.03, 0.1])
+_LOCAL_PER_SCALE = 16
+_FIT_POINTS = 120
+_REFIT_EVERY = 10
+# log J of a trace that is exactly zero after tau (the bound's floor is far above it)
+_J_FLOOR_M = 1e-12
+
+
+def _refit_posterior(gp: Any, x: np.ndarray, y: np.ndarray) -> Any:
+    """The posterior of ``gp``'s hyperparameters conditioned on all of ``(x, y)``."""
+    from optimizer.gaussian_process import condition
+
+    return condition(gp, x, y)
+
 
 class _BudgetExhausted(Exception):
     def __init__(self, reason: str) -> None:
@@ -253,6 +300,10 @@ class SettlingTuner:
         self.cache_hits = 0
         self.history: list[dict] = []
         self._t0 = 0.0
+        self._pool_unit: np.ndarray | None = None
+        self._gp: Any = None
+        self._gp_fitted_at = 0
+        self._gp_tau = -1
 
     # ------------------------------------------------------------------ evaluation
     @staticmethod
@@ -385,6 +436,137 @@ class SettlingTuner:
             return math.inf, None, opt.stop_reason or "empty"
         return best[1], best[0], opt.stop_reason or "empty"
 
+    # ------------------------------------------------------------------ model-based level
+    def _unit(self, theta: np.ndarray) -> np.ndarray:
+        fam = self.family
+        return unit_box.to_unit(theta, fam.lower, fam.upper, np.asarray(fam.log_scale, bool))
+
+    def _theta(self, unit: np.ndarray) -> np.ndarray:
+        fam = self.family
+        return unit_box.from_unit(unit, fam.lower, fam.upper, np.asarray(fam.log_scale, bool))
+
+    def _pool(self) -> np.ndarray:
+        """The global candidates (unit cube): the certified points of a scrambled Sobol
+        sequence over the box seeded by the job's seed, in sequence order (certified once, in
+        batches: a check call costs ~10 ms besides ~0.4 ms per candidate)."""
+        if self._pool_unit is None:
+            from scipy.stats import qmc
+
+            d = len(self.family.lower)
+            u = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
+            th = self._theta(u)
+            ok = np.concatenate(
+                [self.feasible(th[i : i + _POOL_BATCH]) for i in range(0, len(th), _POOL_BATCH)]
+            )
+            self._pool_unit = u[ok]
+        return self._pool_unit
+
+    def _first_feasible(self, thetas: np.ndarray, skip_measured: bool = True) -> int | None:
+        """Index of the first feasible, not yet measured row of ``thetas`` (certified in chunks,
+        in order, so only what is needed is checked and logged)."""
+        for s in range(0, thetas.shape[0], _CERTIFY_CHUNK):
+            chunk = thetas[s : s + _CERTIFY_CHUNK]
+            feas = self.feasible(chunk)
+            for i in np.flatnonzero(feas):
+                if not skip_measured or self.key(chunk[i]) not in self.measured:
+                    return s + int(i)
+        return None
+
+    def _model_data(self, tau: int) -> tuple[np.ndarray, np.ndarray, list[bytes]]:
+        """Unit-cube points and ``log J(tau)`` (log m) of every ``ok`` measurement."""
+        keys = [k for k in self.order if self.measured[k].status == "ok"]
+        if not keys:
+            return np.empty((0, len(self.family.lower))), np.empty(0), keys
+        x = self._unit(np.array([self.measured[k].theta for k in keys]))
+        j = np.array([self.measured[k].j(tau) for k in keys])
+        return x, np.log(np.maximum(j, _J_FLOOR_M)), keys
+
+    @staticmethod
+    def _model_target(y: np.ndarray) -> np.ndarray:
+        """``log J`` clipped at its median: the model is wanted where ``J`` is low, and the
+        far-off traces (loops that settle late) would otherwise set its scale."""
+        return np.minimum(y, np.median(y))
+
+    def _local_candidates(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Gaussian perturbations (unit cube) of the best measured points at this level; the
+        generator is seeded by the job's seed and the experiment count (deterministic)."""
+        rng = np.random.default_rng([self.config.seed, self.experiments])
+        best = x[np.argsort(y, kind="stable")[:_LOCAL_CENTRES]]
+        scales = np.repeat(_LOCAL_SCALES, _LOCAL_PER_SCALE)
+        out = [c + scales[:, None] * rng.standard_normal((scales.size, x.shape[1])) for c in best]
+        return np.clip(np.concatenate(out), 0.0, 1.0)
+
+    def search_model(
+        self, tau: int, budget: int | None = None
+    ) -> tuple[float, np.ndarray | None, str]:
+        """Minimise ``J(tau, .)`` by a surrogate; returns ``(J*, theta*, stop reason)``.
+
+        Every measured trace gives ``J(tau, theta)`` at every ``tau``, so a new level starts
+        with all experiments so far: a Gaussian process of ``log J(tau, theta)`` over the unit
+        cube (:mod:`optimizer.gaussian_process`) is fitted to them, and the next experiment is
+        the candidate with the highest probability of ``J <= e_b`` — among a Sobol pool over the
+        box and perturbations of the best points — that passes the certificate (candidates are
+        certified in that order, so a rejected one costs a check, not an experiment). The
+        level ends: ``target`` once a trace reaches ``e_b``; ``unlikely`` once no candidate
+        has a probability of at least ``model_stop_probability`` (after ``model_min_level``
+        experiments); ``max_experiments_per_tau`` when its budget is spent. Before the first
+        fit, ``model_initial`` space-filling experiments (the pool in order)."""
+        from scipy.stats import norm
+
+        from optimizer.gaussian_process import fit_gp, log_hyperparameters
+
+        cfg = self.config
+        budget = cfg.max_experiments_per_tau if budget is None else int(budget)
+        start = self.experiments
+        log_eb = math.log(cfg.e_b_m)
+        pool = self._theta(self._pool())
+        while True:
+            x, y, keys = self._model_data(tau)
+            best = (math.inf, None)
+            if y.size:
+                m = self.measured[keys[int(np.argmin(y))]]
+                best = (m.j(tau), m.theta)
+            if best[0] <= cfg.e_b_m:
+                return best[0], best[1], "target"
+            if self.experiments - start >= budget:
+                return best[0], best[1], "max_experiments_per_tau"
+            if y.size < cfg.model_initial:
+                i = self._first_feasible(pool)
+                if i is None:
+                    return best[0], best[1], "empty"
+                self._tell_level(tau, self.measure(pool[i]))
+                continue
+            yc = self._model_target(y)
+            stale = self._gp_tau != tau or self._gp_fitted_at + _REFIT_EVERY <= y.size
+            if self._gp is None or stale:
+                start_p = None if self._gp is None else log_hyperparameters(self._gp)
+                sub = np.argsort(yc, kind="stable")[:_FIT_POINTS]
+                self._gp = fit_gp(x[sub], yc[sub], start_p)
+                self._gp_fitted_at, self._gp_tau = y.size, tau
+            gp = _refit_posterior(self._gp, x, yc)
+            cand_u = np.concatenate([self._pool(), self._local_candidates(x, y)])
+            mu, sd = gp.predict(cand_u)
+            prob = norm.cdf((log_eb - mu) / sd)
+            order = np.argsort(-prob, kind="stable")
+            if prob[order[0]] < cfg.model_stop_probability and (
+                self.experiments - start >= cfg.model_min_level
+            ):
+                return best[0], best[1], "unlikely"
+            cand = self._theta(cand_u[order])
+            i = self._first_feasible(cand)
+            if i is None:
+                return best[0], best[1], "empty"
+            self._tell_level(tau, self.measure(cand[i]))
+
+    def _tell_level(self, tau: int, m: Measurement) -> None:
+        self.callbacks.on_iteration(
+            {
+                "tau": tau, "iteration": self.experiments, "evals": self.feasibility_checks,
+                "j_best": self._from_cache(tau)[0] if self.order else None,
+                "experiments": self.experiments, "feasible_in_batch": 1, "batch": 1,
+            }
+        )  # fmt: skip
+
     def _from_cache(self, tau: int) -> tuple[float, np.ndarray | None]:
         """Lowest ``J(tau, theta)`` over the measured thetas (first measured wins ties)."""
         best, arg = math.inf, None
@@ -418,14 +600,17 @@ class SettlingTuner:
 
     # ------------------------------------------------------------------ outer loop
     def run(self) -> TunerResult:
-        """Bisection on tau with a DIRECT run per tau; stops at ``tau_tol`` or a budget."""
+        """Bisection on tau with an inner search per tau; stops at the tolerance or a budget."""
         cfg = self.config
         self._t0 = time.perf_counter()
         lo, hi = cfg.tau_lo, self.tau_hi
         hi_ok: int | None = None
         stop = "tau_tol"
-        # tau -> number of DIRECT runs there that ran out of their per-tau budget
+        inner_search = self.search_model if cfg.inner == "model" else self.search
+        # tau -> number of inner runs there that ran out of their per-tau budget
         starved: dict[int, int] = {}
+        # every tau a level did not reach (none is a proof: a trace measured later may reach it)
+        failed: set[int] = set()
         try:
             # The interval's upper end is itself a hypothesis: certify it first.
             tau = hi
@@ -435,8 +620,8 @@ class SettlingTuner:
                     j_star, source, inner = j_cached, "cache", "cache"
                 else:
                     runs = 1 + starved.get(tau, 0)
-                    j_star, _, inner = self.search(tau, runs * cfg.max_experiments_per_tau)
-                    source = "direct"
+                    j_star, _, inner = inner_search(tau, runs * cfg.max_experiments_per_tau)
+                    source = cfg.inner
                     if inner in _STARVED:
                         starved[tau] = runs
                     else:
@@ -444,13 +629,20 @@ class SettlingTuner:
                 ok = j_star <= cfg.e_b_m
                 if ok:
                     hi, hi_ok = tau, tau
+                    failed.discard(tau)
                 elif tau == self.tau_hi:
                     stop = "tau_hi_unreachable"
                 else:
                     lo = tau
+                    failed.add(tau)
                 proved = self._settled_by_cache()
-                if cfg.tau_hi_from_cache and ok and proved is not None and lo < proved < hi:
+                if cfg.tau_hi_from_cache and proved is not None and proved < hi:
                     hi = hi_ok = proved
+                    if proved <= lo:
+                        # a trace reached a tau a level had given up on: that level was only
+                        # out of budget or unlucky, so the interval opens down to the next one
+                        failed = {t for t in failed if t < proved}
+                        lo = max(failed, default=cfg.tau_lo)
                 step = {
                     "tau": tau, "j_star": j_star, "reached": ok, "source": source,
                     "inner_stop": inner, "tau_lo": lo, "tau_hi": hi,
@@ -460,8 +652,11 @@ class SettlingTuner:
                 self.callbacks.on_tau_step(step)
                 if stop == "tau_hi_unreachable":
                     break
-                if hi - lo <= cfg.tau_tol:
-                    if not (cfg.retry_starved_tau and lo in starved):
+                gap = hi - lo
+                if gap <= max(cfg.tau_tol, cfg.tau_rel_tol * hi):
+                    # within the tolerance a rerun of a starved lo gains at most the tolerance
+                    if gap > cfg.tau_tol or not (cfg.retry_starved_tau and lo in starved):
+                        stop = "tau_tol" if gap <= cfg.tau_tol else "tau_rel_tol"
                         break
                     # lo only says "not found within the budget": give it more, from the cache on
                     tau = lo

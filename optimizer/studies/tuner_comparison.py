@@ -1,0 +1,416 @@
+"""The job's tuner against general-purpose tuners, experiment for experiment (issue 18).
+
+Every method minimises the same thing on the same problem (:mod:`tuning_problem`: a ``pid`` job
+on an in-process simulated axis, two identifications, the robust certificate):
+
+- ``esc``: the job's default tuner (:class:`~optimizer.tuning.esc.EscMethod` as the ``pid``
+  family sets it up: the cascaded settling-time tuner);
+- ``direct``: the project's modified DIRECT on the settling time itself, without the cascade;
+- ``tpe`` / ``gp``: Optuna's TPE and GP samplers (the certificate's verdict told as a constraint,
+  ``Trial.set_constraint``), ``cmaes``: ``cma``'s CMA-ES (a rejected sample is resampled).
+
+The peers search the unit cube of the same box (log-scaled where the family is) and see the
+worst-case settling time (s) of the tuning window of each experiment (an unsettled move counts
+as the window, 0.1 s). Every candidate goes through the certificate first; a rejected one gets
+no experiment and is free (TPE/GP are told the window as its value and a violated constraint;
+at most ``free_per_experiment`` free candidates per experiment, so no method loops for ever).
+Experiments go through :meth:`SettlingTuner.measure`, the request the job's tuner sends.
+
+A run lasts ``max(budgets)`` experiments; the best controller measured within the first ``b``
+(the smallest tuning-window settling time, as the tuner reports) is validated at every budget
+``b`` in the job's 200 ms window (a separate experiment, not counted). Every method is
+sequential and none looks at the total budget, so its first ``b`` experiments are those of a run
+with budget ``b``.
+
+Command (needs the ``study`` extra: ``pip install -e '.[study]'``, torch from its CPU wheel)::
+
+    nice -n 10 .venv/bin/python -m optimizer.studies.tuner_comparison \\
+        --machines wb-ref wb-101 wb-102 wb-103 wb-104 --seeds 0 1 2 --out runs/tuner-comparison
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from optimizer import unit_box
+from optimizer.direct import ModifiedDirect
+from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, _BudgetExhausted
+from optimizer.studies.tuning_problem import TuningProblem, build_problem, validate, with_budget
+
+__all__ = [
+    "METHODS",
+    "PEER_MODULES",
+    "Objective",
+    "run_method",
+    "compare",
+    "summarise",
+    "missing_study_packages",
+]
+
+BUDGETS = (100, 200, 400, 800)
+METHODS = ("esc", "direct", "tpe", "gp", "cmaes")
+#: the packages a peer needs (the ``study`` extra of pyproject.toml)
+PEER_MODULES = {"tpe": ("optuna",), "gp": ("optuna", "torch"), "cmaes": ("cma",)}
+
+
+def missing_study_packages(methods: tuple[str, ...]) -> list[str]:
+    """The packages the ``methods`` need that are not installed (the ``study`` extra)."""
+    import importlib.util
+
+    need = sorted({m for name in methods for m in PEER_MODULES.get(name, ())})
+    return [m for m in need if importlib.util.find_spec(m) is None]
+
+
+class _Stop(Exception):
+    """The run's experiment budget (or its free-candidate allowance) is spent."""
+
+
+class Objective:
+    """The peers' black box on ``problem``: ``value(u)`` for a point ``u`` of the unit cube is
+    the tuning-window worst-case settling time (s) after one experiment, or ``None`` when the
+    certificate rejects it (no experiment). Records the best measured point after every
+    experiment; raises :class:`_Stop` once ``budget`` experiments are spent."""
+
+    def __init__(self, problem: TuningProblem, budget: int, name: str, free_per_experiment: int):
+        self.problem = problem
+        fam = problem.setup.search
+        cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-{name}")
+        self.tuner = SettlingTuner(
+            problem.client, fam, problem.ctx.plant, problem.trajectory, problem.ctx.spec, cfg,
+            TunerCallbacks(), problem.setup.certificate,
+        )  # fmt: skip
+        self.budget = int(budget)
+        self.free_cap = int(free_per_experiment) * self.budget
+        self.free = 0
+        self.window_s = self.tuner.window / float(fam.fs)
+        self.trace: list[tuple[float, np.ndarray]] = []  # (settling s, theta) per experiment
+        self._lower, self._upper = fam.lower, fam.upper
+        self._log = np.asarray(fam.log_scale, bool)
+
+    @property
+    def dim(self) -> int:
+        return int(self._lower.size)
+
+    def theta(self, u: np.ndarray) -> np.ndarray:
+        return unit_box.from_unit(np.asarray(u, float), self._lower, self._upper, self._log)
+
+    def feasible(self, u: np.ndarray) -> np.ndarray:
+        """Certificate verdicts of the unit-cube points ``u (n, d)`` (free)."""
+        return self.tuner.feasible(self.theta(np.atleast_2d(u)))
+
+    def value(self, u: np.ndarray) -> float | None:
+        if self.tuner.experiments >= self.budget:
+            raise _Stop()
+        theta = self.theta(u)
+        if not self.feasible(np.asarray(u, float)[None, :])[0]:
+            self.free += 1
+            if self.free > self.free_cap:
+                raise _Stop()
+            return None
+        key = self.tuner.key(theta)
+        fresh = key not in self.tuner.measured
+        try:
+            m = self.tuner.measure(theta)
+        except _BudgetExhausted:
+            raise _Stop() from None
+        ts = m.settling_time_s if math.isfinite(m.settling_time_s) else 2.0 * self.window_s
+        if fresh:
+            self.trace.append((ts, theta))
+        return float(ts)
+
+
+def _best_by_budget(trace: list[tuple[float, np.ndarray]], budgets: tuple[int, ...]) -> list[Any]:
+    """The best ``(settling s, theta)`` within the first ``b`` experiments, per budget."""
+    out: list[Any] = []
+    for b in budgets:
+        head = trace[:b]
+        out.append(None if not head else min(head, key=lambda t: t[0]))
+    return out
+
+
+# ---------------------------------------------------------------------- the methods
+def _esc(problem: TuningProblem, budget: int, seed: int) -> list[tuple[float, np.ndarray]]:
+    """The job's tuner: the pid setup's ESC through a lab with ``budget`` experiments."""
+    trace: list[tuple[float, np.ndarray]] = []
+
+    def on_exp(d: dict) -> None:
+        m = d["measurement"]
+        ts = m.settling_time_s if math.isfinite(m.settling_time_s) else math.inf
+        trace.append((ts, np.asarray(m.theta, float)))
+
+    cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-esc")
+    problem.setup.tuner.design(problem.ctx, problem.lab(cfg, TunerCallbacks(on_experiment=on_exp)))
+    return trace
+
+
+def _direct(obj: Objective, seed: int) -> None:
+    opt = ModifiedDirect(np.zeros(obj.dim), np.ones(obj.dim), max_evals=10**7, max_iters=10**6)
+    while not opt.done:
+        pts = opt.ask()
+        if pts.shape[0] == 0:
+            return
+        feas = obj.feasible(pts)
+        vals = np.full(pts.shape[0], np.nan)
+        for i in np.flatnonzero(feas):
+            v = obj.value(pts[i])
+            vals[i] = np.nan if v is None else v
+        opt.tell(vals, feas & np.isfinite(vals))
+
+
+def _optuna(obj: Objective, seed: int, kind: str) -> None:
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+    if kind == "tpe":
+        sampler: Any = optuna.samplers.TPESampler(seed=seed)
+    else:
+        sampler = optuna.samplers.GPSampler(seed=seed)
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    while True:
+        trial = study.ask()
+        u = np.array([trial.suggest_float(f"u{i}", 0.0, 1.0) for i in range(obj.dim)])
+        v = obj.value(u)
+        # rejected: no experiment; the window as its value and a violated constraint
+        trial.set_constraint("certificate", 0.0 if v is not None else 1.0)
+        study.tell(trial, obj.window_s if v is None else v)
+
+
+def _cmaes(obj: Objective, seed: int) -> None:
+    import cma
+
+    es = cma.CMAEvolutionStrategy(
+        np.full(obj.dim, 0.5), 0.25, {"bounds": [0.0, 1.0], "seed": seed + 1, "verbose": -9}
+    )
+
+    def f(x: np.ndarray) -> float:
+        v = obj.value(np.asarray(x, float))
+        return math.nan if v is None else v  # NaN: cma resamples the point (free)
+
+    while True:
+        xs, fs = es.ask_and_eval(f)
+        es.tell(xs, fs)
+        if es.stop():
+            # a converged CMA-ES restarts from its best point with the initial step
+            es = cma.CMAEvolutionStrategy(
+                es.result.xbest, 0.25, {"bounds": [0.0, 1.0], "seed": seed + 2, "verbose": -9}
+            )
+
+
+_PEERS: dict[str, Callable[[Objective, int], None]] = {
+    "direct": _direct,
+    "tpe": lambda o, s: _optuna(o, s, "tpe"),
+    "gp": lambda o, s: _optuna(o, s, "gp"),
+    "cmaes": _cmaes,
+}
+
+
+def run_method(
+    problem: TuningProblem, method: str, budget: int, seed: int, free_per_experiment: int = 50
+) -> tuple[list[tuple[float, np.ndarray]], float]:
+    """One run of ``method`` on ``problem``: the (settling s, theta) of every experiment in
+    order, and the wall time (s)."""
+    t0 = time.perf_counter()
+    if method == "esc":
+        return _esc(problem, budget, seed), time.perf_counter() - t0
+    obj = Objective(problem, budget, method, free_per_experiment)
+    try:
+        _PEERS[method](obj, seed)
+    except _Stop:
+        pass
+    return obj.trace, time.perf_counter() - t0
+
+
+def compare(
+    machines: list[str],
+    seeds: list[int],
+    methods: tuple[str, ...] = METHODS,
+    budgets: tuple[int, ...] = BUDGETS,
+    out: Path | None = None,
+    progress: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True),
+) -> list[dict[str, Any]]:
+    """Every method on every machine and seed; one row per (machine, seed, method) with the
+    validated settling time (ms) at each budget. Rows are appended to ``out/rows.jsonl`` as
+    they finish (a killed study keeps what it measured; a rerun skips those rows)."""
+    missing = missing_study_packages(methods)
+    if missing:
+        raise SystemExit(
+            f"tuner_comparison: missing {', '.join(missing)} for {', '.join(methods)}; "
+            "install the study extra: .venv/bin/pip install -e '.[study]' "
+            "(torch: pip install torch==2.13.0, the CPU wheel)"
+        )
+    rows: list[dict[str, Any]] = []
+    done: set[tuple[str, int, str]] = set()
+    path = None if out is None else out / "rows.jsonl"
+    if path is not None:
+        out.mkdir(parents=True, exist_ok=True)  # type: ignore[union-attr]
+        if path.exists():
+            for line in path.read_text().splitlines():
+                r = json.loads(line)
+                rows.append(r)
+                done.add((r["machine"], r["seed"], r["method"]))
+    top = max(budgets)
+    for machine in machines:
+        for seed in seeds:
+            todo = [m for m in methods if (machine, seed, m) not in done]
+            if not todo:
+                continue
+            t0 = time.perf_counter()
+            problem = build_problem(machine, seed, max_experiments=top)
+            progress(f"{machine} seed {seed}: problem set up in {time.perf_counter() - t0:.1f} s")
+            for method in todo:
+                trace, wall = run_method(problem, method, top, seed)
+                best = _best_by_budget(trace, budgets)
+                validated: dict[bytes, float] = {}
+                val_ms: list[float | None] = []
+                tune_ms: list[float | None] = []
+                for b, item in zip(budgets, best, strict=True):
+                    if item is None:
+                        val_ms.append(None)
+                        tune_ms.append(None)
+                        continue
+                    k = np.asarray(item[1], float).tobytes()
+                    if k not in validated:
+                        eid = f"{problem.config.job_id}-{method}-val{b}"
+                        validated[k] = validate(problem, item[1], eid)
+                    v = validated[k]
+                    val_ms.append(round(1e3 * v, 3) if math.isfinite(v) else None)
+                    tune_ms.append(round(1e3 * item[0], 3) if math.isfinite(item[0]) else None)
+                ts = np.array([t[0] for t in trace])
+                row = {
+                    "machine": machine, "seed": seed, "method": method,
+                    "budgets": list(budgets), "validated_ms": val_ms, "tuning_ms": tune_ms,
+                    "experiments": len(trace), "wall_s": round(wall, 1),
+                    "best_curve_ms": [round(1e3 * x, 3) for x in np.minimum.accumulate(ts)]
+                    if ts.size else [],
+                    "theta": None if best[-1] is None else [float(x) for x in best[-1][1]],
+                }  # fmt: skip
+                rows.append(row)
+                if path is not None:
+                    with path.open("a") as fh:
+                        fh.write(json.dumps(row) + "\n")
+                progress(
+                    f"  {method:6s} {len(trace):4d} experiments {wall:6.1f} s  validated ms "
+                    + " ".join("-" if v is None else f"{v:.2f}" for v in val_ms)
+                )
+    return rows
+
+
+def _median(values: list[float | None]) -> float | None:
+    v = [math.inf if x is None else x for x in values]
+    if not v:
+        return None
+    m = float(np.median(v))
+    return m if math.isfinite(m) else None
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per machine: the best settling time known (ms, over all methods, budgets and seeds), the
+    median over seeds of every method at every budget, and experiments to within 2 %."""
+    out: dict[str, Any] = {}
+    for machine in dict.fromkeys(r["machine"] for r in rows):
+        mine = [r for r in rows if r["machine"] == machine]
+        budgets = mine[0]["budgets"]
+        known = min((v for r in mine for v in r["validated_ms"] if v is not None), default=math.inf)
+        per: dict[str, Any] = {}
+        for method in dict.fromkeys(r["method"] for r in mine):
+            rs = [r for r in mine if r["method"] == method]
+            med = [_median([r["validated_ms"][i] for r in rs]) for i in range(len(budgets))]
+            within = [
+                next(
+                    (
+                        b
+                        for b, v in zip(budgets, r["validated_ms"], strict=True)
+                        if v is not None and v <= 1.02 * known
+                    ),
+                    None,
+                )  # fmt: skip
+                for r in rs
+            ]
+            per[method] = {"median_ms": med, "budget_to_within_2pct": within}
+        out[machine] = {"best_known_ms": known, "budgets": budgets, "methods": per}
+    return out
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """Markdown: median validated settling time (ms) per machine, method and budget."""
+    lines = []
+    for machine, s in summary.items():
+        b = s["budgets"]
+        lines.append(f"**{machine}** (best known {s['best_known_ms']:.2f} ms)\n")
+        lines.append("| method | " + " | ".join(f"{x} exp." for x in b) + " | within 2 % at |")
+        lines.append("| --- " * (len(b) + 2) + "|")
+        for method, m in s["methods"].items():
+            cells = ["-" if v is None else f"{v:.2f}" for v in m["median_ms"]]
+            w = ", ".join("-" if x is None else str(x) for x in m["budget_to_within_2pct"])
+            lines.append(f"| {method} | " + " | ".join(cells) + f" | {w} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Path:
+    """Best validated settling time vs experiments: one panel per machine, the median over
+    seeds per method with its range, the best known value and the 2 % band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    machines = list(summary)
+    fig, axes = plt.subplots(1, len(machines), figsize=(4.2 * len(machines), 3.8), squeeze=False)
+    for ax, machine in zip(axes[0], machines, strict=True):
+        s = summary[machine]
+        b = np.array(s["budgets"])
+        for method in s["methods"]:
+            rs = [r for r in rows if r["machine"] == machine and r["method"] == method]
+            v = np.array([[np.nan if x is None else x for x in r["validated_ms"]] for r in rs])
+            med = np.array([np.nan if x is None else x for x in s["methods"][method]["median_ms"]])
+            (line,) = ax.plot(b, med, "o-", label=method)
+            ax.fill_between(b, np.nanmin(v, axis=0), np.nanmax(v, axis=0), alpha=0.15,
+                            color=line.get_color())  # fmt: skip
+        k = s["best_known_ms"]
+        ax.axhspan(k, 1.02 * k, color="k", alpha=0.15, label="best known + 2 %")
+        ax.set_xscale("log")
+        ax.set_xticks(b, [str(x) for x in b])
+        ax.set_title(machine)
+        ax.set_xlabel("experiments")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].set_ylabel("validated worst settling time (ms)")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--machines", nargs="+", default=["wb-ref", "wb-101", "wb-102", "wb-103",
+                                                      "wb-104"])  # fmt: skip
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--budgets", nargs="+", type=int, default=list(BUDGETS))
+    ap.add_argument("--out", type=Path, default=Path("runs/tuner-comparison"))
+    args = ap.parse_args(argv)
+    rows = compare(args.machines, args.seeds, tuple(args.methods), tuple(args.budgets), args.out)
+    summary = summarise(rows)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    table = format_table(summary)
+    (args.out / "table.md").write_text(table)
+    png = plot(rows, summary, args.out / "tuner_comparison.png")
+    print(table)
+    print(f"plot: {png}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+"""A tuning job's problem, in process: what the tuner comparison and the headline start from.
+
+The same steps as :class:`services.jobs.runner.JobRun` for the ``pid`` family with the job
+spec's defaults, on an in-process simulated axis (:class:`hal.backends.sim.SimAxis` behind
+:class:`~optimizer.experiment_client.AxisClient`, the interlocks of the Zenoh node), so a study
+needs no Zenoh and no job log:
+
+1. two identifications (``rms_n`` and ``second_ratio x rms_n``, seeds ``seed`` and ``seed + 1``);
+2. the mass from the first FRF's mass line and acceleration feedforward ``a3 = m``;
+3. :class:`~optimizer.tuning.pid.PidTuning`'s setup: the searched family and box, the robust
+   certificate (every plant of the set of both FRFs) and the ESC tuner;
+4. the tuner's :class:`~optimizer.settling_tuner.TunerConfig` as a job's ``Lab`` builds it.
+
+:func:`validate` is the job's validation experiment (200 ms window, its own noise seed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.messages import ExperimentRequest, SafetyLimits, TrajectoryMsg
+from optimizer import metrics
+from optimizer.experiment_client import AxisClient, ExperimentClient, to_controller_msg
+from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.frf_data import Frd
+from optimizer.identification import estimate_mass, identification_request
+from optimizer.settling_tuner import TunerCallbacks, TunerConfig
+from optimizer.task import VALIDATION_SEED_OFFSET, forward_back_moves
+from optimizer.tuning.method import Lab, TuningContext, TuningSetup
+from optimizer.tuning.pid import PidSpec, PidTuning
+
+__all__ = ["JobDefaults", "TuningProblem", "build_problem", "sim_client", "validate"]
+
+
+@dataclass(frozen=True)
+class JobDefaults:
+    """A job spec's defaults (``services.jobs.spec``; ``tests/test_tuner_comparison.py`` keeps
+    them equal): task (m, s), identification (Hz, N, kg), trip limits (m, N, s), seed."""
+
+    distance_m: float = 2e-3
+    move_time_s: float = 0.010
+    dwell_s: float = 0.1
+    validation_dwell_s: float = 0.2
+    repetitions: int = 1
+    e_b_m: float = 1e-6
+    f_min_hz: float = 10.0
+    f_max_hz: float = 4000.0
+    lines: int = 300
+    rms_n: float = 40.0
+    id_crossover_hz: float = 100.0
+    id_mass_guess_kg: float = 1.5
+    mass_band_hz: tuple[float, float] = (40.0, 200.0)
+    second_amplitude_ratio: float = 0.5
+    modulus_margin_db: float = 6.02
+    max_abs_e_m: float = 1e-3
+    max_abs_u_n: float = 300.0
+    max_duration_s: float = 60.0
+
+
+@dataclass
+class TuningProblem:
+    """One machine's tuning problem: the axis ``client``, the job's context (FRFs, mass,
+    feedforward, certificate) and setup (family, certificate, ESC), the tuning ``trajectory``,
+    the tuner ``config`` a job would use and the validation settings ``defaults``."""
+
+    machine: str
+    seed: int
+    client: ExperimentClient
+    ctx: TuningContext
+    setup: TuningSetup
+    trajectory: TrajectoryMsg
+    config: TunerConfig
+    defaults: JobDefaults
+
+    def lab(self, config: TunerConfig, callbacks: TunerCallbacks | None = None) -> Lab:
+        """The axis for an experiment-driven method, with ``config`` (budgets, ids)."""
+        return Lab(self.client, self.trajectory, config, callbacks or TunerCallbacks())
+
+
+def sim_client(machine: str) -> AxisClient:
+    """An active in-process simulated axis ``machine`` (``wb-ref``, ``wb-001``...)."""
+    from hal.backends.sim import SimAxis
+
+    axis = SimAxis(machine, "x")
+    axis.configure()
+    axis.activate()
+    return AxisClient(axis)
+
+
+def _frf(client: ExperimentClient, d: JobDefaults, eid: str, rms_n: float, seed: int) -> Frd:
+    req = identification_request(
+        eid, client.info().fs_hz, d.f_min_hz, d.f_max_hz, d.lines, rms_n, seed,
+        d.id_mass_guess_kg, d.id_crossover_hz,
+    )  # fmt: skip
+    res = client.measure_frf(req)
+    if res.status != "ok":
+        raise RuntimeError(f"frf {eid}: {res.status}: {res.field} {res.reason}")
+    return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
+
+
+def build_problem(
+    machine: str,
+    seed: int = 0,
+    client: ExperimentClient | None = None,
+    defaults: JobDefaults | None = None,
+    max_experiments: int = 800,
+    max_experiments_per_tau: int = 200,
+) -> TuningProblem:
+    """The ``pid`` job on ``machine`` with ``seed`` (FRF noise, box sampling, experiment
+    noise), set up as a job does; ``client`` defaults to :func:`sim_client`."""
+    d = defaults or JobDefaults()
+    client = client or sim_client(machine)
+    fs = float(client.info().fs_hz)
+    job = f"study-{machine}-s{seed}"
+    plant = _frf(client, d, f"{job}-frf", d.rms_n, seed)
+    second = _frf(client, d, f"{job}-frf2", d.rms_n * d.second_amplitude_ratio, seed + 1)
+    mass = estimate_mass(plant, d.mass_band_hz)
+    spec = FeasibilitySpec(modulus_margin_db=d.modulus_margin_db)
+    ctx = TuningContext(fs, plant, mass, np.array([0.0, 0.0, mass, 0.0, 0.0]), spec, seed, second)
+    setup = PidTuning(PidSpec()).setup(ctx)
+    limits = SafetyLimits(
+        max_abs_e_m=d.max_abs_e_m, max_abs_u_n=d.max_abs_u_n, max_duration_s=d.max_duration_s
+    )
+    config = TunerConfig(
+        e_b_m=d.e_b_m, max_experiments=max_experiments,
+        max_experiments_per_tau=max_experiments_per_tau, ff_gains=tuple(float(x) for x in ctx.ff),
+        repetitions=d.repetitions, seed=seed, job_id=f"{job}-esc", limits=limits,
+    )  # fmt: skip
+    traj = forward_back_moves(d.distance_m, d.move_time_s, d.dwell_s)
+    return TuningProblem(machine, seed, client, ctx, setup, traj, config, d)
+
+
+def with_budget(config: TunerConfig, max_experiments: int, job_id: str) -> TunerConfig:
+    """``config`` with another total budget and experiment-id prefix."""
+    return dataclasses.replace(config, max_experiments=max_experiments, job_id=job_id)
+
+
+def validate(problem: TuningProblem, theta: np.ndarray | None, eid: str) -> float:
+    """The job's validation experiment of ``theta`` (searched coordinates): worst-case
+    settling time (s) in the ``validation_dwell_s`` window; ``inf`` when none, when the axis
+    refuses or trips, or when a move has not settled by the end of the window."""
+    if theta is None:
+        return math.inf
+    d = problem.defaults
+    fam = problem.setup.search
+    req = ExperimentRequest(
+        experiment_id=eid,
+        controller=to_controller_msg(fam.to_description(np.asarray(theta, float)), problem.ctx.ff),
+        trajectory=forward_back_moves(d.distance_m, d.move_time_s, d.validation_dwell_s),
+        repetitions=d.repetitions, channels=["r", "e", "u"],
+        seed=problem.seed + VALIDATION_SEED_OFFSET, limits=problem.config.limits,
+    )  # fmt: skip
+    res = problem.client.run_experiment(req)
+    if res.status != "ok":
+        return math.inf
+    if metrics.unsettled_moves(res.e, res.segments, d.e_b_m).size:
+        return math.inf
+    return float(metrics.worst_settling_time(res.e, res.fs_hz, res.segments, d.e_b_m))
