@@ -97,9 +97,9 @@ class TunerConfig:
     level ends once no candidate is likely to, see :meth:`SettlingTuner.search_model`) or
     ``"direct"`` (seed 000's modified DIRECT).
     model_initial: space-filling experiments before the first model fit (``"model"`` only).
-    model_stop_probability: a ``"model"`` level ends undecided-as-unreachable once the highest
-    probability of ``J(tau, theta) <= e_b`` over the candidates is below this (0..1), after at
-    least ``model_min_level`` experiments of that level.
+    model_trust_region / model_trust_region_min / model_failures: the ``"model"`` level's trust
+    region: initial and smallest side (fractions of the unit cube) and the experiments without
+    improvement that halve it (see :meth:`SettlingTuner.search_model`).
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -118,11 +118,12 @@ class TunerConfig:
     tau_probe_ratio: float = math.inf
     tau_hi_from_cache: bool = True
     retry_starved_tau: bool = True
-    inner: str = "model"
+    inner: str = "direct"
     model_initial: int = 10
-    model_stop_probability: float = 0.05
-    model_min_level: int = 3
-    tau_rel_tol: float = 0.01
+    model_trust_region: float = 0.2
+    model_trust_region_min: float = 0.01
+    model_failures: int = 4
+    tau_rel_tol: float = 0.0
     ff_gains: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     repetitions: int = 1
     seed: int = 0
@@ -150,10 +151,13 @@ class TunerConfig:
             raise ValueError(f"inner: expected 'model' or 'direct', got {self.inner!r}")
         if self.model_initial < 2:
             raise ValueError(f"model_initial: must be >= 2 experiments, got {self.model_initial}")
-        if not 0.0 <= self.model_stop_probability < 1.0:
+        if not 0.0 < self.model_trust_region_min < self.model_trust_region <= 1.0:
             raise ValueError(
-                f"model_stop_probability: must be in [0, 1), got {self.model_stop_probability}"
+                "model_trust_region / model_trust_region_min: expected 0 < min < initial <= 1, "
+                f"got {self.model_trust_region_min} / {self.model_trust_region}"
             )
+        if self.model_failures < 1:
+            raise ValueError(f"model_failures: must be >= 1, got {self.model_failures}")
         if not 0.0 <= self.tau_rel_tol < 1.0:
             raise ValueError(f"tau_rel_tol: must be in [0, 1), got {self.tau_rel_tol}")
         if len(self.ff_gains) != 5:
@@ -215,6 +219,7 @@ class TunerResult:
     stop_reason: str
     history: list[dict]
     status_counts: dict[str, int] = field(default_factory=dict)
+    settling_times_s: list[float] = field(default_factory=list)
 
 
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
@@ -226,9 +231,13 @@ _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 _POOL_SIZE = 4096
 _POOL_BATCH = 1024
 _CERTIFY_CHUNK = 32
-_LOCAL_CENTRES = 5
-_LOCAL_SCALES = np.array([0.01, 0.03, 0.1])
-_LOCAL_PER_SCALE = 16
+# trust region: uniform and Gaussian candidates per experiment, largest side (unit cube), the
+# improving experiments in a row that double it, the relative decrease of J that counts
+_TR_UNIFORM = 256
+_TR_GAUSSIAN = 64
+_TR_MAX = 0.8
+_TR_WINS = 3
+_IMPROVEMENT = 1e-3
 _FIT_POINTS = 120
 _REFIT_EVERY = 10
 # log J of a trace that is exactly zero after tau (the bound's floor is far above it)
@@ -487,30 +496,38 @@ class SettlingTuner:
         far-off traces (loops that settle late) would otherwise set its scale."""
         return np.minimum(y, np.median(y))
 
-    def _local_candidates(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Gaussian perturbations (unit cube) of the best measured points at this level; the
+    def _trust_candidates(self, centre: np.ndarray, side: float) -> np.ndarray:
+        """Candidates (unit cube) in the trust region, the box of ``side`` around ``centre``
+        clipped to the cube: uniform points and Gaussian perturbations of the centre; the
         generator is seeded by the job's seed and the experiment count (deterministic)."""
         rng = np.random.default_rng([self.config.seed, self.experiments])
-        best = x[np.argsort(y, kind="stable")[:_LOCAL_CENTRES]]
-        scales = np.repeat(_LOCAL_SCALES, _LOCAL_PER_SCALE)
-        out = [c + scales[:, None] * rng.standard_normal((scales.size, x.shape[1])) for c in best]
-        return np.clip(np.concatenate(out), 0.0, 1.0)
+        d = centre.size
+        lo = np.clip(centre - side / 2.0, 0.0, 1.0)
+        hi = np.clip(centre + side / 2.0, 0.0, 1.0)
+        box = lo + (hi - lo) * rng.random((_TR_UNIFORM, d))
+        near = centre + (side / 4.0) * rng.standard_normal((_TR_GAUSSIAN, d))
+        pool = self._pool()
+        inside = pool[np.all(np.abs(pool - centre) <= side / 2.0, axis=1)]
+        return np.clip(np.concatenate([inside, box, near]), 0.0, 1.0)
 
     def search_model(
         self, tau: int, budget: int | None = None
     ) -> tuple[float, np.ndarray | None, str]:
-        """Minimise ``J(tau, .)`` by a surrogate; returns ``(J*, theta*, stop reason)``.
+        """Minimise ``J(tau, .)`` by a surrogate in a trust region; returns ``(J*, theta*,
+        stop reason)``.
 
-        Every measured trace gives ``J(tau, theta)`` at every ``tau``, so a new level starts
-        with all experiments so far: a Gaussian process of ``log J(tau, theta)`` over the unit
-        cube (:mod:`optimizer.gaussian_process`) is fitted to them, and the next experiment is
-        the candidate with the highest probability of ``J <= e_b`` — among a Sobol pool over the
-        box and perturbations of the best points — that passes the certificate (candidates are
-        certified in that order, so a rejected one costs a check, not an experiment). The
-        level ends: ``target`` once a trace reaches ``e_b``; ``unlikely`` once no candidate
-        has a probability of at least ``model_stop_probability`` (after ``model_min_level``
-        experiments); ``max_experiments_per_tau`` when its budget is spent. Before the first
-        fit, ``model_initial`` space-filling experiments (the pool in order)."""
+        Every measured trace gives ``J(tau, theta)`` at every ``tau``, so a level starts with
+        all experiments so far: a Gaussian process of ``log J(tau, theta)`` over the unit cube
+        (:mod:`optimizer.gaussian_process`) is fitted to them, and the next experiment is the
+        candidate with the highest probability of ``J <= e_b`` that passes the certificate
+        (candidates are certified in that order: a rejected one costs a check, no experiment).
+        Candidates lie in a trust region around the level's best trace (TuRBO, Eriksson et al.
+        2019): a box of side ``model_trust_region`` of the unit cube, doubled after 3 improving
+        experiments in a row, halved after ``model_failures`` experiments without improvement.
+        The level ends: ``target`` once a trace reaches ``e_b``; ``converged`` when the region is
+        smaller than ``model_trust_region_min`` (the best basin found cannot reach ``e_b``);
+        ``max_experiments_per_tau`` when its budget is spent. Before the first fit,
+        ``model_initial`` space-filling experiments (the certified Sobol pool in order)."""
         from scipy.stats import norm
 
         from optimizer.gaussian_process import fit_gp, log_hyperparameters
@@ -519,7 +536,8 @@ class SettlingTuner:
         budget = cfg.max_experiments_per_tau if budget is None else int(budget)
         start = self.experiments
         log_eb = math.log(cfg.e_b_m)
-        pool = self._theta(self._pool())
+        side = cfg.model_trust_region
+        wins = losses = 0
         while True:
             x, y, keys = self._model_data(tau)
             best = (math.inf, None)
@@ -531,11 +549,14 @@ class SettlingTuner:
             if self.experiments - start >= budget:
                 return best[0], best[1], "max_experiments_per_tau"
             if y.size < cfg.model_initial:
+                pool = self._theta(self._pool())
                 i = self._first_feasible(pool)
                 if i is None:
                     return best[0], best[1], "empty"
                 self._tell_level(tau, self.measure(pool[i]))
                 continue
+            if side < cfg.model_trust_region_min:
+                return best[0], best[1], "converged"
             yc = self._model_target(y)
             stale = self._gp_tau != tau or self._gp_fitted_at + _REFIT_EVERY <= y.size
             if self._gp is None or stale:
@@ -544,19 +565,26 @@ class SettlingTuner:
                 self._gp = fit_gp(x[sub], yc[sub], start_p)
                 self._gp_fitted_at, self._gp_tau = y.size, tau
             gp = _refit_posterior(self._gp, x, yc)
-            cand_u = np.concatenate([self._pool(), self._local_candidates(x, y)])
+            cand_u = self._trust_candidates(x[int(np.argmin(y))], side)
             mu, sd = gp.predict(cand_u)
             prob = norm.cdf((log_eb - mu) / sd)
-            order = np.argsort(-prob, kind="stable")
-            if prob[order[0]] < cfg.model_stop_probability and (
-                self.experiments - start >= cfg.model_min_level
-            ):
-                return best[0], best[1], "unlikely"
+            # ties (all far from the bound): the lower predicted J first
+            order = np.lexsort((mu, -prob))
             cand = self._theta(cand_u[order])
             i = self._first_feasible(cand)
             if i is None:
-                return best[0], best[1], "empty"
-            self._tell_level(tau, self.measure(cand[i]))
+                side /= 2.0
+                continue
+            m = self.measure(cand[i])
+            self._tell_level(tau, m)
+            if m.status == "ok" and m.j(tau) < best[0] * (1.0 - _IMPROVEMENT):
+                wins, losses = wins + 1, 0
+            else:
+                wins, losses = 0, losses + 1
+            if wins >= _TR_WINS:
+                side, wins = min(2.0 * side, _TR_MAX), 0
+            if losses >= cfg.model_failures:
+                side, losses = side / 2.0, 0
 
     def _tell_level(self, tau: int, m: Measurement) -> None:
         self.callbacks.on_iteration(
@@ -685,6 +713,7 @@ class SettlingTuner:
             cache_hits=self.cache_hits,
             wall_s=time.perf_counter() - self._t0, stop_reason=stop, history=self.history,
             status_counts=dict(self.status_counts),
+            settling_times_s=[self.measured[k].settling_time_s for k in self.order],
         )  # fmt: skip
 
 

@@ -25,7 +25,7 @@ with budget ``b``.
 Command (needs the ``study`` extra: ``pip install -e '.[study]'``, torch from its CPU wheel)::
 
     nice -n 10 .venv/bin/python -m optimizer.studies.tuner_comparison \\
-        --machines wb-ref wb-101 wb-102 wb-103 wb-104 --seeds 0 1 2 --out runs/tuner-comparison
+        --machines wb-ref wb-001 wb-002 wb-003 wb-004 --seeds 0 1 2 --out runs/tuner-comparison
 """
 
 from __future__ import annotations
@@ -237,9 +237,11 @@ def compare(
     budgets: tuple[int, ...] = BUDGETS,
     out: Path | None = None,
     progress: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True),
+    caps: dict[str, int] | None = None,
 ) -> list[dict[str, Any]]:
     """Every method on every machine and seed; one row per (machine, seed, method) with the
-    validated settling time (ms) at each budget. Rows are appended to ``out/rows.jsonl`` as
+    validated settling time (ms) at each budget (None beyond the method's budget cap in
+    ``caps``: the run was stopped there to save time). Rows are appended to ``out/rows.jsonl`` as
     they finish (a killed study keeps what it measured; a rerun skips those rows)."""
     missing = missing_study_packages(methods)
     if missing:
@@ -259,8 +261,9 @@ def compare(
                 rows.append(r)
                 done.add((r["machine"], r["seed"], r["method"]))
     top = max(budgets)
-    for machine in machines:
-        for seed in seeds:
+    caps = dict(caps or {})
+    for seed in seeds:
+        for machine in machines:
             todo = [m for m in methods if (machine, seed, m) not in done]
             if not todo:
                 continue
@@ -268,8 +271,13 @@ def compare(
             problem = build_problem(machine, seed, max_experiments=top)
             progress(f"{machine} seed {seed}: problem set up in {time.perf_counter() - t0:.1f} s")
             for method in todo:
-                trace, wall = run_method(problem, method, top, seed)
-                best = _best_by_budget(trace, budgets)
+                cap = min(top, caps.get(method, top))
+                trace, wall = run_method(problem, method, cap, seed)
+                # a budget beyond the method's cap was not run: None, not its last value
+                best = [
+                    x if b <= cap else None
+                    for b, x in zip(budgets, _best_by_budget(trace, budgets), strict=True)
+                ]
                 validated: dict[bytes, float] = {}
                 val_ms: list[float | None] = []
                 tune_ms: list[float | None] = []
@@ -289,6 +297,7 @@ def compare(
                 row = {
                     "machine": machine, "seed": seed, "method": method,
                     "budgets": list(budgets), "validated_ms": val_ms, "tuning_ms": tune_ms,
+                    "cap": cap,
                     "experiments": len(trace), "wall_s": round(wall, 1),
                     "best_curve_ms": [round(1e3 * x, 3) for x in np.minimum.accumulate(ts)]
                     if ts.size else [],
@@ -336,7 +345,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 )  # fmt: skip
                 for r in rs
             ]
-            per[method] = {"median_ms": med, "budget_to_within_2pct": within}
+            cap = min(r.get("cap", max(budgets)) for r in rs)
+            per[method] = {"median_ms": med, "budget_to_within_2pct": within, "cap": cap}
         out[machine] = {"best_known_ms": known, "budgets": budgets, "methods": per}
     return out
 
@@ -351,6 +361,7 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.append("| --- " * (len(b) + 2) + "|")
         for method, m in s["methods"].items():
             cells = ["-" if v is None else f"{v:.2f}" for v in m["median_ms"]]
+            cells = [c if b_ <= m["cap"] else "n/r" for c, b_ in zip(cells, b, strict=True)]
             w = ", ".join("-" if x is None else str(x) for x in m["budget_to_within_2pct"])
             lines.append(f"| {method} | " + " | ".join(cells) + f" | {w} |")
         lines.append("")
@@ -395,14 +406,34 @@ def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Pat
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--machines", nargs="+", default=["wb-ref", "wb-101", "wb-102", "wb-103",
-                                                      "wb-104"])  # fmt: skip
+    ap.add_argument("--machines", nargs="+", default=["wb-ref", "wb-001", "wb-002", "wb-003",
+                                                      "wb-004"])  # fmt: skip
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--budgets", nargs="+", type=int, default=list(BUDGETS))
     ap.add_argument("--out", type=Path, default=Path("runs/tuner-comparison"))
+    ap.add_argument(
+        "--cap",
+        nargs="*",
+        default=[],
+        metavar="METHOD=N",
+        help="stop METHOD after N experiments (its larger budgets are not run)",
+    )
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="table and plot from OUT/rows.jsonl without running anything",
+    )
     args = ap.parse_args(argv)
-    rows = compare(args.machines, args.seeds, tuple(args.methods), tuple(args.budgets), args.out)
+    try:
+        caps = {k: int(v) for k, v in (c.split("=", 1) for c in args.cap)}
+    except ValueError:
+        ap.error("--cap: expected METHOD=N, e.g. gp=200")
+    if args.report_only:
+        rows = [json.loads(x) for x in (args.out / "rows.jsonl").read_text().splitlines()]
+    else:
+        rows = compare(args.machines, args.seeds, tuple(args.methods), tuple(args.budgets),
+                       args.out, caps=caps)  # fmt: skip
     summary = summarise(rows)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     table = format_table(summary)

@@ -2,7 +2,8 @@
 
 :class:`EscMethod` runs :class:`~optimizer.settling_tuner.SettlingTuner` through the lab's
 experiments on a family's search box, every candidate gated by the family's certificate, aiming
-for ``bound_ratio x e_b`` (the validation is at ``e_b``).
+for ``bound_ratio x e_b`` (the validation is at ``e_b``). ``search`` overrides the job's
+tuner settings for the family (e.g. :data:`MODEL_SEARCH`: the model-based levels, issue 18).
 """
 
 from __future__ import annotations
@@ -10,12 +11,19 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
+
 from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker
 from optimizer.settling_tuner import SettlingTuner, TunerResult
 from optimizer.tuning.method import Design, Lab, TuningContext, TuningMethod
 
-__all__ = ["EscMethod", "tuner_summary"]
+__all__ = ["EscMethod", "tuner_summary", "MODEL_SEARCH", "experiments_to_within"]
+
+#: the cascade of issue 18: model-based tau levels (a Gaussian process of ``log J`` fitted to
+#: every trace, in a trust region), the probe moved to where a trace came within 10 % of the
+#: bound, and the job ends once the tau interval is within 1 % (README, issue-18 section)
+MODEL_SEARCH: dict[str, Any] = {"inner": "model", "tau_probe_ratio": 1.1, "tau_rel_tol": 0.01}
 
 
 class EscMethod(TuningMethod):
@@ -30,17 +38,21 @@ class EscMethod(TuningMethod):
         bound_ratio: float = 1.0,
         name: str = "ESC",
         key: str = "esc",
+        search: dict[str, Any] | None = None,
     ) -> None:
         self.family = family
         self.certificate = certificate
         self.bound_ratio = float(bound_ratio)
         self.name = name
         self.key = key
+        self.search = dict(search or {})
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         if lab is None:
             raise ValueError(f"lab: {self.name} tunes on the axis and needs experiments")
-        cfg = dataclasses.replace(lab.config, e_b_m=lab.config.e_b_m * self.bound_ratio)
+        cfg = dataclasses.replace(
+            lab.config, e_b_m=lab.config.e_b_m * self.bound_ratio, **self.search
+        )
         family = lab.observe(self.family)
         tuner = SettlingTuner(
             lab.client, family, ctx.plant, lab.trajectory, ctx.spec, cfg, lab.callbacks,
@@ -55,10 +67,13 @@ class EscMethod(TuningMethod):
 
 def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
     """The result's account of one tuner run; ``e_b_m`` what it aimed for (m). Certificate
-    labels (certified / uncertified / rejected) when the family's check has them."""
+    labels (certified / uncertified / rejected) when the family's check has them.
+    ``experiments_to_within_2pct``: experiments until the best tuning-window settling time was
+    within 2 % of the run's final best."""
     out: dict[str, Any] = {
         "e_b_m": e_b_m,
         "experiments": res.experiments, "stop_reason": res.stop_reason,
+        "experiments_to_within_2pct": experiments_to_within(res.settling_times_s, 0.02),
         "tau_samples": res.tau_samples, "tau_interval": list(res.tau_interval),
         "feasibility_checks": res.feasibility_checks, "infeasible": res.infeasible,
         "rejections": res.rejections, "trips": res.trips,
@@ -67,3 +82,14 @@ def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
     if res.status_counts:
         out["certificate"] = res.status_counts
     return out
+
+
+def experiments_to_within(settling_s: list[float], rel: float) -> int | None:
+    """The number of experiments after which the best settling time so far (s, one per
+    experiment in order, ``inf`` when not ok) is within ``rel`` of the final best (None: no
+    experiment settled)."""
+    t = np.asarray(settling_s, float)
+    if t.size == 0 or not np.isfinite(t).any():
+        return None
+    best = np.minimum.accumulate(t)
+    return int(np.flatnonzero(best <= best[-1] * (1.0 + rel))[0]) + 1

@@ -21,7 +21,7 @@ from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import estimate_search_box
 from optimizer.tuning.baselines import FbaMethod, LoopShapingMethod
-from optimizer.tuning.esc import EscMethod
+from optimizer.tuning.esc import MODEL_SEARCH, EscMethod
 from optimizer.tuning.method import ControllerSpecBase, FamilyTuning, TuningContext, TuningSetup
 
 __all__ = ["PidSpec", "PidTuning", "pid_search_family"]
@@ -112,6 +112,6 @@ class PidTuning(FamilyTuning):
         return TuningSetup(
             search=family,
             certificate=cert,
-            tuner=EscMethod(family, cert, spec.tuner_bound_ratio),
+            tuner=EscMethod(family, cert, spec.tuner_bound_ratio, search=MODEL_SEARCH),
             baselines={"fba": (FbaMethod(family, "FBA", "fba"),), "ls": (LoopShapingMethod(),)},
         )
