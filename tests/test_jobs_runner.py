@@ -281,8 +281,12 @@ def test_demo_json_line(tmp_path):
     assert set(line) == {"controllers", "reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}
     assert set(line["controllers"]) == {"ESC", "FBA", "LS"}
     assert line["controllers"]["ESC"]["experiments"] == 6
-    for c in line["controllers"].values():
-        assert set(c) == {"worst_settling_ms", "experiments"}
+    assert set(line["controllers"]["ESC"]) == {
+        "worst_settling_ms", "experiments", "experiments_to_within_2pct"
+    }  # fmt: skip
+    assert 1 <= line["controllers"]["ESC"]["experiments_to_within_2pct"] <= 6
+    for name in ("FBA", "LS"):
+        assert set(line["controllers"][name]) == {"worst_settling_ms", "experiments"}
     esc, fba = line["controllers"]["ESC"]["worst_settling_ms"], line["controllers"]["FBA"]
     assert line["reduction_vs_fba"] == pytest.approx(
         100 * (1 - esc / fba["worst_settling_ms"]), abs=0.06

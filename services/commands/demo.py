@@ -4,10 +4,13 @@ A simulated axis node as a separate process on loopback Zenoh, then one job: FRF
 for PID + low-pass; prints the comparison table, writes ``runs/<job>/job.mcap`` and PNG plots
 (:mod:`services.plots`). ``--json`` prints exactly one JSON document on stdout (the table and
 the file names go to stderr), the line
-``{"controllers": {"ESC": {"worst_settling_ms", "experiments"}, "FBA": .., "LS": ..},
+``{"controllers": {"ESC": {"worst_settling_ms", "experiments", "experiments_to_within_2pct"},
+"FBA": .., "LS": ..},
 "reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}``: settling times in ms, reductions in
 percent of the baseline's settling time, ``experiments`` = tuning experiments (FBA and LS tune on
-the FRF only: 0), ``wall_s`` the whole demo including the node start.
+the FRF only: 0), ``experiments_to_within_2pct`` (the tuned controller only) the experiments
+after which its best tuning-window settling time was within 2 % of the run's final best,
+``wall_s`` the whole demo including the node start.
 
 ``--controller higs`` tunes the HIGS-based controller of seed 001 instead (candidates certified
 on the FRF by the circle criterion): the same line with the controllers ``ESC-HIGS``,
@@ -102,11 +105,19 @@ def _main(args: argparse.Namespace) -> int:
         for p in write_plots(log, result, modulus_margin_db=spec.feasibility.modulus_margin_db):
             print(f"plot: {p}", file=out)
     if args.json:
+        tuner = result.get("tuner") or {}
         line = {
             "controllers": {
                 name: {
                     "worst_settling_ms": c.get("worst_settling_ms"),
                     "experiments": c.get("experiments", 0),
+                    # the tuned controller: experiments until its best was within 2 % of
+                    # the run's final best (tuning window)
+                    **(
+                        {"experiments_to_within_2pct": tuner.get("experiments_to_within_2pct")}
+                        if c.get("experiments") and tuner
+                        else {}
+                    ),
                 }
                 for name, c in result["controllers"].items()
             },  # fmt: skip

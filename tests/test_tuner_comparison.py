@@ -1,0 +1,108 @@
+"""The tuner comparison study (issue 18) and the model-based ESC levels, on the real simulated
+stage in process: the study's problem is the job's, the peers only ever run certified candidates
+(rejections cost no experiment), and the model-based cascade replays identically (resume)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+
+import numpy as np
+import pytest
+
+from optimizer.experiment_client import ReplayingClient
+from optimizer.studies import tuner_comparison as tc
+from optimizer.studies.tuning_problem import JobDefaults, build_problem, with_budget
+from optimizer.tuning.esc import MODEL_SEARCH, experiments_to_within
+from services.jobs.spec import JobSpec
+
+
+def test_study_defaults_are_a_jobs_defaults():
+    spec, d = JobSpec(), JobDefaults()
+    t, f, lim = spec.task, spec.frf, spec.limits
+    assert (d.distance_m, d.move_time_s, d.dwell_s, d.validation_dwell_s, d.repetitions,
+            d.e_b_m) == (t.distance_m, t.move_time_s, t.dwell_s, t.validation_dwell_s,
+                         t.repetitions, t.e_b_m)  # fmt: skip
+    assert (d.f_min_hz, d.f_max_hz, d.lines, d.rms_n, d.id_crossover_hz, d.id_mass_guess_kg,
+            d.mass_band_hz, d.second_amplitude_ratio) == (
+        f.f_min_hz, f.f_max_hz, f.lines, f.rms_n, f.id_crossover_hz, f.id_mass_guess_kg,
+        tuple(f.mass_band_hz), f.second_amplitude_ratio)  # fmt: skip
+    assert d.modulus_margin_db == spec.feasibility.modulus_margin_db
+    assert (d.max_abs_e_m, d.max_abs_u_n, d.max_duration_s) == (
+        lim.max_abs_e_m, lim.max_abs_u_n, lim.max_duration_s)  # fmt: skip
+
+
+def test_missing_study_extra_is_named(monkeypatch):
+    real = importlib.util.find_spec
+
+    def find_spec(name, *a):
+        return None if name in ("optuna", "torch") else real(name, *a)
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    assert tc.missing_study_packages(("esc", "direct")) == []
+    assert tc.missing_study_packages(("esc", "gp", "tpe")) == ["optuna", "torch"]
+    with pytest.raises(SystemExit, match=r"missing optuna, torch .*study extra"):
+        tc.compare(["wb-ref"], [0], ("esc", "gp"))
+
+
+def test_experiments_to_within_known_answer():
+    inf = float("inf")
+    assert experiments_to_within([inf, 0.05, 0.03, 0.0204, 0.03, 0.02], 0.02) == 4
+    assert experiments_to_within([0.01, 0.02], 0.02) == 1
+    assert experiments_to_within([inf, inf], 0.02) is None
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return build_problem("wb-ref", 0, max_experiments=40)
+
+
+def test_peers_run_only_certified_candidates_and_rejections_are_free(problem):
+    before = problem.client.executions
+    trace, _ = tc.run_method(problem, "direct", 12, seed=0)
+    assert len(trace) == 12
+    assert problem.client.executions - before == 12  # one axis run per counted experiment
+    thetas = np.array([t for _, t in trace])
+    cert = problem.setup.certificate(problem.ctx.plant, problem.setup.search, thetas)
+    assert np.all(cert.feasible)
+    # DIRECT asked for more points than it ran: the rejected ones cost nothing
+    best = tc._best_by_budget(trace, (5, 12))
+    assert best[1][0] <= best[0][0]
+    assert best[0][0] == min(t for t, _ in trace[:5])
+
+
+def test_model_levels_are_certified_and_replay_identically(problem):
+    """The model-based cascade (GP fits, trust region, Sobol pool) asks the same experiments
+    again when its log is replayed: a resumed job continues instead of failing."""
+    results = []
+
+    class Recording:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def info(self):
+            return self.inner.info()
+
+        def run_experiment(self, req):
+            res = self.inner.run_experiment(req)
+            results.append(res)
+            return res
+
+        def measure_frf(self, req):
+            return self.inner.measure_frf(req)
+
+    cfg = dataclasses.replace(with_budget(problem.config, 20, "replay"), **MODEL_SEARCH)
+    lab = problem.lab(cfg)
+    first = problem.setup.tuner.design(
+        problem.ctx, dataclasses.replace(lab, client=Recording(problem.client))
+    )
+    assert first.experiments == 20 == len(results)
+    assert first.summary["stop_reason"] == "max_experiments"
+    stops = {h["inner_stop"] for h in first.summary["history"]}
+    assert stops <= {"target", "converged", "cache", "max_experiments_per_tau"}
+    # replay without a live axis: any other request raises ReplayMismatch
+    again = problem.setup.tuner.design(
+        problem.ctx, dataclasses.replace(lab, client=ReplayingClient(results))
+    )
+    np.testing.assert_array_equal(again.theta, first.theta)
+    assert again.summary["history"] == first.summary["history"]
