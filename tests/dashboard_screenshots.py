@@ -11,6 +11,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from services.commands.demo import DEFAULT_BUDGET
 from tests.api_server import ServeProcess
 from tests.browser import chromium_page
 
@@ -29,13 +30,15 @@ def shoot(out: Path) -> list[Path]:
                 page.goto(srv.url + "/")
                 page.add_style_tag(content=_STATIC_HEADER)
                 page.click("#new-job-open")
-                page.wait_for_function("document.querySelector('#spec').value.includes('800')")
+                page.wait_for_function(
+                    f"document.querySelector('#spec').value.includes('{DEFAULT_BUDGET}')"
+                )
                 shots.append(out / "dashboard-new-job.png")
                 page.screenshot(path=shots[-1])
                 page.click("#start")
                 page.wait_for_function(
                     "(() => { const m = window.settleDashboard.model;"
-                    " return m.job && m.job.progress.experiments > 250; })()",
+                    " return m.job && m.job.progress.experiments > 100; })()",
                     timeout=300_000,
                 )
                 page.wait_for_timeout(1500)

@@ -2,7 +2,7 @@
 against a real ``settle serve --embedded-axis wb-ref`` on a free port.
 
 Two jobs, both started from the page: one is paused, resumed and cancelled with the page's
-buttons; the other is the demo job itself (800 ESC experiments, flat out), during which every
+buttons; the other is the demo job itself (the demo budget, flat out), during which every
 main-thread task longer than 50 ms is recorded with a PerformanceObserver. A missing Chromium
 fails these tests (``tests/browser.py``); ``.ci/run`` installs it.
 

@@ -32,9 +32,10 @@ if TYPE_CHECKING:
 
 __all__ = ["register", "DEFAULT_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
 
-# The tuner converges (tau_tol) on wb-ref after ~520 experiments; 800 leaves room for others
-# machines while `make demo` stays within a minute or two on 2 cores.
-DEFAULT_BUDGET = 800
+# With the model-based levels (issue 18) the tuner ends on its own once the tau interval is
+# within 1 %: after 195 experiments on wb-ref, 228 on wb-001, 68 on wb-003 (README, issue 18);
+# 300 is the smallest round budget that lets it finish there.
+DEFAULT_BUDGET = 300
 DEFAULT_PER_TAU = 200
 
 
