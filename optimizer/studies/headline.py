@@ -11,10 +11,11 @@ Per machine, through an :class:`~optimizer.experiment_client.ExperimentClient`:
 4. FBA and LS from the FRF only; ESC by the cascaded tuner within the experiment budget;
 5. one validation experiment per controller (same seed): worst-case settling time (ms).
 
-Command (in-process sim axes)::
+Command (in-process sim axes; ``--pipeline job``, the default, runs the comparison as a job
+does it: :func:`optimizer.studies.tuning_problem.job_headline_row`)::
 
-    python -m optimizer.studies.headline --machines wb-ref wb-001 wb-002 wb-003 \\
-        --max-experiments 1500
+    python -m optimizer.studies.headline --machines wb-ref wb-001 wb-002 wb-003
+    python -m optimizer.studies.headline --pipeline first --max-experiments 1500  # issue 4
 """
 
 from __future__ import annotations
@@ -217,8 +218,8 @@ def main(argv: list[str] | None = None) -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--machines", nargs="+", default=["wb-ref"])
-    ap.add_argument("--max-experiments", type=int, default=1500)
-    ap.add_argument("--per-tau", type=int, default=400)
+    ap.add_argument("--max-experiments", type=int, default=None)
+    ap.add_argument("--per-tau", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dwell-s", type=float, default=HeadlineConfig.dwell_s, help="dwell (s)")
     ap.add_argument(
@@ -226,7 +227,25 @@ def main(argv: list[str] | None = None) -> None:
         help="dwell of the validation experiments (s)",
     )  # fmt: skip
     ap.add_argument("--family", choices=["shape", "pid"], default=HeadlineConfig.family)
+    ap.add_argument(
+        "--pipeline", choices=["job", "first"], default="job",
+        help="job (default): as a job tunes (two identifications, the robust certificate, the "
+        "pid plan's ESC, --max-experiments default 300, 200 per tau); first: this module's "
+        "issue-4 pipeline (one FRF, DIRECT inside every tau)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
+    if args.pipeline == "job":
+        from optimizer.studies.tuning_problem import job_headline_row
+
+        budget = 300 if args.max_experiments is None else args.max_experiments
+        per_tau = 200 if args.per_tau is None else args.per_tau
+        for machine in args.machines:
+            print(json.dumps(job_headline_row(machine, args.seed, budget, per_tau)), flush=True)
+        return
+    if args.max_experiments is None:
+        args.max_experiments = 1500
+    if args.per_tau is None:
+        args.per_tau = 400
     cfg = HeadlineConfig(
         max_experiments=args.max_experiments,
         max_experiments_per_tau=args.per_tau,

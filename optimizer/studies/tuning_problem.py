@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -139,14 +140,17 @@ def with_budget(config: TunerConfig, max_experiments: int, job_id: str) -> Tuner
     return dataclasses.replace(config, max_experiments=max_experiments, job_id=job_id)
 
 
-def validate(problem: TuningProblem, theta: np.ndarray | None, eid: str) -> float:
-    """The job's validation experiment of ``theta`` (searched coordinates): worst-case
-    settling time (s) in the ``validation_dwell_s`` window; ``inf`` when none, when the axis
-    refuses or trips, or when a move has not settled by the end of the window."""
+def validate(
+    problem: TuningProblem, theta: np.ndarray | None, eid: str, family: Any = None
+) -> float:
+    """The job's validation experiment of ``theta`` (in ``family``'s coordinates, default the
+    searched family): worst-case settling time (s) in the ``validation_dwell_s`` window;
+    ``inf`` when none, when the axis refuses or trips, or when a move has not settled by the
+    end of the window."""
     if theta is None:
         return math.inf
     d = problem.defaults
-    fam = problem.setup.search
+    fam = problem.setup.search if family is None else family
     req = ExperimentRequest(
         experiment_id=eid,
         controller=to_controller_msg(fam.to_description(np.asarray(theta, float)), problem.ctx.ff),
@@ -160,3 +164,36 @@ def validate(problem: TuningProblem, theta: np.ndarray | None, eid: str) -> floa
     if metrics.unsettled_moves(res.e, res.segments, d.e_b_m).size:
         return math.inf
     return float(metrics.worst_settling_time(res.e, res.fs_hz, res.segments, d.e_b_m))
+
+
+def job_headline_row(machine: str, seed: int = 0, budget: int = 300, per_tau: int = 200) -> dict:
+    """The headline comparison as a job runs it (two identifications, the robust certificate,
+    the ``pid`` plan's ESC with ``budget`` experiments, FBA and LS): one table row, settling
+    times validated in the 200 ms window (ms)."""
+    import time
+
+    t0 = time.perf_counter()
+    problem = build_problem(machine, seed, max_experiments=budget, max_experiments_per_tau=per_tau)
+    ctx, setup = problem.ctx, problem.setup
+    row: dict[str, Any] = {"machine": machine, "seed": seed, "budget": budget}
+    for key in ("fba", "ls"):
+        d = setup.baselines[key][0].design(ctx, None)
+        v = validate(problem, d.theta, f"{problem.config.job_id}-val-{key}", d.family)
+        row[f"{key}_ms"] = round(1e3 * v, 3) if math.isfinite(v) else None
+    t1 = time.perf_counter()
+    esc = setup.tuner.design(ctx, problem.lab(problem.config))
+    v = validate(problem, esc.theta, f"{problem.config.job_id}-val-esc")
+    row["esc_ms"] = round(1e3 * v, 3) if math.isfinite(v) else None
+    s = esc.summary or {}
+    for key in ("fba", "ls"):
+        b = row[f"{key}_ms"]
+        row[f"esc_vs_{key}_pct"] = (
+            round(100 * (1 - row["esc_ms"] / b), 1) if b and row["esc_ms"] else None
+        )
+    row.update(
+        experiments=esc.experiments, experiments_to_within_2pct=s.get("experiments_to_within_2pct"),
+        stop=s.get("stop_reason"), feasibility_checks=s.get("feasibility_checks"),
+        feasibility_rejections=s.get("infeasible"), trips=s.get("trips"),
+        tune_wall_s=round(time.perf_counter() - t1, 1), wall_s=round(time.perf_counter() - t0, 1),
+    )  # fmt: skip
+    return row
