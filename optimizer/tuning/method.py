@@ -220,6 +220,9 @@ class FamilyTuning(ABC):
     spec_model: ClassVar[type[ControllerSpecBase]]
     baseline_names: ClassVar[tuple[str, ...]]
     default_baselines: ClassVar[tuple[str, ...]]
+    #: the tuner's experiment budget in ``settle demo`` (None: the demo's default for families
+    #: whose tuner spends its whole budget)
+    demo_budget: ClassVar[int | None] = None
 
     def __init__(self, spec: ControllerSpecBase) -> None:
         self.spec = spec

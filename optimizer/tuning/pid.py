@@ -95,6 +95,8 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
+    # the model-based cascade ends on its own before this (README, issue 18)
+    demo_budget = 300
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
         spec = self.spec

@@ -30,22 +30,33 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from services.jobs.spec import JobSpec
 
-__all__ = ["register", "DEFAULT_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
+__all__ = ["register", "DEFAULT_BUDGET", "OTHER_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
 
-# With the model-based levels (issue 18) the tuner ends on its own once the tau interval is
-# within 1 %: after 195 experiments on wb-ref, 228 on wb-001, 68 on wb-003 (README, issue 18);
-# 300 is the smallest round budget that lets it finish there.
+# The pid family's demo budget (its plan's ``demo_budget``): with the model-based levels
+# (issue 18) the tuner ends on its own once the tau interval is within 1 %, after 195
+# experiments on wb-ref, 228 on wb-001, 68 on wb-003 (README, issue 18); 300 is the smallest
+# round budget that lets it finish there. A family whose plan names none gets OTHER_BUDGET (its
+# DIRECT levels spend the whole budget).
 DEFAULT_BUDGET = 300
+OTHER_BUDGET = 800
 DEFAULT_PER_TAU = 200
 
 
 def demo_spec(
-    machine: str = "wb-ref", controller: str = "pid", budget: int = DEFAULT_BUDGET,
+    machine: str = "wb-ref", controller: str = "pid", budget: int | None = None,
     per_tau: int = DEFAULT_PER_TAU,
 ) -> JobSpec:  # fmt: skip
-    """The demo's job (the default task, ``budget`` ESC experiments, at most ``per_tau`` per
-    tau) on an embedded ``machine``; the dashboard offers the same. Raises ValidationError."""
+    """The demo's job (the default task, ``budget`` ESC experiments, default the family plan's
+    ``demo_budget`` or :data:`OTHER_BUDGET`, at most ``per_tau`` per tau) on an embedded
+    ``machine``; the dashboard offers the same. Raises ValidationError."""
+    from optimizer.tuning import registry
     from services.jobs.spec import AxisSpec, BudgetSpec, JobSpec
+
+    if budget is None:
+        try:
+            budget = registry.tuning_class(controller).demo_budget or OTHER_BUDGET
+        except ValueError:
+            budget = OTHER_BUDGET  # the spec's validation names the unknown family
 
     return JobSpec(
         name="demo",
@@ -62,7 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__.splitlines()[0])  # fmt: skip
     p.add_argument("--json", action="store_true", help="end with the summary as one JSON line")
     p.add_argument("--machine", default="wb-ref", help="simulated machine id (wb-ref, wb-001..)")
-    p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help="max ESC experiments")
+    p.add_argument("--budget", type=int, default=None,
+                   help=f"max ESC experiments (default: {DEFAULT_BUDGET} for pid, the family "
+                        f"plan's demo budget or {OTHER_BUDGET})")  # fmt: skip
     p.add_argument("--controller", default="pid", metavar="FAMILY",
                    help="controller family to tune: pid (PID + low-pass, default), higs (the "
                         "HIGS-based lead-lag), or any other registered family")  # fmt: skip
