@@ -32,6 +32,19 @@ The stored profiles also steer the bisection (``tau_probe_ratio``):
   (the default: on wb-ref the good settling region is narrow, and probing only where earlier
   traces were close to the bound kept the search away from it).
 
+Inner search (``inner``): seed 000's modified DIRECT (``"direct"``, the default of the config)
+or the model-based level of issue 18 (``"model"``, :meth:`SettlingTuner.search_model`, what
+the ``pid`` family's plan uses): a Gaussian process of ``log J(tau, theta)`` fitted to every
+trace proposes the certified candidate most likely to reach ``e_b`` inside a trust region
+around the level's best trace, and the level ends as ``converged`` once that region has
+collapsed — a decided outcome after ~20 experiments, where a DIRECT level spends its budget.
+
+A level that did not reach ``e_b`` proves nothing (budget, or a model's judgement), so when a
+trace measured later reaches ``e_b`` at or below ``tau_lo``, ``tau_hi`` drops to it and
+``tau_lo`` falls back to the highest failed level below it (before issue 18 such a trace was
+ignored until the interval had converged, and the tuner then restarted from ``tau_lo = 0``).
+``tau_rel_tol`` ends the job once the interval is within that fraction of ``tau_hi``.
+
 A ``tau`` whose DIRECT run only ran out of a budget (experiments per tau, DIRECT evaluations or
 iterations) is not proven unreachable. When the
 interval has converged onto such a ``tau_lo`` (``retry_starved_tau``), DIRECT runs there again with
