@@ -392,6 +392,7 @@ def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Pat
         ax.axhspan(k, 1.02 * k, color="k", alpha=0.15, label="best known + 2 %")
         ax.set_xscale("log")
         ax.set_xticks(b, [str(x) for x in b])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(machine)
         ax.set_xlabel("experiments")
         ax.grid(True, alpha=0.3)
