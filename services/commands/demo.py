@@ -4,10 +4,13 @@ A simulated axis node as a separate process on loopback Zenoh, then one job: FRF
 for PID + low-pass; prints the comparison table, writes ``runs/<job>/job.mcap`` and PNG plots
 (:mod:`services.plots`). ``--json`` prints exactly one JSON document on stdout (the table and
 the file names go to stderr), the line
-``{"controllers": {"ESC": {"worst_settling_ms", "experiments"}, "FBA": .., "LS": ..},
+``{"controllers": {"ESC": {"worst_settling_ms", "experiments", "experiments_to_within_2pct"},
+"FBA": .., "LS": ..},
 "reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}``: settling times in ms, reductions in
 percent of the baseline's settling time, ``experiments`` = tuning experiments (FBA and LS tune on
-the FRF only: 0), ``wall_s`` the whole demo including the node start.
+the FRF only: 0), ``experiments_to_within_2pct`` (the tuned controller only) the experiments
+after which its best tuning-window settling time was within 2 % of the run's final best,
+``wall_s`` the whole demo including the node start.
 
 ``--controller higs`` tunes the HIGS-based controller of seed 001 instead (candidates certified
 on the FRF by the circle criterion): the same line with the controllers ``ESC-HIGS``,
@@ -34,21 +37,33 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from services.jobs.spec import JobSpec
 
-__all__ = ["register", "DEFAULT_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
+__all__ = ["register", "DEFAULT_BUDGET", "OTHER_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
 
-# The tuner converges (tau_tol) on wb-ref after ~520 experiments; 800 leaves room for others
-# machines while `make demo` stays within a minute or two on 2 cores.
-DEFAULT_BUDGET = 800
+# The pid family's demo budget (its plan's ``demo_budget``): with the model-based levels
+# (issue 18) the tuner ends on its own once the tau interval is within 1 %: after 195 / 170 /
+# 146 experiments on wb-ref (seeds 0 / 1 / 2), 228 on wb-001, 281 on wb-002, 68 on wb-003, 103 on
+# wb-004 (README, issue 18); 300 is the smallest round budget that lets it finish on all of them.
+# A family whose plan names none gets OTHER_BUDGET (its DIRECT levels spend the whole budget).
+DEFAULT_BUDGET = 300
+OTHER_BUDGET = 800
 DEFAULT_PER_TAU = 200
 
 
 def demo_spec(
-    machine: str = "wb-ref", controller: str = "pid", budget: int = DEFAULT_BUDGET,
+    machine: str = "wb-ref", controller: str = "pid", budget: int | None = None,
     per_tau: int = DEFAULT_PER_TAU,
 ) -> JobSpec:  # fmt: skip
-    """The demo's job (the default task, ``budget`` ESC experiments, at most ``per_tau`` per
-    tau) on an embedded ``machine``; the dashboard offers the same. Raises ValidationError."""
+    """The demo's job (the default task, ``budget`` ESC experiments, default the family plan's
+    ``demo_budget`` or :data:`OTHER_BUDGET`, at most ``per_tau`` per tau) on an embedded
+    ``machine``; the dashboard offers the same. Raises ValidationError."""
+    from optimizer.tuning import registry
     from services.jobs.spec import AxisSpec, BudgetSpec, JobSpec
+
+    if budget is None:
+        try:
+            budget = registry.tuning_class(controller).demo_budget or OTHER_BUDGET
+        except ValueError:
+            budget = OTHER_BUDGET  # the spec's validation names the unknown family
 
     return JobSpec(
         name="demo",
@@ -65,7 +80,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__.splitlines()[0])  # fmt: skip
     p.add_argument("--json", action="store_true", help="end with the summary as one JSON line")
     p.add_argument("--machine", default="wb-ref", help="simulated machine id (wb-ref, wb-001..)")
-    p.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help="max ESC experiments")
+    p.add_argument("--budget", type=int, default=None,
+                   help=f"max ESC experiments (default: {DEFAULT_BUDGET} for pid, the family "
+                        f"plan's demo budget or {OTHER_BUDGET})")  # fmt: skip
     p.add_argument("--controller", default="pid", metavar="FAMILY",
                    help="controller family to tune: pid (PID + low-pass, default), higs (the "
                         "HIGS-based lead-lag), or any other registered family")  # fmt: skip
@@ -132,12 +149,20 @@ def _json_line(result: dict, wall_s: float, log: Path) -> dict:
     the FRF-only design time (``gfa_wall_s``); the pid line keeps its former fields."""
     ctrl = result["controllers"]
     gated = any("certified" in c for c in ctrl.values())
+    tuner = result.get("tuner") or {}
     line: dict = {
         "controllers": {
             name: {
                 "worst_settling_ms": c.get("worst_settling_ms"),
                 **({"rmse_nm": c.get("rmse_nm"), "certified": c.get("certified")} if gated else {}),
                 "experiments": c.get("experiments", 0),
+                # the tuned controller: experiments until its best was within 2 % of the run's
+                # final best (tuning window)
+                **(
+                    {"experiments_to_within_2pct": tuner.get("experiments_to_within_2pct")}
+                    if c.get("experiments") and tuner
+                    else {}
+                ),
             }
             for name, c in ctrl.items()
         },  # fmt: skip
