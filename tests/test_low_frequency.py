@@ -39,7 +39,9 @@ def test_box_contains_the_true_rigid_body_and_reports_its_type() -> None:
         assert model.mass_kg[0] <= m <= model.mass_kg[1]
         assert model.damping_n_s_per_m[0] <= c <= model.damping_n_s_per_m[1]
         assert model.stiffness_n_per_m[0] <= k <= model.stiffness_n_per_m[1]
-        assert model.mass_kg[1] - model.mass_kg[0] < 0.2 * m
+        # the model error allowed grows like (f / f_1)^2 over the fit band (the frame's
+        # compliance), so the mass is pinned mostly by the lowest lines: within 30 %
+        assert model.mass_kg[1] - model.mass_kg[0] < 0.3 * m
         assert model.plant_type().startswith(kind), model.plant_type()
 
 

@@ -109,7 +109,7 @@ def test_weight_equals_modulus_margin_for_constant_weight() -> None:
     p = Frd(GRID, PLANT.frf(GRID))
     c = FAM.frequency_response(theta, GRID)
     w = Frd(GRID, np.full(GRID.size, 0.5 + 0j))
-    a = check_lti(p, c, FeasibilitySpec(modulus_margin_db=SIX_DB, s_uncertainty_factor=0.0))
+    a = check_lti(p, c, FeasibilitySpec(modulus_margin_db=SIX_DB, s_interpolation="chord"))
     b = check_lti(p, c, FeasibilitySpec(modulus_margin_db=None, weight=w))
     np.testing.assert_array_equal(a.feasible, b.feasible)
 

@@ -7,7 +7,7 @@ import numpy as np
 
 from optimizer.feasibility.circle import distance_to_interval
 from optimizer.feasibility.low_frequency import fit_low_frequency, segment_meets_box
-from optimizer.feasibility.uncertainty import plant_radius
+from optimizer.feasibility.uncertainty import centred_disk, plant_radius
 from optimizer.frf_data import Frd
 
 
@@ -26,18 +26,26 @@ def test_segment_meets_box_known_answers() -> None:
     w0 = 2 * np.pi * np.array([1.0])
     x = -1.5 * w0**2  # a point of the rectangle at 1 Hz (1/P of the mass)
     inside = segment_meets_box(model, [1.0], np.array([[x - 1j]]), np.array([[x + 1j]]))
-    away = segment_meets_box(model, [1.0], np.array([[x + 1e3]]), np.array([[x + 1e3 + 5j]]))
+    # the box allows springs up to ~1.4 kN/m (1 % disks, 10-40 Hz): 10 kN/m is well outside
+    assert model.stiffness_n_per_m[1] < 2e3
+    away = segment_meets_box(model, [1.0], np.array([[x + 1e4]]), np.array([[x + 1e4 + 5j]]))
     assert inside[0, 0] and not away[0, 0]
 
 
 def test_plant_radius_terms() -> None:
+    """Known answers of the disk (uncertainty module docstring), 3 sigma, q_max = 2."""
     f = np.array([10.0, 20.0])
     p = Frd(f, np.array([1.0 + 0j, 2.0]), np.array([0.01, 0.04]))
     q = Frd(f, np.array([1.1 + 0j, 2.0]))
-    np.testing.assert_allclose(plant_radius(p), 0.1 * np.abs(p.response) + 3 * np.array([0.1, 0.2]))
-    np.testing.assert_allclose(
-        plant_radius(p, q), 0.02 * np.abs(p.response) + 3 * np.array([0.1, 0.2]) + [0.2, 0.0]
-    )
+    sig3 = 3 * np.array([0.1, 0.2])
+    # one FRF: 10 % of the largest |P| within two lines (2 for both) + 3 sigma
+    np.testing.assert_allclose(plant_radius(p), 0.1 * 2.0 + sig3)
+    # two: centre P + (P - P2) = [0.9, 2], radius |P - P2| + (1 + 2) 3 sigma + 0.5 % of 2
+    c, rc = centred_disk(p, q)
+    np.testing.assert_allclose(c, [0.9, 2.0])
+    np.testing.assert_allclose(rc, [0.1, 0.0] + 3 * sig3 + 0.005 * 2.0)
+    # around the measured P: grown by the centre's offset (twice |P - P2| in all)
+    np.testing.assert_allclose(plant_radius(p, q), [0.2, 0.0] + 3 * sig3 + 0.005 * 2.0)
 
 
 def test_the_wind_up_candidate_is_rejected_and_does_wind_up() -> None:

@@ -48,10 +48,12 @@ def _plant_sets(
     second: Frd | None,
     uncertainty: UncertaintyOptions | None = None,
     low: LowFrequencyOptions | None = None,
+    plants: PlantSet | None = None,
 ) -> Callable[[Frd], PlantSet]:
     """``plant -> plant_set(plant, second, ...)``, built once per plant object (a checker is
-    called many times on the job's one FRF)."""
-    last: list[PlantSet] = []
+    called many times on the job's one FRF); ``plants``: a set already built (the job's
+    :attr:`~optimizer.tuning.method.TuningContext.plants`), used for its own plant object."""
+    last: list[PlantSet] = [] if plants is None else [plants]
 
     def of(plant: Frd) -> PlantSet:
         if not last or last[0].plant is not plant:
@@ -66,13 +68,15 @@ def lti_checker(
     second: Frd | None = None,
     uncertainty: UncertaintyOptions | None = None,
     low: LowFrequencyOptions | None = None,
+    plants: PlantSet | None = None,
 ) -> Checker:
     """Nyquist + robustness of ``P C`` with ``C = family.frequency_response``, certified for
     every plant of :func:`~optimizer.feasibility.uncertainty.plant_set` (``second``: the axis
     identified at another amplitude, on the plant's grid; ``None``: the variance and a 10 %
-    floor only), the controller evaluated below the lowest line too."""
+    floor only), the controller evaluated below the lowest line too. ``plants``: the set of the
+    job's FRF, already built (then it is not built again for ``plants.plant``)."""
     spec = spec or FeasibilitySpec()
-    plants_of = _plant_sets(second, uncertainty, low)
+    plants_of = _plant_sets(second, uncertainty, low, plants)
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
         rep = check_family(plant, family, thetas, spec, plants_of(plant))
@@ -102,15 +106,17 @@ def higs_checker(
     df_spec: FeasibilitySpec | None = None,
     options: CircleOptions | None = None,
     second: Frd | None = None,
+    plants: PlantSet | None = None,
 ) -> Checker:
     """Circle certificate (+ ``df_spec`` on the describing-function loop when given) of a
     :class:`~optimizer.families.higs.HigsFamily`; see the module docstring. second: the axis
-    identified at another amplitude (the plant set of the saturation screen below ``f_1``).
+    identified at another amplitude (the plant set below ``f_1``: plant type, low-end bound
+    and saturation screen); plants: that set already built for the job's FRF.
 
     Reasons are prefixed by the certificate status (``"uncertified: circle: ..."``,
     ``"rejected: necessary: ..."``) or by ``"describing function: "`` for the robustness spec.
     """
-    plants_of = _plant_sets(second)
+    plants_of = _plant_sets(second, plants=plants)
 
     def certify(plant: Frd, family: Any, thetas: np.ndarray) -> Any:
         return certify_family(family, thetas, plant, options, plants=plants_of(plant))

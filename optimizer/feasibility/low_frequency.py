@@ -53,6 +53,7 @@ class LowFrequencyOptions:
     fit_ratio: float = 4.0
     tau_max_s: float = 2.5e-4
     model_floor: float = 0.02
+    model_growth: float = 2.0
     decades: float = 5.0
     per_decade: int = 50
 
@@ -172,7 +173,7 @@ def fit_low_frequency(
             reason="an uncertainty disk of the lowest lines contains 0", **fail,
         )  # fmt: skip
     x = 1.0 / p[sel]
-    eps = w * opt.tau_max_s + opt.model_floor
+    eps = w * opt.tau_max_s + opt.model_floor * (w / w[0]) ** opt.model_growth
     # inversion of the disk, plus the model error, as a half-width of an enclosing square
     rho = rs / (mag * (mag - rs)) + eps * np.abs(x) / np.maximum(1.0 - eps, 1e-9)
     # lower bounds on c and k are not taken from the data: friction at the lowest lines looks

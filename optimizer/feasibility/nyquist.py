@@ -152,6 +152,53 @@ def interpolation_uncertainty(L: np.ndarray) -> np.ndarray:
     return np.maximum(pad[..., :-1], pad[..., 1:])
 
 
+def _arc_distance(a: np.ndarray, b: np.ndarray, q: np.ndarray, target: complex) -> np.ndarray:
+    """Distance from ``target`` to the arc from ``a`` to ``b`` of the circle through ``a``,
+    ``b``, ``q`` that does not pass ``q`` (the chord where the three are nearly collinear)."""
+    chord = segment_distance(np.stack([a, b], axis=-1), target)[..., 0]
+    # circumcentre of a, b, q
+    u, v = b - a, q - a
+    den = 2.0 * (u.real * v.imag - u.imag * v.real)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cx = (v.imag * np.abs(u) ** 2 - u.imag * np.abs(v) ** 2) / den
+        cy = (u.real * np.abs(v) ** 2 - v.real * np.abs(u) ** 2) / den
+    c = a + cx + 1j * cy
+    r = np.abs(a - c)
+    flat = ~np.isfinite(r) | (r > 1e3 * np.abs(u))
+    c = np.where(flat, 0.0, c)
+    two_pi = 2.0 * np.pi
+    th_a, th_b = np.angle(a - c), np.angle(b - c)
+    th_q, th_t = np.angle(q - c), np.angle(target - c)
+    s_ab = (th_b - th_a) % two_pi
+    q_on_ab = (th_q - th_a) % two_pi < s_ab
+    start = np.where(q_on_ab, th_b, th_a)
+    span = np.where(q_on_ab, two_pi - s_ab, s_ab)
+    on_arc = (th_t - start) % two_pi <= span
+    ends = np.minimum(np.abs(a - target), np.abs(b - target))
+    arc = np.where(on_arc, np.abs(np.abs(target - c) - r), ends)
+    return np.where(flat, chord, arc)
+
+
+def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
+    """Distance from ``target`` to the curve between grid points, modelled by circle arcs.
+
+    Near a lightly damped mode the response runs along its modal circle, and a smooth curve is
+    locally a circle anyway, so between ``L[k]`` and ``L[k+1]`` the curve is taken as the arc of
+    the circle through them and a neighbour, once with ``L[k-1]`` and once with ``L[k+2]``; the
+    nearer of the two arcs to ``target`` counts (the chord instead where the three points are
+    nearly collinear; at the ends of the grid the one available neighbour). A chord misses the
+    peak of ``|S|`` that lies between two lines of a coarsely sampled mode; the arc follows it.
+
+    L: complex ``(..., m)``. Returns ``(..., m - 1)``.
+    """
+    if L.shape[-1] < 3:
+        return segment_distance(L, target)
+    a, b = L[..., :-1], L[..., 1:]
+    prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)  # L[k-1]; for k = 0: L[2]
+    nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)  # L[k+2]; for the last: L[m-3]
+    return np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
+
+
 def _wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 

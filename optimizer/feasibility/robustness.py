@@ -22,6 +22,7 @@ from optimizer.feasibility.low_frequency import low_end_sensitivity, nominal_res
 from optimizer.feasibility.nyquist import (
     NyquistOptions,
     NyquistResult,
+    arc_distance,
     interpolation_uncertainty,
     nyquist_test,
     segment_distance,
@@ -76,8 +77,13 @@ def sensitivity_peak(
     f_to_hz: float = np.inf,
     uncertainty_factor: float = 0.0,
     radius: np.ndarray | None = None,
+    interpolation: str = "chord",
 ) -> np.ndarray:
     """``max |1/(1+L)|`` over the interpolated loop in a band, per candidate ``(n,)`` (linear).
+
+    interpolation: ``"chord"`` (straight segments, the seed's) or ``"arc"`` (circle arcs
+    through neighbouring lines, :func:`~optimizer.feasibility.nyquist.arc_distance`, on every
+    grid segment that overlaps the band).
 
     uncertainty_factor: each segment's distance to ``-1`` is reduced by this multiple of its
     interpolation uncertainty (see :func:`interpolation_uncertainty`), so a peak between grid
@@ -88,6 +94,8 @@ def sensitivity_peak(
     fb, pts = band_curve(loop, f_from_hz, f_to_hz)
     if pts.shape[1] == 0:
         return np.full(pts.shape[0], np.nan)
+    if interpolation == "arc" and loop.frequencies_hz.size >= 3:
+        return _arc_peak(loop, f_from_hz, f_to_hz, uncertainty_factor, radius)
     if pts.shape[1] == 1:
         d = np.abs(pts[:, :1] + 1.0)
         seg_f = fb
@@ -103,6 +111,28 @@ def sensitivity_peak(
         rad = np.atleast_2d(np.broadcast_to(radius, np.atleast_2d(loop.response).shape))
         d = d - np.maximum(rad[:, 1:], rad[:, :-1])[:, k]
     dmin = np.min(d, axis=1)
+    with np.errstate(divide="ignore"):
+        return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+
+
+def _arc_peak(
+    loop: Frd,
+    f_from_hz: float,
+    f_to_hz: float,
+    uncertainty_factor: float,
+    radius: np.ndarray | None,
+) -> np.ndarray:
+    """:func:`sensitivity_peak` with ``interpolation="arc"``."""
+    resp = np.atleast_2d(loop.response)
+    f = loop.frequencies_hz
+    d = arc_distance(resp, -1.0)
+    if uncertainty_factor > 0.0:
+        d = d - uncertainty_factor * interpolation_uncertainty(resp)
+    if radius is not None:
+        rad = np.atleast_2d(np.broadcast_to(radius, resp.shape))
+        d = d - np.maximum(rad[:, 1:], rad[:, :-1])
+    overlap = (f[1:] >= f_from_hz) & (f[:-1] <= f_to_hz)
+    dmin = np.min(d[:, overlap], axis=1)
     with np.errstate(divide="ignore"):
         return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
 
@@ -157,10 +187,16 @@ class FeasibilitySpec:
     low_end_max_db: robust ``|S|`` below the lowest line above which 'stable' is not claimed
         (the box test is gridded: a grazing contact between grid points is not resolved).
     plant_unstable_poles: open-loop plant poles outside the unit circle.
-    s_uncertainty_factor: ``|S|`` constraints use each segment's distance to ``-1`` minus this
-        multiple of its interpolation uncertainty (0 = plain interpolation as seed 000). On the
-        analytic test stage with 400 log points, 0 accepted loops whose true ``|S|`` peak was up
-        to 0.4 dB above the bound; 0.5 accepted none (tests/test_robustness.py).
+    s_interpolation: how ``|S|`` constraints interpolate between the lines: ``"arc"`` (circle
+        arcs through neighbouring lines, :func:`~optimizer.feasibility.nyquist.arc_distance`)
+        or ``"chord"`` (straight segments, seed 000). The chord misses the ``|S|`` peak that a
+        coarsely sampled mode puts between two lines (on wb-114 a loop judged 5.97 dB had a
+        true 6.83 dB at the 1 kHz mode); the arc follows it (issue 15, README).
+    s_uncertainty_factor: the distance to ``-1`` is further reduced by this multiple of each
+        segment's chord sag estimate
+        (:func:`~optimizer.feasibility.nyquist.interpolation_uncertainty`); 0 with the arc.
+        With the chord, 0.5 was needed on the analytic test stage (400 log points: 0 accepted
+        loops above the bound, 0.4 dB above it without).
     nyquist: thresholds of the 'undecidable' checks.
     """
 
@@ -170,7 +206,8 @@ class FeasibilitySpec:
     weight: Frd | None = None
     plant_integrators: int = 2
     plant_unstable_poles: int = 0
-    s_uncertainty_factor: float = 0.5
+    s_uncertainty_factor: float = 0.0
+    s_interpolation: str = "arc"
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
     fallback_low_gain: float = 10.0
     low_end_max_db: float = 40.0
@@ -186,6 +223,9 @@ class FeasibilitySpec:
             raise FrdError("plant_unstable_poles", "must be >= 0")
         if not (np.isfinite(self.s_uncertainty_factor) and self.s_uncertainty_factor >= 0):
             raise FrdError("s_uncertainty_factor", "must be finite and >= 0")
+        if self.s_interpolation not in ("arc", "chord"):
+            got = self.s_interpolation
+            raise FrdError("s_interpolation", f"must be 'arc' or 'chord', got {got!r}")
 
 
 @dataclass(frozen=True)
@@ -245,14 +285,16 @@ def check_lti(
     pset = plants if plants is not None else plant_set(plant)
     if not np.array_equal(pset.plant.frequencies_hz, plant.frequencies_hz):
         raise FrdError("plants.plant.frequencies_hz", "must be the plant's grid")
-    loop = plant * controller
+    # the certificate's nominal is the centre of the set's disks (the FRF corrected for the
+    # amplitude-dependent bias); the baselines' legacy call keeps the measured FRF
+    loop = (plant if legacy else pset.nominal) * controller
     if loop.response.ndim == 1:
         loop = Frd(loop.frequencies_hz, loop.response[None, :], loop.variance)
     c_resp = controller.response if isinstance(controller, Frd) else np.asarray(controller)
     c_abs = np.abs(np.atleast_2d(np.broadcast_to(c_resp, loop.response.shape)))
     # neither given (the baselines' call): the measured FRF with the Nyquist test's own
     # allowances, as before issue 15, plus the low-end gain guard
-    rad = None if legacy else c_abs * pset.radius[None, :]
+    rad = None if legacy else c_abs * pset.nominal_radius[None, :]
     n = loop.response.shape[0]
     f1 = plant.frequencies_hz[0]
     low_s = None
@@ -305,7 +347,8 @@ def check_lti(
                 )
         ok &= ~bad
 
-    s_meas = sensitivity_peak(loop, uncertainty_factor=spec.s_uncertainty_factor, radius=rad)
+    s_meas = sensitivity_peak(loop, uncertainty_factor=spec.s_uncertainty_factor, radius=rad,
+                              interpolation=spec.s_interpolation)  # fmt: skip
     s_peak_db = _db(s_meas if low_s is None else np.maximum(s_meas, np.max(low_s, axis=1)))
     if spec.modulus_margin_db is not None:
         bad = ~(s_peak_db < spec.modulus_margin_db)
@@ -321,7 +364,7 @@ def check_lti(
             reasons[i].append(f"|L| {peak[i]:.1f} dB > {max_db:.1f} dB in [{lo:g}, {hi:g}] Hz")
         ok &= ~bad
     for lo, hi, max_db in spec.sensitivity_bounds:
-        lin = sensitivity_peak(loop, lo, hi, spec.s_uncertainty_factor, radius=rad)
+        lin = sensitivity_peak(loop, lo, hi, spec.s_uncertainty_factor, rad, spec.s_interpolation)
         if low_s is not None:
             sel = (controller_low.frequencies_hz >= lo) & (controller_low.frequencies_hz <= hi)
             if np.any(sel):

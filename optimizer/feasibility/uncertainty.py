@@ -1,26 +1,35 @@
 """The uncertainty disk of a measured FRF: which plants the measurement could have come from.
 
-Per line ``i`` the true linear plant is taken to lie in the disk ``|P - P_i| <= r_i`` with
+Model of line ``i``: the job's FRF at amplitude ``A1`` is ``P_i = P0_i + b_i + n_i`` (``P0`` the
+linear plant, ``b`` the bias of amplitude-dependent nonlinearities, ``n`` noise), the second
+identification at ``A2 = A1 / 2`` is ``P2_i = P0_i + b2_i + n2_i``.
 
-    ``r_i = variance_sigmas sqrt(var_i) + amplitude_factor |P_i - P2_i| + relative_floor |P_i|``
-
-* noise: the FRF's own variance per line (scatter over the periods), ``variance_sigmas``
-  standard deviations;
-* amplitude dependence: ``P2`` is a second identification of the same axis at another
-  excitation amplitude. Friction (and any other amplitude-dependent nonlinearity) is periodic
+* noise: ``|n| <= variance_sigmas sqrt(var)``, the FRF's own variance per line (scatter over the
+  periods);
+* amplitude dependence: friction (and any other amplitude-dependent nonlinearity) is periodic
   with the excitation, so it never shows in the variance, but it biases the FRF by an amount
-  that falls with the amplitude. If the bias falls like ``A^-alpha``, the job's FRF at ``A1`` is
-  off by ``|P1 - P2| / ((A1/A2)^alpha - 1)``; ``amplitude_factor = 2`` covers ``alpha >= 0.58``
-  at half the amplitude (measured on the population: ``alpha ~ 0.7..1``);
-* ``relative_floor``: what neither shows (position dependence of the stack mode, drift): a
-  relative error on every line. Without a second FRF the floor is the only allowance for
-  friction, so it defaults to 10 % then (the former Nyquist allowance) and 2 % with one
-  (with ``amplitude_factor`` 2, the largest relative error left uncovered on wb-111..125 was
-  1.0 %, at the stack mode).
+  that falls with the amplitude. If it falls like ``A^-alpha``, ``b = -q (P - P2 - n + n2)``
+  with ``q = 1 / (2^alpha - 1)``; ``amplitude_factor = q_max = 2`` covers ``alpha >= 0.58``
+  (measured on the population: ``alpha ~ 0.7..1``). ``q`` runs over ``[0, q_max]``, so the
+  plant lies on the segment from ``P`` to ``P + q_max (P - P2)``; the disk is the one with that
+  segment as its diameter: centre ``c = P + (q_max / 2) (P - P2)`` (for ``alpha = 1``, ``2 P -
+  P2``, the FRF extrapolated to infinite amplitude), radius ``(q_max / 2) |P - P2|``, half the
+  radius of the disk around ``P`` that covers the same ``q`` (the former model);
+* ``relative_floor``: what neither shows (the stack mode moving with position, drift, the
+  deviation of the bias from the ``A^-alpha`` law at the stack mode): a relative error on every
+  line. Without a second FRF the floor is the only allowance for friction, so it defaults to
+  10 % then (the former Nyquist allowance) and 1 % with one (calibration on wb-111..126,
+  README).
 
+So, with ``s = variance_sigmas``, ``d = P - P2``, ``q = q_max``:
 
-The radius is what :func:`~optimizer.feasibility.robustness.check_lti` subtracts from every
-distance to ``-1`` (scaled by ``|C|``) and :mod:`optimizer.feasibility.low_frequency` fits to.
+    ``r_c = (q / 2) |d| + (1 + q) s sigma + q s sigma2 + floor |P|``  around ``c``,
+    ``r   =  q      |d| + (1 + q) s sigma + q s sigma2 + floor |P|``  around ``P``,
+
+(the noise enters the bias estimate through ``d``, hence the ``(1 + q)`` and ``q``). The
+certificate (:func:`~optimizer.feasibility.robustness.check_lti`) uses the centred disk
+``(centre, centre_radius)``; ``radius`` is the same set's cover around the measured ``P`` for
+code that takes the measured FRF as the nominal plant.
 """
 
 from __future__ import annotations
@@ -39,12 +48,13 @@ from optimizer.frf_data import Frd, FrdError
 
 @dataclass(frozen=True)
 class UncertaintyOptions:
-    """Weights of the three terms of the radius (module docstring); ``relative_floor=None``:
-    10 % without a second FRF, 2 % with one."""
+    """Weights of the terms of the radius (module docstring); ``relative_floor=None``:
+    10 % without a second FRF, 1 % with one."""
 
     variance_sigmas: float = 3.0
     amplitude_factor: float = 2.0
     relative_floor: float | None = None
+    floor_lines: int = 2
 
     def __post_init__(self) -> None:
         for name in ("variance_sigmas", "amplitude_factor"):
@@ -54,50 +64,99 @@ class UncertaintyOptions:
         f = self.relative_floor
         if f is not None and not (np.isfinite(f) and 0 <= f < 1):
             raise FrdError("relative_floor", f"must be in [0, 1), got {f}")
+        if int(self.floor_lines) != self.floor_lines or self.floor_lines < 0:
+            raise FrdError("floor_lines", f"must be an integer >= 0, got {self.floor_lines}")
+
+    def floor(self, has_second: bool) -> float:
+        """The relative floor in use."""
+        if self.relative_floor is not None:
+            return self.relative_floor
+        return 0.005 if has_second else 0.10
+
+
+def local_magnitude(response: np.ndarray, lines: int) -> np.ndarray:
+    """``max |P|`` over each line and its ``lines`` neighbours on either side (``(n_freq,)``)."""
+    mag = np.abs(np.asarray(response))
+    if lines <= 0:
+        return mag
+    pad = np.pad(mag, lines, mode="edge")
+    return np.lib.stride_tricks.sliding_window_view(pad, 2 * lines + 1).max(axis=1)
+
+
+def _sigma(frd: Frd) -> np.ndarray | float:
+    if frd.variance is None:
+        return 0.0
+    return np.sqrt(np.broadcast_to(frd.variance, np.shape(frd.response)))
+
+
+def centred_disk(
+    plant: Frd, second: Frd | None = None, options: UncertaintyOptions | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(centre (m/N, complex), radius (m/N))`` per line of ``plant`` (``(n_freq,)`` each):
+    the disk of the module docstring (without ``second``: centred on ``plant``)."""
+    opt = options or UncertaintyOptions()
+    p = np.asarray(plant.response)
+    if p.ndim != 1:
+        raise FrdError("plant.response", f"expected one FRF (n_freq,), got {p.shape}")
+    s = opt.variance_sigmas
+    r = opt.floor(second is not None) * local_magnitude(p, opt.floor_lines) + s * _sigma(plant)
+    if second is None:
+        return p, r
+    if not np.array_equal(second.frequencies_hz, plant.frequencies_hz):
+        raise FrdError("second.frequencies_hz", "must be the plant's grid")
+    q = opt.amplitude_factor
+    d = p - np.asarray(second.response)
+    r = r + 0.5 * q * np.abs(d) + q * s * (_sigma(plant) + _sigma(second))
+    return p + 0.5 * q * d, r
 
 
 def plant_radius(
     plant: Frd, second: Frd | None = None, options: UncertaintyOptions | None = None
 ) -> np.ndarray:
-    """Uncertainty radius ``r`` (m/N) per line of ``plant`` (``(n_freq,)``).
+    """Uncertainty radius ``r`` (m/N) per line around the measured ``plant`` (``(n_freq,)``):
+    the disk of :func:`centred_disk` grown by its centre's offset.
 
     second: the same axis identified at another amplitude, on the same grid (or ``None``).
     """
-    opt = options or UncertaintyOptions()
-    p = np.asarray(plant.response)
-    if p.ndim != 1:
-        raise FrdError("plant.response", f"expected one FRF (n_freq,), got {p.shape}")
-    floor = opt.relative_floor
-    if floor is None:
-        floor = 0.10 if second is None else 0.02
-    r = floor * np.abs(p)
-    if plant.variance is not None:
-        r = r + opt.variance_sigmas * np.sqrt(np.broadcast_to(plant.variance, p.shape))
-    if second is not None:
-        if not np.array_equal(second.frequencies_hz, plant.frequencies_hz):
-            raise FrdError("second.frequencies_hz", "must be the plant's grid")
-        r = r + opt.amplitude_factor * np.abs(p - np.asarray(second.response))
-        if second.variance is not None:
-            r = r + opt.variance_sigmas * np.sqrt(np.broadcast_to(second.variance, p.shape))
-    return r
+    c, rc = centred_disk(plant, second, options)
+    return rc + np.abs(c - np.asarray(plant.response))
 
 
 @dataclass(frozen=True, eq=False)
 class PlantSet:
     """Every plant the measurement could have come from: the measured ``plant`` with its disk
-    radius per line (m/N) and the low-frequency box below its lowest line."""
+    radius per line (m/N) around it, the low-frequency box below its lowest line, and the same
+    set's tighter disk around the bias-corrected ``centre`` (m/N) with ``centre_radius`` (m/N),
+    which the certificate uses (``None``: the measured plant and ``radius``)."""
 
     plant: Frd
     radius: np.ndarray
     low: LowFrequencyModel
+    centre: np.ndarray | None = None
+    centre_radius: np.ndarray | None = None
+
+    @property
+    def nominal(self) -> Frd:
+        """The centre of the disks as an FRF on the plant's grid (the certificate's nominal)."""
+        if self.centre is None:
+            return self.plant
+        return Frd(self.plant.frequencies_hz, self.centre)
+
+    @property
+    def nominal_radius(self) -> np.ndarray:
+        """The disk radius (m/N) around :attr:`nominal`."""
+        return self.radius if self.centre_radius is None else self.centre_radius
 
     def summary(self) -> dict:
-        """For reports and logs: the plant type and the radius relative to ``|P|``."""
+        """For reports and logs: the plant type and the radii relative to ``|P|``."""
         rel = self.radius / np.abs(self.plant.response)
+        relc = self.nominal_radius / np.abs(self.plant.response)
         return {
             **self.low.summary(),
             "relative_radius_max": float(np.max(rel)),
             "relative_radius_at_f1": float(rel[0]),
+            "relative_centre_radius_max": float(np.max(relc)),
+            "relative_centre_radius_at_f1": float(relc[0]),
         }
 
 
@@ -108,8 +167,9 @@ def plant_set(
     low_options: LowFrequencyOptions | None = None,
 ) -> PlantSet:
     """:class:`PlantSet` of a measured FRF (``second``: the FRF at half the amplitude, optional;
-    the reported low-frequency estimate is then fitted to ``2 P - P2``)."""
-    r = plant_radius(plant, second, options)
-    # a bias falling like 1/A, with the second FRF at half the amplitude, is gone in 2 P - P2
-    est = None if second is None else 2.0 * plant.response - np.asarray(second.response)
-    return PlantSet(plant, r, fit_low_frequency(plant, r, low_options, est))
+    the low-frequency box is fitted to the centred disks, the reported estimate to their
+    centres)."""
+    c, rc = centred_disk(plant, second, options)
+    r = rc + np.abs(c - np.asarray(plant.response))
+    low = fit_low_frequency(Frd(plant.frequencies_hz, c), rc, low_options)
+    return PlantSet(plant, r, low, c, rc)

@@ -168,6 +168,7 @@ class HigsTuning(FamilyTuning):
             ctx.spec if spec.df_robustness else None,
             CircleOptions(plant_uncertainty=spec.plant_uncertainty),
             second=ctx.second,
+            plants=ctx.plants,
         )
         box = spec.box()
         if box is None:

@@ -81,7 +81,7 @@ class TuningContext:
     def lti_certificate(self) -> Checker:
         """Nyquist + the job's robustness spec for every plant of :attr:`plants` (the
         certificate of a linear family)."""
-        return lti_checker(self.spec, second=self.second)
+        return lti_checker(self.spec, second=self.second, plants=self.plants)
 
 
 @dataclass(frozen=True)
