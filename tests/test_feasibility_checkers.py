@@ -102,3 +102,30 @@ def test_tuner_asks_the_axis_only_for_accepted_candidates(axis_plant) -> None:
     assert sum(res.status_counts.values()) == res.feasibility_checks
     assert res.infeasible == sum(int((~d["feasible"]).sum()) for d in seen)
     assert all(d["status"] is not None for d in seen)
+
+
+def test_a_job_builds_its_plant_set_once(axis_plant, monkeypatch) -> None:
+    """TuningContext.plants is what the LTI and HIGS certificates use: the checkers build no
+    second set for the job's FRF, and judge as a checker that builds its own."""
+    import optimizer.feasibility.checkers as checkers
+    from optimizer.tuning.method import TuningContext
+
+    _, plant = axis_plant
+    second = Frd(GRID, plant.response * (1 + 0.05 * GRID[0] / GRID))
+    ctx = TuningContext(FS, plant, 1.5, np.zeros(5), FeasibilitySpec(), 0, second)
+    fam = PidFamily(FS)
+    theta = fam.from_unit(np.random.default_rng(2).random((200, fam.dim)))
+    own = lti_checker(FeasibilitySpec(), second=second)(plant, fam, theta)
+    hfam = HigsFamily(FS)
+    htheta = hfam.from_unit(np.random.default_rng(2).random((100, hfam.dim)))
+    hown = higs_checker(second=second)(plant, hfam, htheta)
+
+    def built(*args, **kwargs):
+        raise AssertionError("plant set built again")
+
+    monkeypatch.setattr(checkers, "plant_set", built)
+    v = ctx.lti_certificate()(plant, fam, theta)
+    np.testing.assert_array_equal(v.feasible, own.feasible)
+    assert 0 < v.feasible.sum() < theta.shape[0]
+    h = higs_checker(second=second, plants=ctx.plants)(plant, hfam, htheta)
+    np.testing.assert_array_equal(h.feasible, hown.feasible)

@@ -237,9 +237,12 @@ def test_robust_certificate_certifies_every_plant_in_the_disk(parallel_lag: bool
 
 
 def test_low_end_extrapolation_accepts_the_lag_and_keeps_the_old_rule_otherwise() -> None:
-    # without the parallel lag G -> K/(j w) at f_1 and the new low-end rule agrees with the
-    # -90 deg asymptote rule; with it, G at f_1 = 10 Hz has a phase far from -90 deg (the lag
-    # path dominates), which the old rule would refuse, but the extrapolated bound is > 0
+    # without the parallel lag G -> K/(j w) at f_1 and the low-end rule keeps every candidate
+    # the -90 deg asymptote rule certifies; the extra ones are those the old rule's assumed 2
+    # plant integrators made undecidable (the stage has one, and a 0.46 Hz viscous pole: the
+    # plant set's estimate, issue 15), and they are stable in simulation; with the lag, G at
+    # f_1 = 10 Hz has a phase far from -90 deg (the lag path dominates), which the old rule
+    # would refuse, but the extrapolated bound is > 0
     st = load_stage("wb-ref")
     f = np.geomspace(10.0, 4000.0, 400)
     plant = Frd(f, st.true_frf(f))
@@ -251,7 +254,14 @@ def test_low_end_extrapolation_accepts_the_lag_and_keeps_the_old_rule_otherwise(
     old = higs_certificate(plant, p, FS, options=opt)
     new = higs_certificate(plant, p, FS, sections=base.higs_sections(th), options=opt)
     assert np.sum(old.certified) > 5
-    np.testing.assert_array_equal(old.certified, new.certified)
+    assert np.all(new.certified[old.certified])
+    extra = np.flatnonzero(new.certified & ~old.certified)
+    assert extra.size > 5
+    for i in extra:
+        assert all("not on the integrator asymptote" in r or "not on the K/(jw)" in r
+                   for r in old.reasons[i]), old.reasons[i]  # fmt: skip
+    truth = _truth(st)
+    assert all(truth(base.to_description(th[i])) for i in extra[:8])
     fam = HigsFamily(FS, parallel_lag=True)
     th_p = np.array([[8.7e5, 71.0, 1400.0, 100.0, 22.4, 46.6, 92.8]])
     cert = certify_family(fam, th_p, plant, opt)

@@ -88,3 +88,33 @@ def test_low_gain_loops_that_the_ray_rule_accepts_unstable_are_rejected() -> Non
     assert np.sum(rep.feasible & truth) >= 0.3 * np.sum(truth)
     lows = [r for r, t in zip(rep.reasons, truth, strict=True) if not t and r]
     assert any("below 10 Hz" in r[0] or "unstable" in r[0] for r in lows)
+
+
+def test_low_end_min_real_is_the_least_over_the_box() -> None:
+    """``min Re(a / (1/P + C))`` over the box (the HIGS low-end bound, with a real gain error)
+    is never above a dense sample of the box's plants and close to it."""
+    from optimizer.feasibility.low_frequency import low_end_min_real
+
+    f = np.geomspace(10.0, 1000.0, 120)
+    p = _msd(f, 1.5, 4.4, 0.0)
+    model = fit_low_frequency(Frd(f, p), 0.05 * np.abs(p))
+    fam = PidFamily(lower=np.array([1e3, 1e3, 10.0, 100.0]), upper=np.array([1e7, 1e9, 2e4, 4e3]))
+    theta = np.array([[3e4, 2e5, 150.0, 500.0], [2e5, 1e6, 300.0, 800.0]])
+    fl = low_grid(10.0)[-80:]
+    c = fam.frequency_response(theta, fl)
+    a = c * (2e3 / (1j * 2 * np.pi * fl))  # an integrator in front, as the HIGS's R C_par
+    for gain_error in (0.0, 1.0 / 3.0):
+        bound = low_end_min_real(model, fl, c, a, gain_error=gain_error)
+        (m0, m1), (c0, c1), (k0, k1) = (model.mass_kg, model.damping_n_s_per_m,
+                                        model.stiffness_n_per_m)  # fmt: skip
+        least = np.full(bound.shape, np.inf)
+        for m in np.linspace(m0, m1, 6):
+            for cc in np.linspace(c0, c1, 6):
+                for k in np.linspace(k0, k1, 6):
+                    for g in (1 - gain_error, 1.0, 1 + gain_error):
+                        x = 1.0 / (g * _msd(fl, m, cc, k))
+                        least = np.minimum(least, np.real(a / (x + c)))
+        assert np.all(bound <= least + 1e-9 * np.abs(least))
+        # tight: the box grown by the model error (2 % + w tau) is only a little larger than
+        # the sample (median gap 10 % of the value)
+        assert np.median((least - bound) / np.abs(least)) < 0.1

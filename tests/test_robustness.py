@@ -124,3 +124,17 @@ def test_spec_rejects_bad_input() -> None:
     with pytest.raises(FrdError, match="plant.response"):
         p2 = Frd(GRID, np.ones((2, GRID.size)))
         check_lti(p2, np.ones(GRID.size), FeasibilitySpec())
+
+
+def test_arc_follows_a_resonance_circle_between_lines() -> None:
+    """Points of a circle (centre 1, radius 1) 1 rad apart, either side of its point nearest
+    -1 (0, at distance 1): the chord between them passes 1.12 from -1, the arc exactly 1."""
+    from optimizer.feasibility.nyquist import arc_distance, segment_distance
+
+    th = np.pi + np.array([-1.5, -0.5, 0.5, 1.5])
+    pts = (1.0 + np.exp(1j * th))[None, :]
+    np.testing.assert_allclose(arc_distance(pts, -1.0)[0, 1], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(segment_distance(pts, -1.0)[0, 1], 2 - np.cos(0.5), rtol=1e-12)
+    # collinear points: the chord itself
+    line = np.array([[0.0 + 1j, 1.0 + 1j, 2.0 + 1j]])
+    np.testing.assert_allclose(arc_distance(line, -1.0)[0], segment_distance(line, -1.0)[0])

@@ -21,20 +21,25 @@ arc at infinity through the right half plane, so it never encircles the forbidde
 
 1. linear parts stable: ``C_pre``, ``C_post`` have no pole outside the unit circle (only the
    ``post_integrators`` poles at ``z = 1``; from the sections), and the loop ``P C_par`` passes
-   the Nyquist test of :mod:`optimizer.feasibility.nyquist` (2 plant integrators);
+   the Nyquist test of :mod:`optimizer.feasibility.nyquist` (without the sections: with
+   ``plant_integrators``, default 2; with them: continued below ``f_1`` as below);
 2. low end: the phase of ``G(f_1)`` within ``asymptote_tol_deg`` of -90 deg (``K > 0``);
 3. high end: ``|G(f_N)| < 1/k_h`` (the unmeasured band up to ``fs/2`` assumed to stay smaller);
 4. ``1/k_h + Re G - u > margin`` at every grid point, ``u`` the interpolation uncertainty
    (second differences, as for Nyquist) plus ``variance_sigmas`` standard deviations of ``G``
    propagated from the plant FRF variance; and no grid segment too wide where ``|G|`` matters.
 
-With the sections given, the low end (2.) is instead an extrapolation below ``f_1``
-(:func:`_low_end`): ``G = R T_par`` with ``R = C_pre C_post / C_par`` known exactly and the
-plant the double integrator the Nyquist tests assume, so ``1/k_h + Re G >= 1/k_h + Re R - |R|
-|S_par|`` with a bound on ``|S_par|``. Why: a linear lag in ``C_par``
-(``HigsFamily(parallel_lag=True)``) makes ``G ~ omega_i / (j w + omega_p)`` at 10 Hz, far from
-the -90 deg the phase rule wants, although ``Re G > 0`` there; on the seed-001 family both rules
-give the same verdicts (tested).
+With the sections given, the low end uses the plant set
+(:func:`~optimizer.feasibility.uncertainty.plant_set`, default from ``plant`` alone) below
+``f_1``, as the LTI certificate does: the three Nyquist tests (``P C_par`` and the two mode
+loops) continue their curves through the set's nominal low-frequency plant with the integrator
+count and low pole estimated from the data (issue 15; a stage with one integrator and a cable
+pole is not a double integrator), and the low end (2.) is an extrapolation (:func:`_low_end`):
+``G = R T_par`` with ``R = C_pre C_post / C_par`` known exactly, so ``1/k_h + Re G >= 1/k_h +
+Re R - |R| |S_par|`` with ``|S_par|`` the worst over every plant of the low-frequency box.
+Why: a linear lag in ``C_par`` (``HigsFamily(parallel_lag=True)``) makes ``G ~ omega_i / (j w +
+omega_p)`` at 10 Hz, far from the -90 deg the phase rule wants, although ``Re G > 0`` there; on
+the seed-001 family both rules give the same verdicts (tested).
 
 Robust variant (``CircleOptions.plant_uncertainty = rho > 0``): certify every plant
 ``P~ = P (1 + Delta)`` with ``Delta`` stable, ``|Delta(j w)| <= rho``, not only the measured one.
@@ -70,12 +75,18 @@ passes them but not the circle test is 'uncertified': maybe stable, not provably
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from optimizer.families.higs import HigsParts, HigsSections, higs_df_stack
-from optimizer.feasibility.low_frequency import low_grid, segment_meets_box
+from optimizer.feasibility.low_frequency import (
+    LowFrequencyModel,
+    low_end_min_real,
+    low_grid,
+    nominal_response,
+    segment_meets_box,
+)
 from optimizer.feasibility.nyquist import (
     NyquistOptions,
     NyquistResult,
@@ -97,8 +108,7 @@ class CircleOptions:
     asymptote_tol_deg: allowed deviation of ``arg G(f_1)`` from -90 deg (the low-end rule when
     the sections are not given); plant_uncertainty: ``rho``, certify every plant
     ``P (1 + Delta)`` with ``|Delta(j w)| <= rho`` (module docstring, "robust variant"; 0 = the
-    measured plant only); low_decades: how far below ``f_1`` the low-end extrapolation reaches
-    (decades); nyquist: options of the Nyquist tests of the linear loops;
+    measured plant only); nyquist: options of the Nyquist tests of the linear loops;
     saturation_sector: ``eps`` of the actuator saturation as a sector ``[eps, 1]``
     nonlinearity (module docstring, "saturation"; 0 = not checked): no loop may cross the
     saturation's describing function for demands up to ``1/eps`` times the force limit."""
@@ -111,7 +121,6 @@ class CircleOptions:
     max_step_hz: float = 2.0
     resolution_level: float = 0.01
     plant_uncertainty: float = 0.0
-    low_decades: float = 3.0
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
     saturation_sector: float = 0.2
 
@@ -122,8 +131,6 @@ class CircleOptions:
                 raise ValueError(f"{name}: must be finite and >= 0, got {v}")
         if not (0 <= self.plant_uncertainty < 1):
             raise ValueError(f"plant_uncertainty: must be in [0, 1), got {self.plant_uncertainty}")
-        if not (np.isfinite(self.low_decades) and self.low_decades > 0):
-            raise ValueError(f"low_decades: must be finite and > 0, got {self.low_decades}")
         if not (0 <= self.saturation_sector < 1):
             raise ValueError(f"saturation_sector: must be in [0, 1), got {self.saturation_sector}")
         if not (0 < self.asymptote_tol_deg < 90):
@@ -238,13 +245,38 @@ def higs_certificate(
     n = loops["G"].shape[0]
     nyq = opt.nyquist
     var = plant.variance
-    par = nyquist_test(Frd(f, loops["L_par"], var), plant_integrators, n_unstable_poles, nyq)
-    gain = nyquist_test(
-        Frd(f, loops["L_gain"], var), plant_integrators + post_integrators, n_unstable_poles, nyq
-    )
-    integ = nyquist_test(
-        Frd(f, loops["L_int"], var), plant_integrators + post_integrators + 1, n_unstable_poles, nyq
-    )
+    modes = (("L_par", 0), ("L_gain", post_integrators), ("L_int", post_integrators + 1))
+    low = None
+    if sections is not None:
+        low = _low_loops(plants if plants is not None else plant_set(plant), sections, parts, fs)
+    if low is None or not low.model.consistent:
+        # nothing is known below f_1 (no sections, or no plant of the model class fits the
+        # lowest lines; the low-end bound then certifies nothing): the count is the caller's
+        par, gain, integ = (
+            nyquist_test(Frd(f, loops[key], var), plant_integrators + k, n_unstable_poles, nyq)
+            for key, k in modes
+        )
+    else:
+        # as the LTI certificate: the curve continues below f_1 through the plant set's
+        # nominal low end, with the integrator count estimated from the data
+        c_low = {
+            "L_par": low.par,
+            "L_gain": low.par + low.pre * _column(parts.k_h) * low.post,
+            "L_int": low.par + low.pre * low.integ * low.post,
+        }
+        fe = np.concatenate([low.f_hz, f])
+        ve = (
+            None
+            if var is None
+            else np.concatenate([np.zeros(low.f_hz.size), np.broadcast_to(var, f.shape)])
+        )
+        par, gain, integ = (
+            nyquist_test(
+                Frd(fe, np.concatenate([c_low[key] * low.plant[None, :], loops[key]], axis=1), ve),
+                low.model.integrators + k, n_unstable_poles, nyq, near_dc=True,
+            )
+            for key, k in modes
+        )  # fmt: skip
 
     g = loops["G"]
     k_inv = 1.0 / parts.k_h
@@ -265,8 +297,8 @@ def higs_certificate(
     circle_min = value[np.arange(n), worst]
     low_phase = np.degrees(np.angle(g[:, 0]))
     low_min = None
-    if sections is not None:
-        low_min = _low_end(plant, sections, fs, k_inv, rho, opt.low_decades)
+    if low is not None:
+        low_min = _low_end(low, k_inv, rho)
     wide = np.diff(f) > np.maximum(opt.max_relative_step * f[:-1], opt.max_step_hz)
     mag = np.abs(g)
     audible = np.maximum(mag[:, 1:], mag[:, :-1]) >= opt.resolution_level * k_inv
@@ -294,16 +326,12 @@ def higs_certificate(
             worse = margin[np.arange(n), k] < sat_min
             sat_min = np.where(worse, margin[np.arange(n), k], sat_min)
             sat_f = np.where(worse, f[k], sat_f)
-        if sections is not None:
-            pset = plants if plants is not None else plant_set(plant)
-            fl = low_grid(float(f[0]), pset.low.options)
-            pre_low = sos_frequency_response(sections.pre, fl, fs)
-            post_low = sos_frequency_response(sections.post, fl, fs)
-            par_low = sos_frequency_response(sections.par, fl, fs)
+        if low is not None:
+            fl = low.f_hz
             df_low = higs_df_stack(2 * np.pi * fl, parts.omega_h, parts.k_h)
-            for cx in (par_low, par_low + pre_low * df_low * post_low):
+            for cx in (low.par, low.par + low.pre * df_low * low.post):
                 # L = C P real in [-1/eps, -1]  <=>  1/P = C / L on the segment -eps C .. -C
-                hit = segment_meets_box(pset.low, fl, -eps * cx, -cx)
+                hit = segment_meets_box(low.model, fl, -eps * cx, -cx)
                 bad = np.any(hit, axis=1)
                 k = np.argmax(hit, axis=1)
                 sat_f = np.where(bad & (sat_min > 0), fl[k], sat_f)
@@ -332,7 +360,9 @@ def higs_certificate(
                 f"circle: G at {f[0]:g} Hz has phase {low_phase[i]:.0f} deg, "
                 "not on the K/(jw), K > 0 asymptote"
             )
-        if low_min is not None and not low_min[i] > opt.margin:
+        if low is not None and not low.model.consistent:
+            r.append(f"circle: below {f[0]:g} Hz: {low.model.reason}")
+        elif low_min is not None and not low_min[i] > opt.margin:
             r.append(
                 f"circle: below {f[0]:g} Hz (extrapolated) 1/k_h + Re G >= {low_min[i]:.3g} only"
             )
@@ -371,30 +401,63 @@ def higs_certificate(
     )
 
 
-def _low_end(
-    plant: Frd, sections: HigsSections, fs: float, k_inv: float, rho: float, decades: float
-) -> np.ndarray:
-    """Lower bound ``(n,)`` of ``1/k_h + Re G`` below the lowest measured frequency ``f_1``.
+def _column(x: np.ndarray | float) -> np.ndarray:
+    """A per-candidate value ``(n,)``, ``(n, 1)`` or scalar as a column against ``(n, n_f)``."""
+    a = np.asarray(x, float)
+    return a.reshape(-1, 1) if a.ndim else a
 
-    Exact split ``G = R T_par`` with ``R = C_pre C_post / C_par`` (known controller sections)
-    and ``T_par = 1 - S_par``: ``1/k_h + Re G >= 1/k_h + Re R - |R| |S_par|``. Below ``f_1`` the
-    plant is taken as the double integrator the Nyquist tests assume, ``|P(f)| >= |P(f_1)|
-    (f_1/f)^2`` (the frame term of the relative encoder measurement only lowers ``|P| f^2``
-    with frequency), so ``|S_par| <= 1 / (|C_par| |P(f_1)| (f_1/f)^2 - 1)``; for the plants
-    within ``rho``, ``|S~| <= |S| / (1 - rho (1 + |S|))``. Evaluated on ``decades`` decades
-    below ``f_1``; further down ``R -> K/(j w)`` (the integrator of ``C_post``), ``|R S| -> 0``.
+
+@dataclass(frozen=True)
+class _LowLoops:
+    """The controller's sections and the plant set's nominal plant below ``f_1``: ``f_hz`` the
+    low grid (Hz); ``pre``, ``post``, ``par``, ``integ`` (the runtime's integrator mode)
+    ``(n, n_low)``; ``plant`` the nominal response ``(n_low,)`` (m/N); ``model`` the box."""
+
+    f_hz: np.ndarray
+    pre: np.ndarray
+    post: np.ndarray
+    par: np.ndarray
+    integ: np.ndarray
+    plant: np.ndarray
+    model: LowFrequencyModel
+
+
+#: points per decade of the HIGS certificate's grid below ``f_1`` (the LTI certificate's 50
+#: cost 2.3x the certificate's time; 20 keeps every step below 12 %, the resolution the Nyquist
+#: tests need there, as the former double-integrator extrapolation had)
+LOW_PER_DECADE = 20
+
+
+def _low_loops(pset: PlantSet, sections: HigsSections, parts: HigsParts, fs: float) -> _LowLoops:
+    opts = replace(pset.low.options, per_decade=LOW_PER_DECADE)
+    fl = low_grid(float(pset.plant.frequencies_hz[0]), opts)
+    return _LowLoops(
+        f_hz=fl,
+        pre=sos_frequency_response(sections.pre, fl, fs),
+        post=sos_frequency_response(sections.post, fl, fs),
+        par=sos_frequency_response(sections.par, fl, fs),
+        integ=runtime_integrator(fl, parts.omega_h, fs),
+        plant=nominal_response(pset.low, fl),
+        model=pset.low,
+    )
+
+
+def _low_end(low: _LowLoops, k_inv: np.ndarray, rho: float) -> np.ndarray:
+    """Lower bound ``(n,)`` of ``1/k_h + Re G`` below the lowest measured frequency ``f_1``,
+    for every plant of the set's low-frequency box, each also with a real gain error up to
+    ``rho``.
+
+    Exact split ``G = R T_par`` with ``R = C_pre C_post / C_par`` (known controller sections),
+    ``T_par = C_par / (1/P + C_par)``: the least ``Re G`` over the box is
+    :func:`~optimizer.feasibility.low_frequency.low_end_min_real` of ``R C_par`` (exact; it
+    keeps the phase of ``R S_par``, which with a one-integrator plant tends to a real constant
+    at DC instead of 0). Why the gain error is real below ``f_1``: a real plant's response is
+    real at DC, and against ``R ~ 1/(j w)`` (the integrator of ``C_post``) a complex ``|Delta|
+    = rho`` of a plant with a spring shifts ``Re G`` by ``~ rho k / (w C_par)``, unbounded at
+    DC, for a plant no physical axis has; the box already holds the model error of the low end.
     """
-    f1 = plant.frequencies_hz[0]
-    f = f1 * np.logspace(-decades, 0.0, int(20 * decades) + 1)[:-1]
-    pre = sos_frequency_response(sections.pre, f, fs)
-    post = sos_frequency_response(sections.post, f, fs)
-    par = sos_frequency_response(sections.par, f, fs)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = pre * post / par
-        l_min = np.abs(par) * abs(plant.response[0]) * (f1 / f) ** 2
-        s = np.where(l_min > 1.0, 1.0 / (l_min - 1.0), np.inf)
-        s = np.where(rho * (1.0 + s) < 1.0, s / (1.0 - rho * (1.0 + s)), np.inf)
-        val = k_inv + np.real(r) - np.abs(r) * s
+    val = low_end_min_real(low.model, low.f_hz, low.par, low.pre * low.post, gain_error=rho)
+    val = _column(k_inv) + val
     return np.min(np.where(np.isfinite(val), val, -np.inf), axis=1)
 
 

@@ -268,6 +268,63 @@ def low_end_sensitivity(model: LowFrequencyModel, f_hz: np.ndarray, controller: 
     return np.where(inside, np.inf, worst)
 
 
+def _edge_min_real(a: np.ndarray, b: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``min_{t in [0, 1]} Re(a / (b + t d))`` elementwise (``-inf`` on a zero of the
+    denominator). ``Re(a conj(b + t d)) / |b + t d|^2`` is a ratio of a linear and a quadratic
+    in ``t``; its stationary points solve ``beta eps t^2 + 2 alpha eps t - (beta gamma - 2
+    alpha delta) = 0``."""
+    alpha, beta = np.real(a * np.conj(b)), np.real(a * np.conj(d))
+    gamma, delta, eps = np.abs(b) ** 2, np.real(b * np.conj(d)), np.abs(d) ** 2
+    qa, qb, qc = beta * eps, 2 * alpha * eps, -(beta * gamma - 2 * alpha * delta)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        disc = np.sqrt(np.maximum(qb**2 - 4 * qa * qc, 0.0))
+        lin = np.where(qb != 0, -qc / np.where(qb != 0, qb, 1.0), 0.0)
+        safe = np.where(qa != 0, qa, 1.0)
+        t1 = np.where(np.abs(qa) > 1e-300, (-qb + disc) / (2 * safe), lin)
+        t2 = np.where(np.abs(qa) > 1e-300, (-qb - disc) / (2 * safe), lin)
+    best = np.full(np.broadcast_shapes(a.shape, b.shape, d.shape), np.inf)
+    for t in (np.zeros_like(best), np.ones_like(best), t1, t2):
+        t = np.clip(np.nan_to_num(t, nan=0.0), 0.0, 1.0)
+        z = b + t * d
+        with np.errstate(divide="ignore", invalid="ignore"):
+            best = np.minimum(best, np.where(z != 0, np.real(a / z), -np.inf))
+    return best
+
+
+def low_end_min_real(
+    model: LowFrequencyModel,
+    f_hz: np.ndarray,
+    controller: np.ndarray,
+    numerator: np.ndarray,
+    gain_error: float = 0.0,
+) -> np.ndarray:
+    """``min Re(numerator / (1/P + C))`` over every plant of the box at each ``f_hz`` below
+    ``f_1`` (e.g. ``numerator = R C`` gives the least ``Re(R T)``, ``T = P C / (1 + P C)``).
+
+    controller, numerator: ``(n, n_low)``. ``Re(a / (x + C))`` is harmonic in ``x = 1/P``, so
+    its minimum over the rectangle of ``1/P`` lies on the boundary (exact edge minima); ``-inf``
+    where ``-C`` lies in the rectangle, and everywhere when the model is not consistent.
+    gain_error: every plant ``P (1 + delta)`` of the box with real ``|delta| <= gain_error``
+    too (the rectangle scaled by ``1 / (1 +- gain_error)``, bounded by a rectangle).
+    """
+    cc = np.atleast_2d(np.asarray(controller, complex))
+    a = np.broadcast_to(np.asarray(numerator, complex), cc.shape)
+    if not model.consistent:
+        return np.full(cc.shape, -np.inf)
+    bounds = _box(model, 2 * np.pi * np.asarray(f_hz, float))
+    scales = (1.0 / (1.0 + gain_error), 1.0 / (1.0 - gain_error))
+    lows = [np.minimum(b * scales[0], b * scales[1]) for b in bounds[::2]]
+    highs = [np.maximum(b * scales[0], b * scales[1]) for b in bounds[1::2]]
+    re_lo, re_hi, im_lo, im_hi = lows[0], highs[0], lows[1], highs[1]
+    corners = [re_lo + 1j * im_lo, re_hi + 1j * im_lo, re_hi + 1j * im_hi, re_lo + 1j * im_hi]
+    worst = np.full(cc.shape, np.inf)
+    for i in range(4):
+        x0, x1 = corners[i], corners[(i + 1) % 4]
+        worst = np.minimum(worst, _edge_min_real(a, x0[None, :] + cc, (x1 - x0)[None, :]))
+    inside = (-cc.real >= re_lo) & (-cc.real <= re_hi) & (-cc.imag >= im_lo) & (-cc.imag <= im_hi)
+    return np.where(inside, -np.inf, worst)
+
+
 def _box(model: LowFrequencyModel, w: np.ndarray) -> tuple[np.ndarray, ...]:
     """The rectangle of ``1/P`` at ``w`` (rad/s), grown by the model error:
     ``(re_lo, re_hi, im_lo, im_hi)``."""
@@ -276,9 +333,17 @@ def _box(model: LowFrequencyModel, w: np.ndarray) -> tuple[np.ndarray, ...]:
     )  # fmt: skip
     re_lo, re_hi = k_lo - m_hi * w**2, k_hi - m_lo * w**2
     im_lo, im_hi = c_lo * w, c_hi * w
-    eps = w * model.options.tau_max_s + model.options.model_floor
-    grow = eps * np.hypot(np.maximum(np.abs(re_lo), np.abs(re_hi)), im_hi)
-    return re_lo - grow, re_hi + grow, im_lo - grow, im_hi + grow
+    # |eps| <= w tau + floor: the floor stands for unmodelled dynamics above f_1 (frame,
+    # stack), whose phase falls like w below them while their gain error stays, and a real
+    # plant's response is real at DC; so the imaginary part of the floor falls like w / w_1
+    # (without that, a 'plant' with a DC phase error of ~1 deg breaks every integrator's
+    # low-end bound, e.g. the HIGS circle test's R ~ 1/(j w))
+    opt = model.options
+    size = np.hypot(np.maximum(np.abs(re_lo), np.abs(re_hi)), im_hi)
+    w1 = 2 * np.pi * model.f1_hz
+    grow_re = (w * opt.tau_max_s + opt.model_floor) * size
+    grow_im = (w * opt.tau_max_s + opt.model_floor * np.minimum(w / w1, 1.0)) * size
+    return re_lo - grow_re, re_hi + grow_re, im_lo - grow_im, im_hi + grow_im
 
 
 def segment_meets_box(

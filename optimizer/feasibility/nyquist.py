@@ -210,6 +210,7 @@ def nyquist_test(
     options: NyquistOptions | None = None,
     dc_gain_sign: int = 1,
     radius: np.ndarray | None = None,
+    near_dc: bool = False,
 ) -> NyquistResult:
     """Nyquist verdicts for a stack of loops.
 
@@ -224,6 +225,11 @@ def nyquist_test(
         allowance and the variance term, and the curve must clear ``-1`` by it on every segment
         (robust zero exclusion) except where both ends stay outside the unit circle by more
         than their radius.
+    near_dc: the lowest point is (close to) DC, e.g. the curve continued decades below the
+        lowest line through a low-frequency model. With ``n0 = 0`` the curve then ends near the
+        real value ``L(0)`` and its short closing segment to the mirror point is safe wherever
+        it stays clear of ``-1`` (``Re L > -1`` and ``|Im L| < |L + 1| / 2``), not only inside
+        the unit disc.
     """
     opt = options or NyquistOptions()
     if int(n_integrators) != n_integrators or n_integrators < 0:
@@ -249,8 +255,13 @@ def nyquist_test(
     l_min = L[:, 0]
     if n0 == 0:
         # no asymptote to follow: close [0, f_1] by the straight line to the mirror point,
-        # which is only safe when that line stays inside the unit disc
-        flag(np.abs(l_min) >= 1.0, Reason.LOW_END_NOT_ASYMPTOTIC)
+        # which is only safe when that line stays inside the unit disc (or, near DC, clear of
+        # -1 and crossing the real axis right of it)
+        if near_dc:
+            unsafe = (l_min.real <= -1.0) | (np.abs(l_min.imag) >= 0.5 * np.abs(l_min + 1.0))
+        else:
+            unsafe = np.abs(l_min) >= 1.0
+        flag(unsafe, Reason.LOW_END_NOT_ASYMPTOTIC)
         delta = np.zeros(n)
     else:
         phi_min = np.angle(l_min)

@@ -315,7 +315,9 @@ def check_lti(
         )
         radius = np.concatenate([np.zeros((n, fl.size)), rad], axis=1)
         n0 = pset.low.integrators + int(controller_integrators)
-        ny = nyquist_test(ext, n0, spec.plant_unstable_poles, spec.nyquist, radius=radius)
+        ny = nyquist_test(
+            ext, n0, spec.plant_unstable_poles, spec.nyquist, radius=radius, near_dc=True
+        )
     else:
         n0 = spec.plant_integrators + int(controller_integrators)
         ny = nyquist_test(loop, n0, spec.plant_unstable_poles, spec.nyquist, radius=rad)

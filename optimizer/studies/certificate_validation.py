@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,8 +103,17 @@ def judge_truth(stage, family, theta: np.ndarray, f_hz: np.ndarray, p_true: np.n
     return Truth(stable, true_sensitivity_peak_db(p_true, f_hz, family, theta))
 
 
-def spec_counts(accepted: np.ndarray, truth: Truth, spec: FeasibilitySpec) -> dict:
-    """The confusion counts of one spec on one candidate set."""
+def reject_reasons(rejected: np.ndarray, reasons: list[list[str]]) -> dict[str, int]:
+    """How many of the ``rejected`` candidates fail first by each reason (numbers blanked, so
+    one reason is one key), most frequent first."""
+    counts = Counter(re.sub(r"-?\d[\d.e+-]*", "#", reasons[i][0]) for i in np.flatnonzero(rejected))
+    return dict(counts.most_common())
+
+
+def spec_counts(
+    accepted: np.ndarray, truth: Truth, spec: FeasibilitySpec, reasons: list[list[str]]
+) -> dict:
+    """The confusion counts of one spec on one candidate set, and the false rejects' reasons."""
     bound = spec.modulus_margin_db
     feasible = truth.stable & (True if bound is None else truth.s_peak_db <= bound)
     over = (
@@ -119,6 +130,7 @@ def spec_counts(accepted: np.ndarray, truth: Truth, spec: FeasibilitySpec) -> di
         "s_bound_accepts": int(np.sum(over)),
         "false_rejects": fr,
         "false_reject_rate": round(fr / n_feas, 4) if n_feas else None,
+        "false_reject_reasons": reject_reasons(feasible & ~accepted, reasons),
         "true_peak_s_db_max_accepted": (
             round(float(np.max(truth.s_peak_db[accepted & truth.stable])), 2)
             if np.any(accepted & truth.stable)
@@ -153,7 +165,7 @@ def validate_machine(machine: str, n: int, seed: int = 0, rms_n: float = 40.0) -
         per_box[label] = {}
         for name, spec in SPECS.items():
             rep = check_family(pset.plant, fam, theta, spec, pset)
-            per_box[label][name] = spec_counts(rep.feasible, truth, spec)
+            per_box[label][name] = spec_counts(rep.feasible, truth, spec, rep.reasons)
     for name in SPECS:
         w, b = per_box["widened"][name], per_box["box"][name]
         out["specs"].append({"spec": name, "widened": w, "box": b})
