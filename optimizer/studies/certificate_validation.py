@@ -12,12 +12,16 @@ Candidates: ``--candidates`` log-uniform in the job box (:class:`PidFamily`'s de
 3x per side (``lower / 3``, ``upper * 3``, the low-pass capped at 0.45 fs), and as many again in
 the job box itself. Counts per spec: ``unstable_accepts`` (must be 0), ``s_bound_accepts``
 (accepted with a true peak ``|S|`` above the bound + 0.5 dB; must be 0), false-reject rates
-(rejected among the truly feasible: stable and, with a bound, true peak ``|S|`` <= bound).
+(rejected among the truly feasible: stable and, with a bound, true peak ``|S|`` <= bound), and
+the false rejects by their first reason (``false_reject_reasons``, numbers blanked).
 
 Command (one JSON line)::
 
     .venv/bin/python -m optimizer.studies.certificate_validation --machines wb-101 wb-102 \
         --candidates 500 --json
+
+(the README's figures: ``--machines wb-201 wb-202 wb-203 wb-204 wb-205 --candidates 2500``,
+machines no test uses)
 """
 
 from __future__ import annotations
