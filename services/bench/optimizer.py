@@ -9,8 +9,9 @@
   it once, :attr:`~optimizer.tuning.method.TuningContext.plants`);
 * ``plant_set_ms``: building that set (disks and the low-frequency fit with its four LPs), once
   per job;
-* ``nominal_checks_per_s``: the former check on the measured FRF only (Nyquist with a 10 %
-  allowance, no low-end certificate), still used by nothing on the job path; for the ratio;
+* ``nominal_checks_per_s``: the check on the measured FRF alone (Nyquist with a 10 %
+  allowance, no low-end certificate; on the job path only the describing-function spec of the
+  HIGS checker uses it), for the ratio;
 * ``direct_overhead_us_per_eval`` from
   :func:`optimizer.studies.direct_comparison.measure_overhead_us_per_eval`.
 
