@@ -152,6 +152,53 @@ def interpolation_uncertainty(L: np.ndarray) -> np.ndarray:
     return np.maximum(pad[..., :-1], pad[..., 1:])
 
 
+def _arc_distance(a: np.ndarray, b: np.ndarray, q: np.ndarray, target: complex) -> np.ndarray:
+    """Distance from ``target`` to the arc from ``a`` to ``b`` of the circle through ``a``,
+    ``b``, ``q`` that does not pass ``q`` (the chord where the three are nearly collinear)."""
+    chord = segment_distance(np.stack([a, b], axis=-1), target)[..., 0]
+    # circumcentre of a, b, q
+    u, v = b - a, q - a
+    den = 2.0 * (u.real * v.imag - u.imag * v.real)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cx = (v.imag * np.abs(u) ** 2 - u.imag * np.abs(v) ** 2) / den
+        cy = (u.real * np.abs(v) ** 2 - v.real * np.abs(u) ** 2) / den
+    c = a + cx + 1j * cy
+    r = np.abs(a - c)
+    flat = ~np.isfinite(r) | (r > 1e3 * np.abs(u))
+    c = np.where(flat, 0.0, c)
+    two_pi = 2.0 * np.pi
+    th_a, th_b = np.angle(a - c), np.angle(b - c)
+    th_q, th_t = np.angle(q - c), np.angle(target - c)
+    s_ab = (th_b - th_a) % two_pi
+    q_on_ab = (th_q - th_a) % two_pi < s_ab
+    start = np.where(q_on_ab, th_b, th_a)
+    span = np.where(q_on_ab, two_pi - s_ab, s_ab)
+    on_arc = (th_t - start) % two_pi <= span
+    ends = np.minimum(np.abs(a - target), np.abs(b - target))
+    arc = np.where(on_arc, np.abs(np.abs(target - c) - r), ends)
+    return np.where(flat, chord, arc)
+
+
+def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
+    """Distance from ``target`` to the curve between grid points, modelled by circle arcs.
+
+    Near a lightly damped mode the response runs along its modal circle, and a smooth curve is
+    locally a circle anyway, so between ``L[k]`` and ``L[k+1]`` the curve is taken as the arc of
+    the circle through them and a neighbour, once with ``L[k-1]`` and once with ``L[k+2]``; the
+    nearer of the two arcs to ``target`` counts (the chord instead where the three points are
+    nearly collinear; at the ends of the grid the one available neighbour). A chord misses the
+    peak of ``|S|`` that lies between two lines of a coarsely sampled mode; the arc follows it.
+
+    L: complex ``(..., m)``. Returns ``(..., m - 1)``.
+    """
+    if L.shape[-1] < 3:
+        return segment_distance(L, target)
+    a, b = L[..., :-1], L[..., 1:]
+    prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)  # L[k-1]; for k = 0: L[2]
+    nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)  # L[k+2]; for the last: L[m-3]
+    return np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
+
+
 def _wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
@@ -163,6 +210,7 @@ def nyquist_test(
     options: NyquistOptions | None = None,
     dc_gain_sign: int = 1,
     radius: np.ndarray | None = None,
+    near_dc: bool = False,
 ) -> NyquistResult:
     """Nyquist verdicts for a stack of loops.
 
@@ -177,6 +225,11 @@ def nyquist_test(
         allowance and the variance term, and the curve must clear ``-1`` by it on every segment
         (robust zero exclusion) except where both ends stay outside the unit circle by more
         than their radius.
+    near_dc: the lowest point is (close to) DC, e.g. the curve continued decades below the
+        lowest line through a low-frequency model. With ``n0 = 0`` the curve then ends near the
+        real value ``L(0)`` and its short closing segment to the mirror point is safe wherever
+        it stays clear of ``-1`` (``Re L > -1`` and ``|Im L| < |L + 1| / 2``), not only inside
+        the unit disc.
     """
     opt = options or NyquistOptions()
     if int(n_integrators) != n_integrators or n_integrators < 0:
@@ -202,8 +255,13 @@ def nyquist_test(
     l_min = L[:, 0]
     if n0 == 0:
         # no asymptote to follow: close [0, f_1] by the straight line to the mirror point,
-        # which is only safe when that line stays inside the unit disc
-        flag(np.abs(l_min) >= 1.0, Reason.LOW_END_NOT_ASYMPTOTIC)
+        # which is only safe when that line stays inside the unit disc (or, near DC, clear of
+        # -1 and crossing the real axis right of it)
+        if near_dc:
+            unsafe = (l_min.real <= -1.0) | (np.abs(l_min.imag) >= 0.5 * np.abs(l_min + 1.0))
+        else:
+            unsafe = np.abs(l_min) >= 1.0
+        flag(unsafe, Reason.LOW_END_NOT_ASYMPTOTIC)
         delta = np.zeros(n)
     else:
         phi_min = np.angle(l_min)
