@@ -19,12 +19,10 @@ from optimizer.families.cglp import CglpFamily
 from optimizer.feasibility.checkers import Checker, labelled_checker
 from optimizer.feasibility.nyquist import nyquist_test
 from optimizer.feasibility.reset_angle import (
-    CERTIFIED,
-    REJECTED,
-    UNCERTIFIED,
     ResetAngleOptions,
     ResetCertificate,
     angle_margin,
+    angle_verdicts,
     stability_angles,
 )
 from optimizer.feasibility.robustness import FeasibilitySpec
@@ -58,20 +56,8 @@ def certify_cglp(
     else:
         ang = np.zeros((n, f.size))
         margin = np.full(n, 180.0)
-    status = np.full(n, CERTIFIED, dtype=object)
-    reasons: list[list[str]] = [[] for _ in range(n)]
-    for i in range(n):
-        if not nyq.stable[i]:
-            status[i] = UNCERTIFIED if not nyq.decided[i] else REJECTED
-            reasons[i].append(f"base linear loop: {nyq.describe(i)}")
-        if margin[i] < opt.min_margin_deg:
-            if status[i] == CERTIFIED:
-                status[i] = UNCERTIFIED
-            reasons[i].append(
-                f"stability angle: theta_N spans [{np.min(ang[i]):.1f}, {np.max(ang[i]):.1f}] deg,"
-                f" margin {margin[i]:.1f} deg < {opt.min_margin_deg:g}"
-            )
-    return ResetCertificate(status.astype(str), margin, reasons, ang)
+    status, reasons = angle_verdicts(nyq, margin, ang, opt.min_margin_deg)
+    return ResetCertificate(status, margin, reasons, ang)
 
 
 def cglp_checker(

@@ -146,21 +146,31 @@ def certify_gfbi(
         r_bl = wr[:, None] / (2j * np.pi * f_all[None, :] + wr[:, None])
     ang = stability_angles(p_all[None, :], p["post"], p["par"], r_bl, d_r, c_r)
     margin = angle_margin(ang)
+    status, reasons = angle_verdicts(nyq, margin, ang, opt.min_margin_deg)
+    return ResetCertificate(status, margin, reasons, ang[:, f_low.size :])
 
+
+def angle_verdicts(
+    nyq: Any, margin: np.ndarray, ang: np.ndarray, min_margin_deg: float
+) -> tuple[np.ndarray, list[list[str]]]:
+    """Status per candidate and its reasons from the base loop's Nyquist verdict ``nyq`` and
+    the stability-angle ``margin`` (deg) over ``ang`` ``(n, n_f)`` (deg): rejected when the base
+    loop is proven unstable, uncertified when it is undecided or the margin is short."""
+    n = margin.size
     status = np.full(n, CERTIFIED, dtype=object)
     reasons: list[list[str]] = [[] for _ in range(n)]
     for i in range(n):
         if not nyq.stable[i]:
             status[i] = UNCERTIFIED if not nyq.decided[i] else REJECTED
             reasons[i].append(f"base linear loop: {nyq.describe(i)}")
-        if margin[i] < opt.min_margin_deg:
+        if margin[i] < min_margin_deg:
             if status[i] == CERTIFIED:
                 status[i] = UNCERTIFIED
             reasons[i].append(
                 f"stability angle: theta_N spans [{np.min(ang[i]):.1f}, {np.max(ang[i]):.1f}] deg,"
-                f" margin {margin[i]:.1f} deg < {opt.min_margin_deg:g}"
+                f" margin {margin[i]:.1f} deg < {min_margin_deg:g}"
             )
-    return ResetCertificate(status.astype(str), margin, reasons, ang[:, f_low.size :])
+    return status.astype(str), reasons
 
 
 def reset_checker(
