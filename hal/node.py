@@ -34,9 +34,7 @@ from __future__ import annotations
 
 import argparse
 import collections
-import os
 import queue
-import signal
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -60,6 +58,7 @@ from hal.messages import (
     decode,
     encode,
 )
+from hal.stop_signal import stop_requested
 from hal.zenoh_config import (
     DEFAULT_LEASE_MS,
     TlsFiles,
@@ -391,23 +390,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def watch_parent(fd: int, stop: threading.Event) -> threading.Thread:
-    """Set ``stop`` when the pipe ``fd`` reaches EOF: every write end is closed, i.e. the
-    process that launched us is gone, however it died (a SIGKILL runs no cleanup)."""
-
-    def wait() -> None:
-        try:
-            while os.read(fd, 64):
-                pass
-        except OSError:
-            pass
-        stop.set()
-
-    t = threading.Thread(target=wait, name="hal-node-parent-watch", daemon=True)
-    t.start()
-    return t
-
-
 def serve(
     axis: Axis,
     machine: str,
@@ -425,33 +407,25 @@ def serve(
 
     Prints ``hal.node ready <alive key>`` (plus ``banner``) once the liveliness token is out,
     which is what launchers wait for. A bad endpoint or a port in use is exit code 1.
-    ``parent_fd``: stop also when this pipe closes (:func:`watch_parent`). ``tls``: the
-    certificate files of ``tls/`` endpoints.
+    ``parent_fd``: stop also when this pipe closes (:func:`hal.stop_signal.watch_parent`).
+    ``tls``: the certificate files of ``tls/`` endpoints.
     """
-    stop = threading.Event()
-    if parent_fd is not None:
-        watch_parent(parent_fd, stop)
-    previous = {
-        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        conf = session_config(listen, connect, lease_ms, shm, tls)
-        with zenoh.open(conf) as session:
-            node = AxisNode(axis, machine, axis_name, session, cache_size=cache)
-            try:
-                node.start()
-                print(f"hal.node ready {node.key('alive')}{banner}", flush=True)
-                while not stop.wait(0.5):
-                    pass
-            finally:
-                node.stop()
-                session.close()
-    except (ValueError, RuntimeError) as exc:
-        print(f"hal.node: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_requested(parent_fd) as stop:
+        try:
+            conf = session_config(listen, connect, lease_ms, shm, tls)
+            with zenoh.open(conf) as session:
+                node = AxisNode(axis, machine, axis_name, session, cache_size=cache)
+                try:
+                    node.start()
+                    print(f"hal.node ready {node.key('alive')}{banner}", flush=True)
+                    while not stop.wait(0.5):
+                        pass
+                finally:
+                    node.stop()
+                    session.close()
+        except (ValueError, RuntimeError) as exc:
+            print(f"hal.node: {exc}", file=sys.stderr)
+            return 1
     return 0
 
 

@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 from collections.abc import Sequence
 
 import zenoh
 
-from hal.node import watch_parent
+from hal.stop_signal import stop_requested
 from hal.zenoh_config import DEFAULT_LEASE_MS, session_config
 
 __all__ = ["router_config", "serve_router", "build_parser", "main"]
@@ -62,24 +60,16 @@ def serve_router(
     config_file: str | None = None,
 ) -> int:
     """Route until SIGINT / SIGTERM (or EOF on ``parent_fd``); the process exit code."""
-    stop = threading.Event()
-    if parent_fd is not None:
-        watch_parent(parent_fd, stop)
-    previous = {
-        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        conf = router_config(listen, connect, lease_ms, config_file)
-        with zenoh.open(conf) as session:
-            print(f"hal.router ready {' '.join(listen) or '-'} zid {session.zid()}", flush=True)
-            while not stop.wait(0.5):
-                pass
-    except (ValueError, RuntimeError, zenoh.ZError) as exc:
-        print(f"hal.router: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_requested(parent_fd) as stop:
+        try:
+            conf = router_config(listen, connect, lease_ms, config_file)
+            with zenoh.open(conf) as session:
+                print(f"hal.router ready {' '.join(listen) or '-'} zid {session.zid()}", flush=True)
+                while not stop.wait(0.5):
+                    pass
+        except (ValueError, RuntimeError, zenoh.ZError) as exc:
+            print(f"hal.router: {exc}", file=sys.stderr)
+            return 1
     return 0
 
 
