@@ -25,7 +25,7 @@ import math
 import sqlite3
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,11 @@ def _dump(obj: Any) -> str:
     return json.dumps(json_safe(obj), allow_nan=False)
 
 
+def _shallow_dict(record: Any) -> dict[str, Any]:
+    """A record's fields by name, in declaration order (values not copied)."""
+    return {f.name: getattr(record, f.name) for f in fields(record)}
+
+
 @dataclass(frozen=True)
 class JobRecord:
     """One row; ``spec``/``progress``/``result`` decoded from JSON; times in unix s."""
@@ -82,12 +87,7 @@ class JobRecord:
     fleet: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "id": self.id, "spec": self.spec, "state": self.state, "created": self.created,
-            "updated": self.updated, "progress": self.progress, "result": self.result,
-            "log_path": self.log_path, "error": self.error, "owner": self.owner,
-            "fleet": self.fleet,
-        }  # fmt: skip
+        return _shallow_dict(self)
 
 
 @dataclass(frozen=True)
@@ -105,11 +105,7 @@ class FleetRecord:
     owner: str
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "id": self.id, "spec": self.spec, "state": self.state, "created": self.created,
-            "updated": self.updated, "progress": self.progress, "report": self.report,
-            "error": self.error, "owner": self.owner,
-        }  # fmt: skip
+        return _shallow_dict(self)
 
 
 class SqlJobStore:
