@@ -134,7 +134,9 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
     # the demo's line for this result: the issue's fields
     line = _json_line(result, 1.0, log_path)
     for name, c in line["controllers"].items():
-        assert set(c) == {"worst_settling_ms", "rmse_nm", "certified", "experiments"}, name
+        # the tuned controller also says when it came within 2 % of its best (issue 18)
+        tuned = {"experiments_to_within_2pct"} if c["experiments"] else set()
+        assert set(c) == {"worst_settling_ms", "rmse_nm", "certified", "experiments"} | tuned, name
         assert c["rmse_nm"] == ctrl[name]["rmse_nm"] and c["certified"] is True
     assert line["reduction_rmse_vs_linear"] == result["reduction_rmse_vs_linear"]
     assert line["reduction_settling_vs_linear"] == result["reduction_vs_linear"]
