@@ -19,9 +19,9 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
-from scipy.stats import qmc
 
 from hal.messages import AxisInfo, ExperimentRequest, ExperimentResult, FrfRequest, FrfResult
+from optimizer.baselines.fba import fba_search
 from optimizer.feasibility.checkers import Checker, Verdicts
 from optimizer.frf_data import Frd
 
@@ -75,21 +75,8 @@ def fba_common(
             out[i : i + batch] = np.where(ok, gain, -np.inf)
         return out
 
-    u = qmc.Sobol(family.dim, scramble=True, seed=seed).random(n_random)
-    s = score(family.from_unit(u))
-    if not np.isfinite(s.max()):
-        raise ValueError("family: no controller in the box passes every machine's certificate")
-    best_u, best_s = u[int(np.argmax(s))], float(s.max())
-    half = 0.1
-    for r in range(rounds):
-        local = qmc.Sobol(family.dim, scramble=True, seed=seed + 1 + r).random(n_local)
-        cand = np.clip(best_u + (2.0 * local - 1.0) * half, 0.0, 1.0)
-        sc = score(family.from_unit(cand))
-        i = int(np.argmax(sc))
-        if sc[i] > best_s:
-            best_u, best_s = cand[i], float(sc[i])
-        half *= 0.5
-    return family.from_unit(best_u[None])[0]
+    message = "family: no controller in the box passes every machine's certificate"
+    return fba_search(family, score, message, n_random, rounds, n_local, seed)[0]
 
 
 def merge_results(experiment_id: str, results: Sequence[ExperimentResult]) -> ExperimentResult:

@@ -13,6 +13,7 @@ check. Deterministic for a given seed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +25,7 @@ from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd
 
-__all__ = ["FbaResult", "fba_tune"]
+__all__ = ["FbaResult", "fba_search", "fba_tune"]
 
 
 @dataclass(frozen=True)
@@ -76,28 +77,48 @@ def fba_tune(
     """
     spec = spec or FeasibilitySpec()
     plants = plants if plants is not None else plant_set(plant)
-    d = family.dim
-    sob = qmc.Sobol(d, scramble=True, seed=seed)
-    u = sob.random(n_random)
-    score = _score(family, plant, spec, family.from_unit(u), plants=plants)
-    checks = n_random
-    if not np.isfinite(score.max()):
-        raise ValueError("family: no feasible controller in the box for the FBA baseline")
-    best_i = int(np.argmax(score))
-    best_u, best_s = u[best_i], float(score[best_i])
-    half = 0.1
-    for r in range(rounds):
-        local = qmc.Sobol(d, scramble=True, seed=seed + 1 + r).random(n_local)
-        cand = np.clip(best_u + (2.0 * local - 1.0) * half, 0.0, 1.0)
-        s = _score(family, plant, spec, family.from_unit(cand), plants=plants)
-        checks += n_local
-        i = int(np.argmax(s))
-        if s[i] > best_s:
-            best_u, best_s = cand[i], float(s[i])
-        half *= 0.5
+    theta, best_s, checks = fba_search(
+        family,
+        lambda th: _score(family, plant, spec, th, plants=plants),
+        "family: no feasible controller in the box for the FBA baseline",
+        n_random, rounds, n_local, seed,
+    )  # fmt: skip
     return FbaResult(
-        theta=family.from_unit(best_u[None])[0],
+        theta=theta,
         low_freq_gain=best_s,
         f_low_hz=float(plant.frequencies_hz[0]),
         checks=checks,
     )
+
+
+def fba_search(
+    family: Any,
+    score: Callable[[np.ndarray], np.ndarray],
+    none_message: str,
+    n_random: int,
+    rounds: int,
+    n_local: int,
+    seed: int,
+) -> tuple[np.ndarray, float, int]:
+    """FBA's search (module doc) of ``family``'s box for the largest ``score(theta)`` (``-inf``
+    for a candidate its certificate refuses): ``(theta, best score, candidates scored)``.
+    Raises ``ValueError(none_message)`` if no random candidate scores finite."""
+    d = family.dim
+    u = qmc.Sobol(d, scramble=True, seed=seed).random(n_random)
+    s = score(family.from_unit(u))
+    checks = n_random
+    if not np.isfinite(s.max()):
+        raise ValueError(none_message)
+    best_i = int(np.argmax(s))
+    best_u, best_s = u[best_i], float(s[best_i])
+    half = 0.1
+    for r in range(rounds):
+        local = qmc.Sobol(d, scramble=True, seed=seed + 1 + r).random(n_local)
+        cand = np.clip(best_u + (2.0 * local - 1.0) * half, 0.0, 1.0)
+        sc = score(family.from_unit(cand))
+        checks += n_local
+        i = int(np.argmax(sc))
+        if sc[i] > best_s:
+            best_u, best_s = cand[i], float(sc[i])
+        half *= 0.5
+    return family.from_unit(best_u[None])[0], best_s, checks
