@@ -71,3 +71,27 @@ def test_setup_centres_the_esc_box_on_a_certified_gfa_design() -> None:
     centre = np.r_[box.design[:4], box.design[-2:]]
     assert setup.certificate(plant, box, centre[None, :]).feasible[0]
     assert setup.tuner.name == "ESC-GFBI"
+
+
+def test_a_coarse_frf_grid_fails_the_setup_naming_frf_lines() -> None:
+    """120 log lines over 10-4000 Hz on the 1 Hz bins of a 1 s period (what ``frf.lines = 120``
+    measures): every step above 40 Hz is wider than the Nyquist test's 5 %, so no candidate can
+    be certified; the error names the field and the step, not the GFA's search."""
+    from hal.frf import _log_bins
+
+    axis = SimAxis("wb-ref")
+    axis.configure()
+    spec = registry.parse_controller(
+        {"family": "gfbi", "gfa_maxiter": 1, "gfa_popsize": 4, "gfa_local_evals": 0}
+    )
+    for lines, ok in ((120, False), (300, True)):
+        f = _log_bins(10, 4000, lines).astype(float)
+        plant = Frd(f, axis.stage.true_frf(f))
+        ctx = TuningContext(10_000.0, plant, 1.5, np.array([0, 0, 1.5, 0, 0.0]),
+                            FeasibilitySpec(), 0)  # fmt: skip
+        if ok:
+            assert registry.tuning_for(spec).setup(ctx).search is not None
+            continue
+        want = r"^frf\.lines: 116 lines over 10-4000 Hz .* allows max\(5 % of f, 2 Hz\)"
+        with pytest.raises(ValueError, match=want):
+            registry.tuning_for(spec).setup(ctx)
