@@ -43,8 +43,15 @@ from optimizer.direct import ModifiedDirect
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.feasibility.checkers import check_family
+from optimizer.feasibility.low_frequency import LowFrequencyModel
 from optimizer.feasibility.nyquist import nyquist_test
-from optimizer.feasibility.reset_angle import CERTIFIED, REJECTED, UNCERTIFIED, certify_gfbi
+from optimizer.feasibility.reset_angle import (
+    CERTIFIED,
+    REJECTED,
+    UNCERTIFIED,
+    certify_gfbi,
+    low_end,
+)
 from optimizer.feasibility.reset_plant_set import certify_gfbi_set
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.feasibility.uncertainty import PlantSet
@@ -103,6 +110,7 @@ class GfaProblem:
     plants: PlantSet | None = None
     evaluations: int = 0
     _cert_cache: dict = field(default_factory=dict, repr=False)
+    _low: LowFrequencyModel | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         fs = self.family.fs
@@ -183,7 +191,9 @@ class GfaProblem:
             if self.plants is not None:
                 cert = certify_gfbi_set(self.family, theta[todo], self.plants)
             else:
-                cert = certify_gfbi(self.family, theta[todo], self.plant)
+                if self._low is None:
+                    self._low = low_end(self.plant)
+                cert = certify_gfbi(self.family, theta[todo], self.plant, low=self._low)
             for j, i in enumerate(todo):
                 self._cert_cache[keys[i]] = (str(cert.status[j]), float(cert.margin_deg[j]))
         got = [self._cert_cache[k] for k in keys]

@@ -96,3 +96,49 @@ def test_no_certified_candidate_diverges_on_the_nonlinear_plant(axis: SimAxis) -
     assert val.count(CERTIFIED) == 12
     assert val.certified_unstable == 0
     assert val.count(REJECTED, False) >= 0.8 * val.count(REJECTED)  # rejected: mostly unstable
+
+
+def _damped_stage(f_hz: np.ndarray, pole_hz: float = 3.0) -> np.ndarray:
+    """1.5 kg with one integrator and a viscous pole at ``pole_hz`` (as the wb stages' guide
+    friction, 0.46 Hz there, here higher so that it shows at 10 Hz), a 330/350 Hz stack
+    anti-resonance/resonance pair and 150 us delay (m/N)."""
+    s = 2j * np.pi * f_hz
+    wz, wp, m = 2 * np.pi * 330.0, 2 * np.pi * 350.0, 1.5
+    mode = (s**2 / wz**2 + 0.04 * s / wz + 1) / (s**2 / wp**2 + 0.06 * s / wp + 1)
+    return np.exp(-s * 150e-6) * mode / (m * s**2 + 2 * np.pi * pole_hz * m * s)
+
+
+def test_low_end_uses_the_estimated_integrator_count_and_pole() -> None:
+    """An FRF from 10 Hz of a one-integrator plant with a 3 Hz pole: the certificate continues
+    it below 10 Hz through the estimated low end, and then agrees with the certificate on the
+    true plant known down to 1e-5 Hz (where no continuation matters) far better than the former
+    double-integrator continuation; nothing it certifies or rejects is judged otherwise there,
+    and the plant-set certificate certifies nothing the truth does not."""
+    from dataclasses import replace
+
+    from optimizer.feasibility.reset_angle import low_end
+    from optimizer.feasibility.reset_plant_set import certify_gfbi_set
+    from optimizer.feasibility.uncertainty import plant_set
+
+    f = np.geomspace(10.0, 4000.0, 300)
+    meas = Frd(f, _damped_stage(f))
+    fd = np.geomspace(1e-5, 4000.0, 3000)
+    dense = Frd(fd, _damped_stage(fd))
+    low = low_end(meas)
+    assert low.integrators == 1 and low.plant_type().startswith("1 integrator + pole at 2.")
+    fam = GfbiFamily(10_000.0, "parallel")
+    th = fam.from_unit(np.random.default_rng(1).random((400, fam.dim)))
+    truth = certify_gfbi(fam, th, dense, low=low_end(dense))
+    new = certify_gfbi(fam, th, meas, low=low)
+    old = certify_gfbi(fam, th, meas, low=replace(low, consistent=False))  # 2 integrators
+    assert np.sum(truth.status == CERTIFIED) > 80 and np.sum(truth.status == REJECTED) > 80
+    # certified: the H_beta condition holds on the true plant (margin > 0) and its base loop
+    # is stable; rejected: unstable on the true plant too
+    cert = new.status == CERTIFIED
+    assert np.all(truth.margin_deg[cert] > 0) and not np.any(truth.status[cert] == REJECTED)
+    assert np.all(truth.status[new.status == REJECTED] == REJECTED)
+    wrong_new = np.sum(new.status != truth.status)
+    wrong_old = np.sum(old.status != truth.status)
+    assert wrong_new <= 0.1 * th.shape[0] and wrong_new < 0.7 * wrong_old, (wrong_new, wrong_old)
+    robust = certify_gfbi_set(fam, th, plant_set(meas))
+    assert np.all(truth.status[robust.status == CERTIFIED] == CERTIFIED)

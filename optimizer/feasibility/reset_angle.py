@@ -31,9 +31,17 @@ element, as seed 002 does for its HOSIDFs (``reset_model="continuous"``, the def
 Tustin GFORE itself (``"discrete"``) the test cannot pass: near Nyquist ``g = 1/(z - a)`` is
 real and negative, so ``Y < 0`` there for every loop (measured on wb-ref: no random candidate
 certified) — a strictly proper discrete ``H_beta`` cannot be positive real at all frequencies.
-Below the lowest measured frequency the plant is continued as the double
-integrator the Nyquist tests assume (``P(f) = P(f_1) (f_1/f)^2``) over ``low_decades``. The
-certificate is validated in simulation (:mod:`optimizer.studies.reset_validation`).
+Below the lowest measured frequency ``f_1`` the plant is continued through the nominal
+low-frequency model of issue 15 (:mod:`optimizer.feasibility.low_frequency`: the integrator
+count and low pole estimated from the lowest lines — the wb stages have one integrator and a
+pole at ~0.5 Hz from the viscous guide friction, not a double integrator), on its grid of
+``decades`` below ``f_1``, and the base loop's Nyquist curve continues through it with that
+integrator count, as the LTI and HIGS certificates do. Only where no rigid-body model fits the
+lowest lines (the low end undetermined) is the plant continued as ``plant_integrators`` pure
+integrators (``P(f) = P(f_1) (f_1/f)^n``) over ``low_decades``, the former assumption. For every
+plant of the set (the job's certificate) see :mod:`~optimizer.feasibility.reset_plant_set`,
+which covers the whole low-frequency box. The certificate is validated in simulation
+(:mod:`optimizer.studies.reset_validation`).
 
 Labels: ``certified`` (base loop stable by the Nyquist test and the angle test passes),
 ``uncertified`` (base loop stable, angle test fails, or the Nyquist test undecidable),
@@ -42,15 +50,17 @@ Labels: ``certified`` (base loop stable by the Nyquist test and the angle test p
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from optimizer.families.gfbi import GfbiFamily, gfore_discrete
 from optimizer.feasibility.checkers import Checker, labelled_checker
+from optimizer.feasibility.low_frequency import LowFrequencyModel, low_grid, nominal_response
 from optimizer.feasibility.nyquist import NyquistOptions, nyquist_test
 from optimizer.feasibility.robustness import FeasibilitySpec
+from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
 
 CERTIFIED, UNCERTIFIED, REJECTED = "certified", "uncertified", "rejected"
@@ -58,7 +68,9 @@ CERTIFIED, UNCERTIFIED, REJECTED = "certified", "uncertified", "rejected"
 
 @dataclass(frozen=True)
 class ResetAngleOptions:
-    """plant_integrators: poles of ``P`` at ``z = 1``; low_decades: continuation below ``f_1``;
+    """plant_integrators, low_decades: poles of ``P`` at ``z = 1`` and the decades of the
+    continuation below ``f_1`` used only when the low end is undetermined (module docstring);
+    low_per_decade: points per decade of the grid below ``f_1``;
     min_margin_deg: the angle test must leave at least this width of admissible normals;
     reset_model: ``"continuous"`` or ``"discrete"`` GFORE base system (module docstring)."""
 
@@ -68,6 +80,7 @@ class ResetAngleOptions:
 
     plant_integrators: int = 2
     low_decades: float = 3.0
+    low_per_decade: int = 20
     min_margin_deg: float = 1.0
     reset_model: str = "continuous"
     nyquist: NyquistOptions = field(default_factory=NyquistOptions)
@@ -119,23 +132,49 @@ def angle_margin(theta_n_deg: np.ndarray) -> np.ndarray:
     return hi - lo
 
 
+def low_end(plant: Frd) -> LowFrequencyModel:
+    """The low-frequency model of ``plant`` (its plant set's with the default 10 % floor), for
+    callers without a plant set; ~50 ms, so build it once per FRF."""
+    return plant_set(plant).low
+
+
 def certify_gfbi(
-    family: GfbiFamily, theta: np.ndarray, plant: Frd, options: ResetAngleOptions | None = None
+    family: GfbiFamily,
+    theta: np.ndarray,
+    plant: Frd,
+    options: ResetAngleOptions | None = None,
+    low: LowFrequencyModel | None = None,
 ) -> ResetCertificate:
     """The certificate for ``theta (n, d)`` of a :class:`~optimizer.families.gfbi.GfbiFamily`
-    on the measured ``plant`` (m/N)."""
+    on the measured ``plant`` (m/N); ``low``: the plant's low-frequency model (the plant set's
+    ``low``; ``None``: estimated here from ``plant``, :func:`low_end`)."""
     opt = options or ResetAngleOptions()
     t = family.validate_theta(theta)
     f = plant.frequencies_hz
     if f[0] <= 0:
         raise ValueError("plant.frequencies_hz: the lowest frequency must be > 0 Hz")
     n = t.shape[0]
-    base = Frd(f, plant.response[None, :] * family.frequency_response(t, f), plant.variance)
-    nyq = nyquist_test(base, opt.plant_integrators + family.integrators, 0, opt.nyquist)
-
-    f_low = f[0] * np.logspace(-opt.low_decades, 0.0, int(20 * opt.low_decades) + 1)[:-1]
+    low = low_end(plant) if low is None else low
+    if low.consistent:
+        f_low = low_grid(float(f[0]), replace(low.options, per_decade=opt.low_per_decade))
+        p_low = nominal_response(low, f_low)
+        # the base loop's curve continues below f_1 through the estimated low end
+        f_ext = np.concatenate([f_low, f])
+        var = (
+            None if plant.variance is None
+            else np.concatenate([np.zeros(f_low.size), np.broadcast_to(plant.variance, f.shape)])
+        )  # fmt: skip
+        p_ext = np.concatenate([p_low, plant.response])
+        base = Frd(f_ext, p_ext[None, :] * family.frequency_response(t, f_ext), var)
+        nyq = nyquist_test(base, low.integrators + family.integrators, 0, opt.nyquist,
+                           near_dc=True)  # fmt: skip
+    else:
+        base = Frd(f, plant.response[None, :] * family.frequency_response(t, f), plant.variance)
+        nyq = nyquist_test(base, opt.plant_integrators + family.integrators, 0, opt.nyquist)
+        f_low = f[0] * np.logspace(-opt.low_decades, 0.0, int(20 * opt.low_decades) + 1)[:-1]
+        p_low = plant.response[0] * (f[0] / f_low) ** opt.plant_integrators
     f_all = np.concatenate([f_low, f])
-    p_all = np.concatenate([plant.response[0] * (f[0] / f_low) ** 2, plant.response])
+    p_all = np.concatenate([p_low, plant.response])
     p = family.parts_response(t, f_all)
     wr = p["omega_r"]
     if opt.reset_model == "discrete":
@@ -184,7 +223,13 @@ def reset_checker(
     ``"describing function: "``.
     """
 
+    lows: dict[int, tuple[Frd, LowFrequencyModel]] = {}
+
     def certify(plant: Frd, family: GfbiFamily, thetas: np.ndarray) -> Any:
-        return certify_gfbi(family, thetas, plant, options)
+        # the low end is estimated once per FRF object (a checker sees the job's one FRF)
+        if id(plant) not in lows or lows[id(plant)][0] is not plant:
+            lows.clear()
+            lows[id(plant)] = (plant, low_end(plant))
+        return certify_gfbi(family, thetas, plant, options, lows[id(plant)][1])
 
     return labelled_checker(certify, df_spec)

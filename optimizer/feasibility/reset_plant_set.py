@@ -192,7 +192,7 @@ def certify_gfbi_set(
     docstring). ``margin_deg`` is the set's arc width for candidates the measured-FRF test
     certifies, that test's margin for the others; ``theta_n_deg`` is the measured FRF's."""
     opt = options or ResetAngleOptions()
-    nominal = certify_gfbi(family, theta, plants.plant, opt)
+    nominal = certify_gfbi(family, theta, plants.plant, opt, plants.low)
     status = nominal.status.astype(object).copy()
     margin = nominal.margin_deg.copy()
     reasons = [list(r) for r in nominal.reasons]

@@ -30,7 +30,12 @@ import numpy as np
 
 from hal.messages import ControllerMsg
 from optimizer.families.gfbi import GfbiFamily
-from optimizer.feasibility.reset_angle import ResetAngleOptions, ResetCertificate, certify_gfbi
+from optimizer.feasibility.reset_angle import (
+    ResetAngleOptions,
+    ResetCertificate,
+    certify_gfbi,
+    low_end,
+)
 from optimizer.feasibility.reset_plant_set import certify_gfbi_set
 from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd
@@ -53,13 +58,14 @@ def sample_until_certified(
     certified (``plants``: by the certificate for every plant of that set); returns all sampled
     ``theta (n, d)`` and their status labels."""
     rng = np.random.default_rng(seed)
+    low = low_end(plant) if plants is None else plants.low
     thetas: list[np.ndarray] = []
     status: list[np.ndarray] = []
     got = 0
     for _ in range(max_batches):
         th = family.from_unit(rng.random((batch, family.dim)))
         cert: ResetCertificate = (
-            certify_gfbi(family, th, plant, options) if plants is None
+            certify_gfbi(family, th, plant, options, low) if plants is None
             else certify_gfbi_set(family, th, plants, options)
         )  # fmt: skip
         st = cert.status

@@ -46,7 +46,7 @@ def measure(batch: int = 500, repeats: int = 3, seed: int = 0, gfa: bool = True)
     out: dict = {"hosidf_candidates_per_s": round(batch / best, 1)}
     pset = plant_set(plant)
     rates = {}
-    for name, certify in (("nominal", lambda t: certify_gfbi(fam, t, plant)),
+    for name, certify in (("nominal", lambda t: certify_gfbi(fam, t, plant, low=pset.low)),
                           ("plant_set", lambda t: certify_gfbi_set(fam, t, pset))):  # fmt: skip
         t0 = time.perf_counter()
         certify(theta)
