@@ -34,6 +34,11 @@ def test_spec_fields_and_errors() -> None:
         registry.parse_controller({"family": "gfbi", "target_bands_hz": [[40.0, 15.0]]})
     with pytest.raises(ValidationError, match="lower/upper"):
         registry.parse_controller({"family": "gfbi", "lower": [1] * 6, "upper": [2] * 6})
+    # a job (and the demo) compares ESC-GFBI with ESC-linear unless told otherwise
+    from services.jobs.spec import JobSpec
+
+    job = JobSpec.model_validate({"axis": {"machine": "wb-ref"}, "controller": {"family": "gfbi"}})
+    assert job.baselines == ["gfa", "esc_linear"]
 
 
 def test_box_family_is_the_gfbi_at_the_design() -> None:

@@ -241,12 +241,13 @@ class GfaMethod(TuningMethod):
 class GfbiTuning(FamilyTuning):
     """GFA-linear, GFA-GFBI serial and parallel (baseline ``gfa``), ESC-linear around the
     GFA-linear design (baseline ``esc_linear``) and ESC-GFBI around the spec's sequence's GFA
-    design."""
+    design. Both by default, so a job (and the demo) reports linear-FRF, GFA, ESC-linear and
+    ESC-GFBI on the same task (issue 11)."""
 
     family = "gfbi"
     spec_model = GfbiSpec
     baseline_names = ("gfa", "esc_linear")
-    default_baselines = ("gfa",)
+    default_baselines = ("gfa", "esc_linear")
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
         spec = self.spec

@@ -18,7 +18,8 @@ on the FRF by the circle criterion): the same line with the controllers ``ESC-HI
 ``reduction_vs_fba_higs`` (of ESC-HIGS, in percent).
 
 ``--controller gfbi`` (seed 002): ``linear``, ``GFBI-serial``, ``GFBI-parallel`` (GFA designs
-from the FRF) and ``ESC-GFBI``; every controller also has ``rmse_nm`` (RMS error at rest, the
+from the FRF), ``ESC-linear`` (the same ESC and budget around the GFA-linear design) and
+``ESC-GFBI``; every controller also has ``rmse_nm`` (RMS error at rest, the
 settling + bonding stages, nm) and ``certified``, the line ``gfa_wall_s`` (the GFA runs, s) and
 ``reduction_rmse_vs_<key>`` / ``reduction_settling_vs_<key>`` beside ``reduction_vs_<key>``;
 plus ``hosidf.png``, ``pseudo_sensitivity.png`` and ``stages.png``
