@@ -140,9 +140,40 @@ def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None)
                 eid = f"{machine}-{use_case}-{d.name}"
                 entry.update(_validate(axis, ctx, eid, d.family.to_description(th), seed))
             out[d.name] = entry
+        out["reference"] = _reference(axis, ctx, gspec, f"{machine}-{use_case}-reference", seed)
         _reductions(out, USE_CASES[use_case])
+        _reductions(out, "rmse_settled_nm")
+        _reference_reductions(out)
         row[use_case] = out
     return row
+
+
+def _reference(axis: Any, ctx: TuningContext, gspec: GfbiSpec, eid: str, seed: int) -> dict:
+    """The GFA's reference linear controller itself (the rule of thumb on the measured mass
+    whose sensitivity weights the target; the seed's comparison is against its reference,
+    not an equally tuned one), validated like the designs when stable for the plant set."""
+    from optimizer.families.industrial import IndustrialFamily
+    from optimizer.gfa import reference_linear
+    from optimizer.tuning.gfbi import stability_checker
+
+    fam = IndustrialFamily(ctx.fs, 2)
+    th = reference_linear(ctx.mass_kg, gspec.reference_bandwidth_hz, 0.1)
+    ok = bool(stability_checker(ctx)(ctx.plant, fam, th[None, :]).feasible[0])
+    entry: dict[str, Any] = {"theta": [float(x) for x in th], "certified": ok}
+    if ok:
+        entry.update(_validate(axis, ctx, eid, fam.to_description(th), seed))
+    return entry
+
+
+def _reference_reductions(out: dict[str, Any]) -> None:
+    """``reduction_vs_reference_<metric>_<name>`` (percent) of the linear, serial and parallel
+    designs against the reference linear controller, for both RMS metrics."""
+    for key in ("rmse_nm", "rmse_settled_nm"):
+        ref = out["reference"].get(key)
+        for name in CONTROLLERS:
+            got = out[name].get(key)
+            red = None if ref is None or got is None else round(100.0 * (1.0 - got / ref), 2)
+            out[f"reduction_vs_reference_{key}_{name}"] = red
 
 
 def rescore(rows: list[dict], seed: int = 0) -> list[dict]:
@@ -191,7 +222,17 @@ def summarise(rows: list[dict]) -> dict:
             v = [x for x in v if x is not None]
             med[seq] = {"median": float(np.median(v)) if v else None, "machines": len(v),
                         "better_than_linear": int(sum(x > 0 for x in v))}  # fmt: skip
-        ok = {s: m["median"] for s, m in med.items() if m["median"] is not None}
+        extra = {}
+        for k in [f"reduction_rmse_settled_nm_{q}" for q in ("serial", "parallel")] + [
+            f"reduction_vs_reference_{m}_{n}" for m in ("rmse_nm", "rmse_settled_nm")
+            for n in CONTROLLERS
+        ]:  # fmt: skip
+            v = [r[use_case].get(k) for r in rows]
+            v = [x for x in v if x is not None]
+            extra[k] = float(np.median(v)) if v else None
+        med["other_medians"] = extra  # type: ignore[assignment]
+        ok = {s: m["median"] for s, m in med.items() if s in ("serial", "parallel")
+              and m["median"] is not None}  # fmt: skip
         best = max(ok, key=ok.get) if ok else None
         out[use_case] = {
             **med, "better_sequence": best,
