@@ -138,6 +138,11 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
         tuned = {"experiments_to_within_2pct"} if c["experiments"] else set()
         assert set(c) == {"worst_settling_ms", "rmse_nm", "certified", "experiments"} | tuned, name
         assert c["rmse_nm"] == ctrl[name]["rmse_nm"] and c["certified"] is True
+    # each experiment-driven controller with its own run's figure, not the tuner's for both
+    lin = line["controllers"]["ESC-linear"]["experiments_to_within_2pct"]
+    assert lin == ctrl["ESC-linear"]["experiments_to_within_2pct"] and 1 <= lin <= N
+    got = line["controllers"]["ESC-GFBI"]["experiments_to_within_2pct"]
+    assert got == result["tuner"]["experiments_to_within_2pct"]
     assert line["reduction_rmse_vs_linear"] == result["reduction_rmse_vs_linear"]
     assert line["reduction_settling_vs_linear"] == result["reduction_vs_linear"]
     walls = [ctrl[n]["gfa_wall_s"] for n in ("linear", "GFBI-serial", "GFBI-parallel")]

@@ -341,7 +341,14 @@ class _EscAround(_GatedEsc):
             # its own experiment ids: the tuner's are <job>-esc-<n>
             cfg = dataclasses.replace(lab.config, job_id=f"{lab.config.job_id}lin")
             lab = dataclasses.replace(lab, config=cfg)
-        return super().design(ctx, lab)
+        d = super().design(ctx, lab)
+        # a baseline's run summary is not the result's "tuner" section: its own convergence
+        # figure goes with its entry
+        own = {} if d.summary is None else {
+            "experiments_to_within_2pct": d.summary.get("experiments_to_within_2pct"),
+            "stop_reason": d.summary.get("stop_reason"),
+        }  # fmt: skip
+        return dataclasses.replace(d, report={**d.report, **own})
 
 
 def _prediction(res: GfaResult) -> dict[str, Any]:

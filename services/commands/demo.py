@@ -157,10 +157,15 @@ def _json_line(result: dict, wall_s: float, log: Path) -> dict:
                 "worst_settling_ms": c.get("worst_settling_ms"),
                 **({"rmse_nm": c.get("rmse_nm"), "certified": c.get("certified")} if gated else {}),
                 "experiments": c.get("experiments", 0),
-                # the tuned controller: experiments until its best was within 2 % of the run's
-                # final best (tuning window)
+                # an experiment-driven controller: experiments until its best was within 2 % of
+                # its run's final best (tuning window); a baseline that ran experiments (the
+                # gfbi family's ESC-linear) carries its own, the tuned controller the tuner's
                 **(
-                    {"experiments_to_within_2pct": tuner.get("experiments_to_within_2pct")}
+                    {
+                        "experiments_to_within_2pct": c.get(
+                            "experiments_to_within_2pct", tuner.get("experiments_to_within_2pct")
+                        )
+                    }
                     if c.get("experiments") and tuner
                     else {}
                 ),
