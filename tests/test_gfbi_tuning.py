@@ -83,20 +83,30 @@ def test_a_coarse_frf_grid_fails_the_setup_naming_frf_lines() -> None:
     measures): every step above 40 Hz is wider than the Nyquist test's 5 %, so no candidate can
     be certified; the error names the field and the step, not the GFA's search."""
     from hal.frf import _log_bins
+    from optimizer.feasibility.reset_angle import certify_gfbi
+    from optimizer.tuning.gfbi import COARSE_GRID
 
     axis = SimAxis("wb-ref")
     axis.configure()
     spec = registry.parse_controller(
         {"family": "gfbi", "gfa_maxiter": 1, "gfa_popsize": 4, "gfa_local_evals": 0}
     )
+    fam = GfbiFamily(10_000.0, "parallel")
+    theta = fam.from_unit(np.random.default_rng(0).random((100, fam.dim)))
     for lines, ok in ((120, False), (300, True)):
         f = _log_bins(10, 4000, lines).astype(float)
         plant = Frd(f, axis.stage.true_frf(f))
+        # the grid itself: at 120 lines nothing is certified and the spacing is the first
+        # failed check of most candidates (others fail an end condition first), at the default
+        # 300 of none
+        cert = certify_gfbi(fam, theta, plant)
+        coarse = np.array([any(COARSE_GRID in r for r in rs) for rs in cert.reasons])
+        if ok:
+            assert not np.any(coarse) and np.any(cert.certified)
+            continue
+        assert np.mean(coarse) > 0.8 and not np.any(cert.certified)
         ctx = TuningContext(10_000.0, plant, 1.5, np.array([0, 0, 1.5, 0, 0.0]),
                             FeasibilitySpec(), 0)  # fmt: skip
-        if ok:
-            assert registry.tuning_for(spec).setup(ctx).search is not None
-            continue
         want = r"^frf\.lines: 116 lines over 10-4000 Hz .* allows max\(5 % of f, 2 Hz\)"
         with pytest.raises(ValueError, match=want):
             registry.tuning_for(spec).setup(ctx)
