@@ -15,7 +15,11 @@ rest, noise on, the rigid-body feedforward):
 
 Reductions are ``100 (1 - GFBI / linear)`` percent; the summary gives every machine, the median
 per sequence and which sequence is better (the seed: parallel, median -16.2 % RMS, -9.8 %
-settling time). Run::
+settling time). Every design also gets seed 002's own RMSE (from each move's settling instant,
+``rmse_settled_nm``), and the GFA's reference linear controller (the rule of thumb whose
+sensitivity weights the target) is validated too, with every design's reduction against it
+(``reduction_vs_reference_<metric>_<name>``): the seed compares its GFBI designs with its
+reference controller, the issue with an equally tuned linear one. Run::
 
     nice -n 10 .venv/bin/python -m optimizer.studies.gfbi_population --out runs/gfbi_population
 """
