@@ -18,7 +18,8 @@ on the FRF by the circle criterion): the same line with the controllers ``ESC-HI
 ``reduction_vs_fba_higs`` (of ESC-HIGS, in percent).
 
 ``--controller gfbi`` (seed 002): ``linear``, ``GFBI-serial``, ``GFBI-parallel`` (GFA designs
-from the FRF) and ``ESC-GFBI``; every controller also has ``rmse_nm`` (RMS error at rest, the
+from the FRF), ``ESC-linear`` (the same ESC and budget around the GFA-linear design) and
+``ESC-GFBI``; every controller also has ``rmse_nm`` (RMS error at rest, the
 settling + bonding stages, nm) and ``certified``, the line ``gfa_wall_s`` (the GFA runs, s) and
 ``reduction_rmse_vs_<key>`` / ``reduction_settling_vs_<key>`` beside ``reduction_vs_<key>``;
 plus ``hosidf.png``, ``pseudo_sensitivity.png`` and ``stages.png``
@@ -156,10 +157,15 @@ def _json_line(result: dict, wall_s: float, log: Path) -> dict:
                 "worst_settling_ms": c.get("worst_settling_ms"),
                 **({"rmse_nm": c.get("rmse_nm"), "certified": c.get("certified")} if gated else {}),
                 "experiments": c.get("experiments", 0),
-                # the tuned controller: experiments until its best was within 2 % of the run's
-                # final best (tuning window)
+                # an experiment-driven controller: experiments until its best was within 2 % of
+                # its run's final best (tuning window); a baseline that ran experiments (the
+                # gfbi family's ESC-linear) carries its own, the tuned controller the tuner's
                 **(
-                    {"experiments_to_within_2pct": tuner.get("experiments_to_within_2pct")}
+                    {
+                        "experiments_to_within_2pct": c.get(
+                            "experiments_to_within_2pct", tuner.get("experiments_to_within_2pct")
+                        )
+                    }
                     if c.get("experiments") and tuner
                     else {}
                 ),
