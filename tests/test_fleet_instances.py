@@ -3,7 +3,8 @@
 SIGKILL while it runs the fleet's jobs; the second picks them up from the store and the logs,
 finishes the fleet (its common design and report), and no experiment is repeated or lost: every
 execution the nodes counted is in exactly one log, and every logged experiment ran once. The
-nodes run in real time (pace 1), as on machines."""
+nodes run at a quarter of real time (pace 0.25) and an instance silent for 2.5 s is taken for
+dead, to keep the test short (the bench ``fleet-instances`` runs the same at pace 1, 6 s)."""
 
 from __future__ import annotations
 
@@ -14,27 +15,30 @@ from services.bench.postgres_server import postgres_server
 from services.fleet.embedded import EmbeddedFleet
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
+from tests.fleet_checks import check_common_times
 from tests.process_helpers import until
 
 MACHINES = ["wb-001", "wb-002"]
 FLEET = {
     "name": "two instances", "machines": MACHINES, "max_concurrent": 2,
-    # a given box and one baseline: the box estimate and LS cost ~20 s of CPU per job here
-    "job": {"budget": {"max_experiments": 40, "max_experiments_per_tau": 20}, "baselines": ["fba"],
+    # a given box and no baseline (the FBA design costs ~10 s of CPU per job; test_fleet_cli
+    # checks the FBA column): the experiments, the kill and the resume are what is tested here
+    "job": {"budget": {"max_experiments": 20, "max_experiments_per_tau": 10}, "baselines": [],
             "controller": {"lower": [50, 0.01, 0.1, 1], "upper": [300, 1, 1.7, 16]}},
-    "common": {"subset": 2, "max_experiments": 6, "max_experiments_per_tau": 6},
+    "common": {"subset": 2, "max_experiments": 4, "max_experiments_per_tau": 4},
 }  # fmt: skip
 
 
 def _serve(runs, router: str, store: str, name: str) -> ServeProcess:
-    args = ["--router", router, "--store", store, "--instance", name, "--max-live-jobs", "4"]
+    args = ["--router", router, "--store", store, "--instance", name, "--max-live-jobs", "4",
+            "--stale-s", "2.5"]  # fmt: skip
     srv = ServeProcess(runs, axis_args=args)
     srv.wait_ready(120)
     return srv
 
 
 def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
-    with postgres_server() as store, EmbeddedFleet(MACHINES, pace=1.0) as fleet:
+    with postgres_server() as store, EmbeddedFleet(MACHINES, pace=0.25) as fleet:
         runs = tmp_path / "runs"
         a = _serve(runs, fleet.router.endpoint, store, "A")
         b = None
@@ -75,8 +79,13 @@ def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
                 assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
                 report = rec["report"]
                 for m in MACHINES:
-                    assert set(report["machines"][m]["worst_settling_ms"]) == {
-                        "ESC", "common", "common-frf", "FBA"}  # fmt: skip
+                    times = report["machines"][m]["worst_settling_ms"]
+                    assert set(times) == {"ESC", "common", "common-frf", "FBA"}
+                    assert times["FBA"] is None  # no baseline asked for
+                    job = http.get(f"/jobs/{fleet_id}-{m}").json()
+                    esc = job["result"]["controllers"]["ESC"]
+                    assert times["ESC"] == (None if esc["censored"] else esc["worst_settling_ms"])
+                check_common_times(report["machines"], runs / fleet_id / "common.mcap")
                 # A's jobs were resumed from their logs: the experiments A logged were replayed
                 for j in on_a:
                     job = http.get(f"/jobs/{j['id']}").json()

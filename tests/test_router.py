@@ -10,8 +10,6 @@ import subprocess
 import sys
 import time
 
-import pytest
-
 from hal.client import HalClient
 from hal.lease import LeaseRequest
 from services.embedded import PACKAGE_ROOT, spawn_node
@@ -78,25 +76,31 @@ def test_settle_router_command_stops_cleanly_and_rejects_bad_endpoint() -> None:
             p.wait()
 
 
-@pytest.mark.parametrize("permission", ["allow", "deny"])
-def test_router_config_file_access_control(tmp_path, permission: str) -> None:
+def test_router_config_file_access_control(tmp_path) -> None:
     """``--config``: zenoh's own access control on the router. With ``deny`` by default and no
     rule a client connected to it sees no node, although the node is up and connected too; the
-    same file with ``allow`` (the control) lets it through."""
-    conf = tmp_path / "router.json5"
-    conf.write_text(
-        f'{{access_control: {{enabled: true, default_permission: "{permission}", rules: [], '
-        "subjects: [], policies: []}}"
-    )
-    router = EmbeddedRouter(config_file=str(conf)).start()
-    proc, pipe = _node(router.endpoint, "wb-002")
+    same file with ``allow`` (the control, started at the same time) lets it through, so the
+    denied client has had as long as the allowed one needed, and 2 s more."""
+    routers, nodes = {}, {}
     try:
-        with HalClient([router.endpoint], mode="client") as hal:
-            assert hal.wait_for_axis("wb-002", "x", 30 if permission == "allow" else 8) == (
-                permission == "allow"
+        for permission in ("allow", "deny"):
+            conf = tmp_path / f"{permission}.json5"
+            conf.write_text(
+                f'{{access_control: {{enabled: true, default_permission: "{permission}", '
+                "rules: [], subjects: [], policies: []}}"
             )
+            routers[permission] = EmbeddedRouter(config_file=str(conf)).start()
+            nodes[permission] = _node(routers[permission].endpoint, "wb-002")
+        with (
+            HalClient([routers["allow"].endpoint], mode="client") as allowed,
+            HalClient([routers["deny"].endpoint], mode="client") as denied,
+        ):
+            assert allowed.wait_for_axis("wb-002", "x", 30)
+            assert not denied.wait_for_axis("wb-002", "x", 2.0)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
-        os.close(pipe)
-        assert router.stop() == 0
+        for proc, pipe in nodes.values():
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(10)
+            os.close(pipe)
+        for router in routers.values():
+            assert router.stop() == 0

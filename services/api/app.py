@@ -50,7 +50,8 @@ def open_fleet_manager(settings: ApiSettings, hal: HalClient, jobs):
 
     endpoint = settings.connect[0] if settings.connect else "tcp/127.0.0.1:7447"
     return FleetManager(jobs, live_machines=lambda: [m for m, _ in hal.axes()],
-                        endpoint=endpoint, capacity=settings.max_live_jobs)  # fmt: skip
+                        endpoint=endpoint, capacity=settings.max_live_jobs,
+                        stale_s=settings.stale_s)  # fmt: skip
 
 
 @asynccontextmanager

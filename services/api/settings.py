@@ -44,3 +44,6 @@ class ApiSettings:
     store: str | None = None
     zenoh_mode: str = "peer"
     instance: str | None = None
+    # an instance silent in the store for longer than this (s) is taken for dead: its jobs
+    # are resumed by another (it beats every second)
+    stale_s: float = 6.0

@@ -57,6 +57,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--runs-dir)",
     )  # fmt: skip
     p.add_argument("--instance", default=None, help="this instance's id in a shared store")
+    p.add_argument(
+        "--stale-s", type=float, default=6.0, metavar="S",
+        help="an instance silent in the shared store this long (s) is taken for dead and its "
+        "jobs resumed here (default 6; it beats every second, so at least 2)",
+    )  # fmt: skip
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info"])
     add_tls_arguments(p)
     p.set_defaults(func=_run)
@@ -71,6 +76,10 @@ def _run(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:
         raise UserError(f"--port: expected 1..65535, got {args.port}")
+    if not args.stale_s >= 2.0:  # also refuses nan
+        raise UserError(
+            f"--stale-s: expected at least 2 s (heartbeats come every 1 s), got {args.stale_s:g}"
+        )
     if args.router and args.endpoint:
         raise UserError("--router: give routers or --endpoint peers, not both")
     try:
@@ -117,7 +126,7 @@ def _run(args: argparse.Namespace) -> int:
             connect=tuple(endpoints), runs_dir=args.runs_dir,
             allowed_hosts=tuple(args.allowed_host), max_live_jobs=args.max_live_jobs, tls=tls,
             store=args.store, zenoh_mode="client" if args.router else "peer",
-            instance=args.instance,
+            instance=args.instance, stale_s=args.stale_s,
         )  # fmt: skip
         if args.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
             print(

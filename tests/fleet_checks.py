@@ -1,0 +1,33 @@
+"""Checks shared by the fleet tests: the fleet report's common-design figures are the settling
+times of the validation experiments logged in ``common.mcap``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from optimizer import metrics
+from services.mcap_log import read_log
+
+
+def check_common_times(machines: dict[str, Any], common_log: Path) -> int:
+    """Each machine's ``common`` / ``common-frf`` worst settling time (ms; None = not settled)
+    equals the one of its logged validation trace at the job's default ``e_b`` (1 um);
+    returns how many validations were checked (two per machine)."""
+    checked = 0
+    for x in read_log(common_log).experiments:
+        eid = x.request.experiment_id
+        for design, tag in (("common", "-val-esc-"), ("common-frf", "-val-frf-")):
+            if tag in eid:
+                m = eid.rsplit(tag, 1)[1]
+                r = x.result
+                ts = metrics.worst_settling_time(r.e, r.fs_hz, r.segments, 1e-6)
+                unsettled = metrics.unsettled_moves(r.e, r.segments, 1e-6).size
+                want = None if unsettled else round(1e3 * ts, 3)
+                got = machines[m]["worst_settling_ms"][design]
+                assert got == want or np.isclose(got, want), (m, design, got, want)
+                checked += 1
+    assert checked == 2 * len(machines)
+    return checked
