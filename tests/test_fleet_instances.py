@@ -1,17 +1,18 @@
 """Fleets end to end with real processes: a router, simulated nodes connected only to it, two
 ``settle serve`` instances sharing a real PostgreSQL store. The first instance is killed with
-SIGKILL while it runs the fleet's jobs; the second picks them up from the store and the logs,
-finishes the fleet (its common design and report), and no experiment is repeated or lost: every
-execution the nodes counted is in exactly one log, and every logged experiment ran once. The
-nodes run at a quarter of real time (pace 0.25) and an instance silent for 2.5 s is taken for
-dead, to keep the test short (the bench ``fleet-instances`` runs the same at pace 1, 6 s)."""
+SIGKILL while it runs the fleet's jobs; the second picks them up from the store and the logs and,
+through a restart of the database, finishes the fleet (its common design and report); no
+experiment is repeated or lost: every execution the nodes counted is in exactly one log, and
+every logged experiment ran once. The nodes run at a quarter of real time (pace 0.25) and an
+instance silent for 2.5 s is taken for dead, to keep the test short (the bench
+``fleet-instances`` runs the same at pace 1, 6 s)."""
 
 from __future__ import annotations
 
 import httpx
 
 from hal.client import HalClient
-from services.bench.postgres_server import postgres_server
+from services.bench.postgres_server import postgres_process
 from services.fleet.embedded import EmbeddedFleet
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
@@ -38,7 +39,8 @@ def _serve(runs, router: str, store: str, name: str) -> ServeProcess:
 
 
 def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
-    with postgres_server() as store, EmbeddedFleet(MACHINES, pace=0.25) as fleet:
+    with postgres_process() as pg, EmbeddedFleet(MACHINES, pace=0.25) as fleet:
+        store = pg.url
         runs = tmp_path / "runs"
         a = _serve(runs, fleet.router.endpoint, store, "A")
         b = None
@@ -70,6 +72,16 @@ def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
                     rec = http.get(f"/fleets/{fleet_id}").json()
                     return rec if rec["state"] in ("done", "failed") else None
 
+                def b_runs_all() -> bool:
+                    jobs = http.get(f"/fleets/{fleet_id}").json()["jobs"]
+                    return all(
+                        j["owner"] == "B" and j["state"] in ("running", "done") for j in jobs
+                    )
+
+                # B has taken A's jobs over; now the database restarts under it (its sessions
+                # terminated, down 1 s): B's store reconnects and the fleet goes on
+                until(b_runs_all, 60, "instance B to take A's jobs over", poll_s=0.2)
+                pg.restart(down_s=1.0)
                 rec = until(finished, 240, "the fleet to finish on instance B", poll_s=0.5)
                 assert rec["state"] == "done", rec["error"]
                 assert {j["id"]: j["owner"] for j in rec["jobs"]} == {

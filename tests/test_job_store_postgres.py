@@ -10,15 +10,20 @@ from collections.abc import Iterator
 
 import pytest
 
-from services.bench.postgres_server import postgres_server
+from services.bench.postgres_server import PostgresServer, postgres_process
 from services.jobs.postgres_store import PostgresJobStore
 from services.jobs.store import JobStore, SqlJobStore, open_store
 
 
 @pytest.fixture(scope="module")
-def pg_url() -> Iterator[str]:
-    with postgres_server() as url:
-        yield url
+def pg() -> Iterator[PostgresServer]:
+    with postgres_process() as server:
+        yield server
+
+
+@pytest.fixture
+def pg_url(pg: PostgresServer) -> str:
+    return pg.url
 
 
 def _drop(url: str) -> None:
@@ -124,3 +129,30 @@ def test_unreachable_postgres_is_one_line() -> None:
 
     with pytest.raises(ValueError, match=r"^store: cannot connect to postgresql://"):
         open_store(f"postgresql://postgres@127.0.0.1:{free_port()}/postgres")
+
+
+def test_postgres_store_waits_out_a_database_restart(pg) -> None:
+    """The server restarts (sessions terminated) while the store is open: a statement issued
+    while it is down completes once it is back, on a new connection; one that finds it down for
+    longer than ``reconnect_s`` raises (the caller's next call tries again)."""
+    import psycopg
+
+    _drop(pg.url)
+    a = PostgresJobStore(pg.url)
+    brief = PostgresJobStore(pg.url, reconnect_s=0.5)
+    a.add("j1", {}, "x", owner="A")
+    pg.stop()
+    done: list[str] = []
+    t = threading.Thread(target=lambda: (a.update("j1", state="running"), done.append("ok")))
+    t.start()
+    with pytest.raises(psycopg.OperationalError):
+        brief.get("j1")
+    time.sleep(1.0)
+    assert t.is_alive() and not done  # still waiting for the database
+    pg.start()
+    t.join(30)
+    assert done == ["ok"] and a.reconnects == 1
+    assert a.get("j1").state == "running"
+    assert brief.get("j1").state == "running"  # and the other one is back too
+    a.close()
+    brief.close()

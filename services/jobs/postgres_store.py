@@ -5,16 +5,26 @@ Same interface and statements as the SQLite store (:class:`services.jobs.store.S
 is picked up when its owner's heartbeat is stale. ``claim_pending`` locks the ``fleets`` table
 (``LOCK TABLE ... IN SHARE ROW EXCLUSIVE MODE``) in its transaction, so a fleet's concurrency
 bound holds across instances.
+
+The database restarting (or the link dropping) is waited out: a statement that finds its
+connection gone reconnects and is sent again, for up to ``reconnect_s`` (then the error goes to
+the caller, whose next call tries again). Sent again only when the connection was lost before
+its answer, which after a server restart means the server never ran it (its transaction died
+with the old server process); a link cut mid-commit could in principle have run it once.
 """
 
 from __future__ import annotations
 
 import threading
-from typing import Any
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from services.jobs.store import SqlJobStore
 
 __all__ = ["PostgresJobStore"]
+
+_T = TypeVar("_T")
 
 _SCHEMA = (
     """CREATE TABLE IF NOT EXISTS jobs (
@@ -45,10 +55,12 @@ class PostgresJobStore(SqlJobStore):
 
     shared = True
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, reconnect_s: float = 30.0) -> None:
         import psycopg
 
         self.path = url
+        self.reconnect_s = float(reconnect_s)
+        self.reconnects = 0  # connections opened again after a loss (for tests and logs)
         self._lock = threading.Lock()
         try:
             self._db = psycopg.connect(url, autocommit=True)
@@ -60,22 +72,57 @@ class PostgresJobStore(SqlJobStore):
                 self._db.execute(stmt)
         self.interrupted_at_open: list[str] = []
 
-    def _execute(self, sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
+    def _retrying(self, work: Callable[[], _T]) -> _T:
+        """``work()`` under the lock; on a lost connection reconnect and run it again, every
+        0.2 s for up to ``reconnect_s`` (module docstring)."""
+        import psycopg
+
+        deadline = time.monotonic() + self.reconnect_s
         with self._lock:
+            while True:
+                try:
+                    return work()
+                except psycopg.OperationalError:
+                    if not self._db.broken and not self._db.closed:
+                        raise  # an error of the statement itself, not of the link
+                    if time.monotonic() >= deadline:
+                        raise
+                self._reconnect(deadline)
+
+    def _reconnect(self, deadline: float) -> None:
+        import psycopg
+
+        while True:
+            try:
+                self._db = psycopg.connect(self.path, autocommit=True, connect_timeout=2)
+                self.reconnects += 1
+                return
+            except psycopg.OperationalError:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(0.2)
+
+    def _execute(self, sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
+        def work() -> tuple[list[tuple], int]:
             cur = self._db.execute(_pg(sql), args)
             rows = cur.fetchall() if cur.description is not None else []
             return rows, cur.rowcount
 
+        return self._retrying(work)
+
     def _transaction(self, statements: Any) -> Any:
-        with self._lock, self._db.transaction():
-            self._db.execute("LOCK TABLE fleets IN SHARE ROW EXCLUSIVE MODE")
+        def work() -> Any:
+            with self._db.transaction():
+                self._db.execute("LOCK TABLE fleets IN SHARE ROW EXCLUSIVE MODE")
 
-            def execute(sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
-                cur = self._db.execute(_pg(sql), args)
-                rows = cur.fetchall() if cur.description is not None else []
-                return rows, cur.rowcount
+                def execute(sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
+                    cur = self._db.execute(_pg(sql), args)
+                    rows = cur.fetchall() if cur.description is not None else []
+                    return rows, cur.rowcount
 
-            return statements(execute)
+                return statements(execute)
+
+        return self._retrying(work)
 
     def close(self) -> None:
         with self._lock:
