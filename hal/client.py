@@ -88,7 +88,8 @@ class HalClient:
     ``connect`` lists the nodes' (or a router's) endpoints, e.g. ``["tcp/127.0.0.1:7447"]``;
     ``tls`` the certificate files for ``tls/`` endpoints (:class:`hal.zenoh_config.TlsFiles`).
     ``mode="client"`` for a session that connects to routers only (``settle router``): a router
-    brokers between its clients and the nodes connected to it.
+    brokers between its clients and the nodes connected to it; it waits ``router_wait_s`` (s,
+    None: for ever) at start-up for a router to answer, then raises ``zenoh.ZError``.
     """
 
     def __init__(
@@ -99,11 +100,13 @@ class HalClient:
         shm: bool = False,
         tls: TlsFiles | None = None,
         mode: str = "peer",
+        router_wait_s: float | None = 0.0,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         # named in every "not found" / "went away" message: which node the caller meant
         self.where = ", ".join(endpoints) or "(no endpoint: listening only)"
-        self.session = zenoh.open(session_config(listen, endpoints, lease_ms, shm, tls, mode))
+        conf = session_config(listen, endpoints, lease_ms, shm, tls, mode, router_wait_s)
+        self.session = zenoh.open(conf)
         self._alive: set[AxisId] = set()
         self._cond = threading.Condition()
         self._pending: dict[AxisId, set[queue.SimpleQueue]] = {}

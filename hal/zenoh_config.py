@@ -115,12 +115,15 @@ def session_config(
     shm: bool = False,
     tls: TlsFiles | None = None,
     mode: str = "peer",
+    router_wait_s: float | None = 0.0,
 ) -> zenoh.Config:
     """A peer-mode config on exactly these endpoints (``tcp/127.0.0.1:7447`` style), with
     ``tls`` for ``tls/`` endpoints.
 
     ``mode="client"``: a session that only connects to routers (``settle router``, zenohd),
     which broker between their clients and the peers connected to them; it cannot listen.
+    Opening it waits up to ``router_wait_s`` (s; None: as long as it takes) for one of them to
+    answer, retrying as below, then fails (zenoh.ZError); 0 is one try.
 
     Raises ``ValueError`` naming ``listen``/``connect`` for an endpoint zenoh cannot parse (or
     a ``tls/`` one without the files it needs), so callers report one line instead of zenoh's
@@ -132,6 +135,8 @@ def session_config(
         raise ValueError(f"mode: expected 'peer' or 'client', got {mode!r}")
     if mode == "client" and listen:
         raise ValueError("listen: a client session connects to routers only, it cannot listen")
+    if router_wait_s is not None and not router_wait_s >= 0:
+        raise ValueError(f"router_wait_s: expected >= 0 s or None, got {router_wait_s}")
     if lease_ms < 100:
         raise ValueError(f"lease_ms: {lease_ms} is too short (>= 100 ms)")
     conf = zenoh.Config()
@@ -147,5 +152,8 @@ def session_config(
         "connect/retry",
         json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}),
     )
+    if mode == "client":
+        wait_ms = -1 if router_wait_s is None else int(round(1000 * router_wait_s))
+        conf.insert_json5("connect/timeout_ms", json.dumps({"client": wait_ms}))
     (tls or TlsFiles()).insert(conf, listen, connect)
     return conf

@@ -19,28 +19,48 @@ import tempfile
 import time
 from types import TracebackType
 
+from hal.zenoh_config import TlsFiles
 from services.embedded import EmbeddedAxisError, free_port, spawn_node
 
-__all__ = ["EmbeddedRouter", "router_command"]
+__all__ = ["EmbeddedRouter", "router_command", "tls_arguments"]
 
 
-def router_command(port: int, config_file: str | None = None) -> list[str]:
-    """``python -m hal.router --listen tcp/127.0.0.1:<port> [--config FILE]``."""
+def tls_arguments(tls: TlsFiles | None) -> list[str]:
+    """The ``--tls-*`` options that give a Settle process ``tls`` (none for None)."""
+    if tls is None:
+        return []
+    out: list[str] = []
+    for opt, path in (("--tls-ca", tls.ca), ("--tls-cert", tls.cert), ("--tls-key", tls.key)):
+        if path is not None:
+            out += [opt, str(path)]
+    return out + (["--tls-mtls"] if tls.mtls else [])
+
+
+def router_command(
+    port: int, config_file: str | None = None, tls: TlsFiles | None = None
+) -> list[str]:
+    """``python -m hal.router --listen tcp/127.0.0.1:<port> [--config FILE]``; with ``tls``
+    it listens on ``tls/127.0.0.1:<port>`` with those files."""
     extra = [] if config_file is None else ["--config", config_file]
-    return [sys.executable, "-m", "hal.router", "--listen", f"tcp/127.0.0.1:{port}", *extra]
+    scheme = "tcp" if tls is None else "tls"
+    return [sys.executable, "-m", "hal.router", "--listen", f"{scheme}/127.0.0.1:{port}", *extra,
+            *tls_arguments(tls)]  # fmt: skip
 
 
 class EmbeddedRouter:
     """Start a router on ``port`` (default: a free one) and wait until it accepts TCP
-    connections (``start_timeout_s``, s). :meth:`restart` starts it again on the same port."""
+    connections (``start_timeout_s``, s). :meth:`restart` starts it again on the same port.
+    ``tls``: listen on ``tls/127.0.0.1:<port>`` presenting ``tls.cert`` (``endpoint`` says
+    ``tls/``; its clients need the CA)."""
 
     def __init__(
         self, port: int | None = None, start_timeout_s: float = 20.0,
-        config_file: str | None = None,
+        config_file: str | None = None, tls: TlsFiles | None = None,
     ) -> None:  # fmt: skip
         self.config_file = config_file
+        self.tls = tls
         self.port = free_port() if port is None else int(port)
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"{'tcp' if tls is None else 'tls'}/127.0.0.1:{self.port}"
         self.start_timeout_s = float(start_timeout_s)
         self.proc: subprocess.Popen | None = None
         self._pipe: int | None = None
@@ -48,7 +68,7 @@ class EmbeddedRouter:
 
     def start(self) -> EmbeddedRouter:
         self._stderr = tempfile.TemporaryFile()
-        cmd = router_command(self.port, self.config_file)
+        cmd = router_command(self.port, self.config_file, self.tls)
         self.proc, self._pipe = spawn_node(cmd, stderr=self._stderr)
         deadline = time.monotonic() + self.start_timeout_s
         while not _accepts(self.port):

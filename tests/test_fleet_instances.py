@@ -30,21 +30,28 @@ FLEET = {
 }  # fmt: skip
 
 
-def _serve(runs, router: str, store: str, name: str) -> ServeProcess:
+def _serve(runs, router: str, store: str, name: str, ready: bool = True) -> ServeProcess:
     args = ["--router", router, "--store", store, "--instance", name, "--max-live-jobs", "4",
             "--stale-s", "2.5"]  # fmt: skip
     srv = ServeProcess(runs, axis_args=args)
-    srv.wait_ready(120)
+    if ready:
+        srv.wait_ready(120)
     return srv
 
 
 def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
-    with postgres_process() as pg, EmbeddedFleet(MACHINES, pace=0.25) as fleet:
+    fleet = EmbeddedFleet(MACHINES, pace=0.25)
+    with postgres_process() as pg:
         store = pg.url
         runs = tmp_path / "runs"
-        a = _serve(runs, fleet.router.endpoint, store, "A")
+        # A starts before the router is up: it waits for it (settle serve --router-wait)
+        a = _serve(runs, fleet.router.endpoint, store, "A", ready=False)
         b = None
         try:
+            until(lambda: "waiting for a router" in a.output(), 60, "A to wait for its router")
+            assert a.proc.poll() is None
+            fleet.start()
+            a.wait_ready(120)
             with httpx.Client(base_url=a.url, timeout=30) as http:
                 # bad input: 422 naming the field
                 bad = http.post("/fleets", json={**FLEET, "job": {"task": {"e_b_m": -1}}})
@@ -121,3 +128,4 @@ def test_a_killed_instance_s_jobs_resume_on_the_other(tmp_path) -> None:
                 a.kill9()
             if b is not None:
                 assert b.stop() == 0, b.output()
+            fleet.stop()

@@ -58,7 +58,8 @@ def open_fleet_manager(settings: ApiSettings, hal: HalClient, jobs):
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: ApiSettings = app.state.settings
     hal = HalClient(list(settings.connect), list(settings.listen), settings.lease_ms,
-                    tls=settings.tls, mode=settings.zenoh_mode)  # fmt: skip
+                    tls=settings.tls, mode=settings.zenoh_mode,
+                    router_wait_s=settings.router_wait_s)  # fmt: skip
     try:
         jobs = open_job_manager(settings, hal)
         fleets = open_fleet_manager(settings, hal, jobs)

@@ -47,3 +47,5 @@ class ApiSettings:
     # an instance silent in the store for longer than this (s) is taken for dead: its jobs
     # are resumed by another (it beats every second)
     stale_s: float = 6.0
+    # a client session's wait for its router at start-up (s; None: as long as it takes)
+    router_wait_s: float | None = None

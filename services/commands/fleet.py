@@ -65,12 +65,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--capacity", type=int, default=16, help="jobs this instance runs at once")
     p.add_argument(
+        "--router-wait", type=float, default=0.0, metavar="S",
+        help="wait this long (s) for the file's routers to answer (default 0: fail at once)",
+    )  # fmt: skip
+    p.add_argument(
         "--store",
         default=None,
         help="job store: a SQLite path (default <runs>/jobs.sqlite) or postgresql://",
     )
     p.add_argument("--runs-dir", default="runs", help="where logs (and the SQLite store) live")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    from hal.zenoh_config import add_tls_arguments
+
+    add_tls_arguments(p)
     p.add_argument("--resume", metavar="FLEET_ID", default=None,
                    help="continue an interrupted fleet of this store (with --embedded: on new "
                         "simulated nodes for its machines)")  # fmt: skip
@@ -172,6 +179,14 @@ def _main(args: argparse.Namespace) -> int:
 
     if args.resume is not None and args.spec:
         raise UserError("--resume: give the fleet id alone (or with --embedded), not a file")
+    from hal.zenoh_config import tls_from_args
+
+    if not args.router_wait >= 0:
+        raise UserError(f"--router-wait: expected >= 0 s, got {args.router_wait:g}")
+    try:
+        args.tls = tls_from_args(args)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     if args.resume is None and bool(args.spec) == bool(args.embedded):
         raise UserError("give a fleet file or --embedded MACHINE... (one of them)")
     t0 = time.perf_counter()
@@ -179,7 +194,7 @@ def _main(args: argparse.Namespace) -> int:
     with stop_signals():
         try:
             if args.embedded:
-                emb = EmbeddedFleet(list(args.embedded), pace=args.pace)
+                emb = EmbeddedFleet(list(args.embedded), pace=args.pace, tls=args.tls)
                 spec = _spec(args, "tcp/127.0.0.1:1")  # checked before anything starts
                 print(f"settle fleet: starting a router and {len(args.embedded)} simulated "
                       "nodes", file=sys.stderr, flush=True)  # fmt: skip
@@ -232,8 +247,12 @@ def _run(args: argparse.Namespace, spec: Any) -> dict[str, Any]:
     except ValueError as exc:
         raise UserError(f"--store: {exc}") from None
     try:
-        hal = HalClient(spec.routers, mode="client")
-    except Exception as exc:  # zenoh.ZError: a client session needs a router at open
+        hal = HalClient(spec.routers, mode="client", router_wait_s=args.router_wait,
+                        tls=args.tls)  # fmt: skip
+    except ValueError as exc:  # a tls/ router without the files it needs
+        store.close()
+        raise UserError(str(exc)) from None
+    except Exception as exc:  # zenoh.ZError: no router answered within --router-wait
         store.close()
         where = ", ".join(spec.routers)
         raise UserError(

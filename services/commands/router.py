@@ -4,7 +4,9 @@ For hosts without the ``zenohd`` binary (:mod:`hal.router`): HAL nodes (``settle
 --connect tcp/<router>:7447``) and services (``settle serve --endpoint tcp/<router>:7447``)
 connect to it and reach each other through it. Runs until SIGINT / SIGTERM; exit 0 on a clean
 stop, 1 when the endpoint cannot be opened (port in use), 2 for a bad endpoint. On a LAN address
-put zenoh's own protection in front (README, "Deployment": TLS, authentication, ACL).
+put zenoh's own protection in front (README, "Deployment": TLS, authentication, ACL):
+``--listen tls/0.0.0.0:7447 --tls-cert router.pem --tls-key router.key`` (``--tls-ca ca.pem
+--tls-mtls``: only holders of a certificate from that CA get in).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hal.zenoh_config import check_endpoint
+from hal.zenoh_config import check_endpoint, tls_from_args
 from services.cli import UserError
 
 
@@ -43,4 +45,8 @@ def _run(args: argparse.Namespace) -> int:
                 raise UserError(str(exc)) from None
     if args.config is not None and not Path(args.config).is_file():
         raise UserError(f"--config: {args.config}: no such file")
-    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd, args.config)
+    try:
+        tls = tls_from_args(args)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd, args.config, tls)

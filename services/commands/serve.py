@@ -56,6 +56,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="job store: postgresql://... shared by several instances (default: SQLite in "
         "--runs-dir)",
     )  # fmt: skip
+    p.add_argument(
+        "--router-wait", type=float, default=None, metavar="S",
+        help="with --router: wait this long (s) at start-up for a router to answer (default: "
+        "as long as it takes; 0: fail at once)",
+    )  # fmt: skip
     p.add_argument("--instance", default=None, help="this instance's id in a shared store")
     p.add_argument(
         "--stale-s", type=float, default=6.0, metavar="S",
@@ -80,6 +85,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError(
             f"--stale-s: expected at least 2 s (heartbeats come every 1 s), got {args.stale_s:g}"
         )
+    if args.router_wait is not None and not args.router_wait >= 0:
+        raise UserError(f"--router-wait: expected >= 0 s, got {args.router_wait:g}")
     if args.router and args.endpoint:
         raise UserError("--router: give routers or --endpoint peers, not both")
     try:
@@ -98,10 +105,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.router:
         from hal.client import HalClient
 
-        try:  # a client session needs a router at open: say so in one line, not in uvicorn's
-            HalClient(args.router, mode="client").close()
+        where = ", ".join(args.router)
+        wait = "" if args.router_wait is None else f" (up to {args.router_wait:g} s)"
+        print(f"settle serve: waiting for a router at {where}{wait}", file=sys.stderr, flush=True)
+        try:  # a client session opens once a router answers: a timeout is one line here
+            HalClient(args.router, mode="client", router_wait_s=args.router_wait,
+                      tls=tls).close()  # fmt: skip
         except Exception:
-            raise UserError(f"--router: no router answers at {', '.join(args.router)}") from None
+            raise UserError(f"--router: no router answers at {where}{wait}") from None
     if args.store is not None:
         from services.jobs.store import open_store
 
@@ -126,7 +137,7 @@ def _run(args: argparse.Namespace) -> int:
             connect=tuple(endpoints), runs_dir=args.runs_dir,
             allowed_hosts=tuple(args.allowed_host), max_live_jobs=args.max_live_jobs, tls=tls,
             store=args.store, zenoh_mode="client" if args.router else "peer",
-            instance=args.instance, stale_s=args.stale_s,
+            instance=args.instance, stale_s=args.stale_s, router_wait_s=args.router_wait,
         )  # fmt: skip
         if args.host not in ("127.0.0.1", "localhost", "::1") and settings.token is None:
             print(

@@ -17,32 +17,37 @@ import time
 from types import TracebackType
 
 from hal.client import HalClient
+from hal.zenoh_config import TlsFiles
 from services.embedded import EmbeddedAxisError, spawn_node
-from services.embedded_router import EmbeddedRouter
+from services.embedded_router import EmbeddedRouter, tls_arguments
 
 __all__ = ["EmbeddedFleet"]
 
 
 class EmbeddedFleet:
     """``machines`` on simulated nodes at ``pace`` (1.0 real time, 0 flat out) behind one
-    router; :meth:`start` waits (``start_timeout_s``, s) until every axis is seen through it."""
+    router; :meth:`start` waits (``start_timeout_s``, s) until every axis is seen through it.
+    ``tls``: the router listens on ``tls/`` presenting ``tls.cert``, and the nodes (and the
+    start-up check) connect with the same files (one certificate for all: a test fleet)."""
 
     def __init__(
         self, machines: list[str], axis: str = "x", pace: float = 0.0,
-        start_timeout_s: float = 120.0, backend: str = "sim",
+        start_timeout_s: float = 120.0, backend: str = "sim", tls: TlsFiles | None = None,
     ) -> None:  # fmt: skip
         self.machines = list(machines)
         self.axis = axis
         self.pace = float(pace)
         self.start_timeout_s = float(start_timeout_s)
         self.backend = backend
-        self.router = EmbeddedRouter()
+        self.tls = tls
+        self.router = EmbeddedRouter(tls=tls)
         self.nodes: dict[str, tuple[subprocess.Popen, int, object]] = {}
 
     def node_command(self, machine: str) -> list[str]:
         return [
             sys.executable, "-m", "hal.node", self.backend, "--machine", machine, "--axis",
             self.axis, "--connect", self.router.endpoint, "--pace", str(self.pace),
+            *tls_arguments(self.tls),
         ]  # fmt: skip
 
     def start(self) -> EmbeddedFleet:
@@ -50,7 +55,7 @@ class EmbeddedFleet:
             self.router.start()
             for m in self.machines:
                 self.start_node(m)
-            with HalClient([self.router.endpoint], mode="client") as hal:
+            with HalClient([self.router.endpoint], mode="client", tls=self.tls) as hal:
                 deadline = time.monotonic() + self.start_timeout_s
                 for m in self.machines:
                     left = max(deadline - time.monotonic(), 0.1)
