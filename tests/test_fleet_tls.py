@@ -1,8 +1,9 @@
 """A fleet over TLS through the router: ``settle router`` listening on ``tls/`` with mutual TLS
 (only certificates of the fleet's CA get in), a simulated node connecting to it with its own
-certificate, and the fleet's client side (``settle hal ping --router``, ``settle fleet``)
-passing the ``--tls-*`` files on. Certificates from ``docker/make-certs.sh``; the router and the
-node are real processes, the commands run in this process (real Zenoh sessions)."""
+certificate, and the fleet's client side (``settle serve --router``, as docker/compose.tls.yaml
+runs it, ``settle hal ping --router``, ``settle fleet``) passing the ``--tls-*`` files on.
+Certificates from ``docker/make-certs.sh``; the router, the node and the service are real
+processes, the other commands run in this process (real Zenoh sessions)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from hal.zenoh_config import TlsFiles
 from services.cli import main as cli_main
 from services.embedded import PACKAGE_ROOT
 from services.fleet.embedded import EmbeddedFleet
+from tests.api_server import ServeProcess
 
 MAKE_CERTS = PACKAGE_ROOT / "docker" / "make-certs.sh"
 
@@ -36,6 +38,12 @@ def test_tls_fleet_router_node_and_clients(tmp_path, capsys) -> None:
         with HalClient([router], mode="client", tls=client) as hal:
             assert hal.wait_for_axis("wb-001", "x", 20)
             assert hal.info("wb-001", "x").machine_id == "wb-001"
+        # the service as compose.tls.yaml runs it: its router check and its session use the files
+        srv = ServeProcess(tmp_path / "srv", axis_args=["--router", router, *_tls(pki, "client")])
+        try:
+            srv.wait_ready(60)  # /health sees wb-001 through the TLS router
+        finally:
+            assert srv.stop() == 0, srv.output()
         ping = ["hal", "ping", "--machine", "wb-001", "--router", router, "--timeout", "20"]
         assert cli_main([*ping, *_tls(pki, "client")]) == 0
         capsys.readouterr()
