@@ -45,7 +45,7 @@ def test_client_reaches_node_only_through_the_router() -> None:
         assert router.stop() == 0  # SIGTERM: a clean exit
 
 
-def test_settle_router_command_stops_cleanly_and_rejects_bad_endpoint() -> None:
+def test_settle_router_command_stops_cleanly_and_rejects_bad_endpoint(capsys) -> None:
     env = dict(os.environ, PYTHONPATH=str(PACKAGE_ROOT))
     bad = subprocess.run(
         [sys.executable, "-m", "services.cli", "router", "--listen", "nonsense"],
@@ -55,6 +55,12 @@ def test_settle_router_command_stops_cleanly_and_rejects_bad_endpoint() -> None:
     assert bad.stderr.strip().splitlines() == [
         "settle router: --listen: expected an endpoint like tcp/127.0.0.1:7447, got 'nonsense'"
     ]
+    from services.cli import main as cli_main
+
+    assert cli_main(["router", "--listen", "tls/127.0.0.1:7447"]) == 2  # in this process
+    assert capsys.readouterr().err.strip() == (
+        "settle router: --listen: a tls/ endpoint needs --tls-cert and --tls-key"
+    )
     from services.embedded import free_port
 
     port = free_port()

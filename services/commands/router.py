@@ -49,4 +49,6 @@ def _run(args: argparse.Namespace) -> int:
         tls = tls_from_args(args)
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    if any(ep.startswith("tls/") for ep in args.listen) and (tls is None or tls.cert is None):
+        raise UserError("--listen: a tls/ endpoint needs --tls-cert and --tls-key")
     return serve_router(args.listen, args.connect, args.lease_ms, args.parent_fd, args.config, tls)
