@@ -50,14 +50,16 @@ def open_fleet_manager(settings: ApiSettings, hal: HalClient, jobs):
 
     endpoint = settings.connect[0] if settings.connect else "tcp/127.0.0.1:7447"
     return FleetManager(jobs, live_machines=lambda: [m for m, _ in hal.axes()],
-                        endpoint=endpoint, capacity=settings.max_live_jobs)  # fmt: skip
+                        endpoint=endpoint, capacity=settings.max_live_jobs,
+                        stale_s=settings.stale_s)  # fmt: skip
 
 
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: ApiSettings = app.state.settings
     hal = HalClient(list(settings.connect), list(settings.listen), settings.lease_ms,
-                    tls=settings.tls, mode=settings.zenoh_mode)  # fmt: skip
+                    tls=settings.tls, mode=settings.zenoh_mode,
+                    router_wait_s=settings.router_wait_s)  # fmt: skip
     try:
         jobs = open_job_manager(settings, hal)
         fleets = open_fleet_manager(settings, hal, jobs)
