@@ -1,10 +1,13 @@
 """The dashboard in a real browser: headless Chromium (Debian package) driven by Playwright,
 against a real ``settle serve --embedded-axis wb-ref`` on a free port.
 
-Two jobs, both started from the page: one is paused, resumed and cancelled with the page's
-buttons; the other is the demo job itself (the demo budget, flat out), during which every
-main-thread task longer than 50 ms is recorded with a PerformanceObserver. A missing Chromium
-fails these tests (``tests/browser.py``); ``.ci/run`` installs it.
+Two jobs, both started from the page: one (the spec the page offers, the PID demo's) is paused,
+resumed and cancelled with the page's buttons; the other is the demo job of 800 experiments that
+issue 14's speed goal names, flat out: ``settle demo --controller higs`` (the PID demo stops on
+its own after ~250 since issue 18; a family without a ``demo_budget`` gets 800 and spends them
+all), during which every main-thread task longer than 50 ms is recorded with a
+PerformanceObserver. A missing Chromium fails these tests (``tests/browser.py``); ``.ci/run``
+installs it.
 
 The goal "no main-thread task over 200 ms" is checked on the main thread's CPU time per task,
 from Chromium's own trace (``RunTask`` events, thread time): on an engineer's desk the browser
@@ -20,13 +23,17 @@ import time
 
 import pytest
 
-from services.commands.demo import DEFAULT_BUDGET, demo_spec
+from services.commands.demo import DEFAULT_BUDGET, OTHER_BUDGET, demo_spec
 from tests.api_server import http_client, serving
 from tests.browser import chromium_page
 
-# Issue 14's goals for the flat-out demo job.
+# Issue 14's goals for the flat-out demo job of 800 experiments.
 MAX_TASK_MS = 200.0
 MAX_RESULT_DELAY_S = 2.0
+FLAT_OUT_FAMILY = "higs"
+# Playwright's default polling runs a check on every animation frame, which makes the page
+# render a frame each time: polling the long waits less often keeps that load off the page.
+POLL_MS = 250
 
 # Every task over 50 ms (the long-task threshold) from the first paint on.
 LONG_TASKS = """
@@ -60,19 +67,35 @@ def page(server):
         assert not errors, errors
 
 
-def _main_thread_tasks(trace: bytes) -> list[tuple[float, float]]:
-    """``(wall ms, CPU ms)`` of every task on the renderer's main thread in a Chromium trace."""
+def _main_thread_tasks(trace: bytes) -> tuple[list[tuple[float, float]], list[str]]:
+    """``(wall ms, CPU ms)`` of every task on the renderer's main thread in a Chromium trace, and
+    what the trace saw inside the longest one (CPU time): its events over 2 ms, ``name[what]
+    wall/CPU ms``. Time a task spends after them is the canvases' rasterisation at the end of
+    the task (``CanvasRenderingContext2D::FinalizeFrame``, category ``blink``, not recorded
+    here: it makes the trace several times larger)."""
     events = json.loads(trace)["traceEvents"]
     main = {
         (e["pid"], e["tid"])
         for e in events
         if e.get("name") == "thread_name" and e["args"].get("name") == "CrRendererMain"
     }
-    return [
-        (e["dur"] / 1e3, e.get("tdur", e["dur"]) / 1e3)
-        for e in events
-        if e.get("ph") == "X" and e.get("name") == "RunTask" and (e["pid"], e["tid"]) in main
-    ]
+    on_main = [e for e in events if e.get("ph") == "X" and (e["pid"], e["tid"]) in main]
+    tasks = [e for e in on_main if e["name"] == "RunTask"]
+    if not tasks:
+        return [], []
+    worst = max(tasks, key=lambda e: e.get("tdur", e["dur"]))
+    inside = []
+    for e in on_main:
+        if e is worst or not worst["ts"] <= e["ts"] < worst["ts"] + worst["dur"] or e["dur"] < 2e3:
+            continue
+        d = (e.get("args") or {}).get("data") or {}
+        what = d.get("functionName") or d.get("type") or d.get("url", "")
+        inside.append(
+            f"+{(e['ts'] - worst['ts']) / 1e3:.0f} {e['name']}[{what}] "
+            f"{e['dur'] / 1e3:.0f}/{e.get('tdur', e['dur']) / 1e3:.0f}"
+        )
+    times = [(e["dur"] / 1e3, e.get("tdur", e["dur"]) / 1e3) for e in tasks]
+    return times, inside[:12]
 
 
 def _model(page, expr: str):
@@ -95,8 +118,8 @@ def _start_from_page(page, edit=None) -> str:
 def _state_badge(page, state: str, timeout_s: float = 60.0) -> None:
     page.wait_for_function(
         f"document.querySelector('#job-state').textContent === '{state}'",
-        timeout=timeout_s * 1e3,
-    )
+        timeout=timeout_s * 1e3, polling=POLL_MS,
+    )  # fmt: skip
 
 
 def _enabled(page) -> set[str]:
@@ -164,33 +187,46 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
     assert plotted == measured > 100  # FrfIn's default log grid (200 lines, duplicates merged)
 
 
+def _flat_out_spec(offered: dict) -> dict:
+    """The demo job of 800 experiments (``settle demo --controller higs``), as the page's
+    default spec is written (``GET /jobs/demo-spec``)."""
+    demo = demo_spec(controller=FLAT_OUT_FAMILY)
+    assert demo.budget.max_experiments == OTHER_BUDGET == 800
+    spec = demo.model_dump(mode="json", exclude={"axis": {"endpoint"}})
+    assert spec["task"] == offered["task"]  # the same task as the PID demo's
+    return spec
+
+
 def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, server):
     browser = page.context.browser
     browser.start_tracing(
         page=page, categories=["devtools.timeline", "disabled-by-default-devtools.timeline"]
     )
-    job_id = _start_from_page(page)
+    job_id = _start_from_page(page, _flat_out_spec)
     t_start = page.evaluate("performance.now()")
-    _state_badge(page, "done", timeout_s=240)
-    tasks_cpu = _main_thread_tasks(browser.stop_tracing())
+    _state_badge(page, "done", timeout_s=600)
+    tasks_cpu, worst_inside = _main_thread_tasks(browser.stop_tracing())
     rec = api.get(f"/jobs/{job_id}").json()
-    assert rec["state"] == "done" and rec["experiments"] >= 100
+    assert rec["state"] == "done"
+    assert rec["result"]["tuner"]["experiments"] == OTHER_BUDGET  # it ran the whole budget
     # the result table appears within 2 s of the job's end (same machine clock)
     page.wait_for_selector("#result tr:nth-child(2)", timeout=5_000)
     shown_ms = _model(page, "m.resultShownAt")
     delay_s = shown_ms / 1e3 - rec["updated"]
     tasks = page.evaluate("window.__longTasks")
-    during = [d for s, d in tasks if s >= t_start]
+    during = sorted(d for s, d in tasks if s >= t_start)
     cpu = sorted(c for _, c in tasks_cpu)
+    wall_of_worst = max(tasks_cpu, key=lambda t: t[1])[0]
     print(
         f"\nflat-out job {job_id}: {rec['experiments']} experiments, result shown "
         f"{delay_s:.2f} s after the end; main-thread tasks {len(cpu)}, longest CPU "
-        f"{cpu[-1]:.0f} ms, total CPU {sum(cpu) / 1e3:.1f} s; long tasks (wall, observer) "
-        f"{len(during)}, longest {max(during, default=0):.0f} ms; render steps (ms) "
-        f"{_model(page, 'm.renderMaxMs')}"
+        f"{cpu[-1]:.0f} ms ({wall_of_worst:.0f} ms wall; next {[round(c) for c in cpu[-5:-1]]}), "
+        f"total CPU {sum(cpu) / 1e3:.1f} s; long tasks (wall, observer) {len(during)}, longest "
+        f"{[round(d) for d in during[-5:]]} ms; render steps (ms) {_model(page, 'm.renderMaxMs')}"
+        f"\nin the longest CPU task: {worst_inside}"
     )
     assert len(cpu) > 1000  # the trace saw the page at work (thousands of events arrived)
-    assert cpu[-1] < MAX_TASK_MS, cpu[-5:]
+    assert cpu[-1] < MAX_TASK_MS, (cpu[-5:], worst_inside)
     assert delay_s < MAX_RESULT_DELAY_S
 
     # every logged experiment is in the page's model, fetched incrementally
@@ -208,15 +244,25 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     loop = api.get(f"/jobs/{job_id}/loop").json()
     n_lines = len(loop["frf"]["frequencies_hz"])
     assert lengths["best"] == rec["result"]["tuner"]["experiments"]
-    assert lengths["j"] > 10 and lengths["bode"] == n_lines and lengths["nyqEsc"] == n_lines
-    # ESC, FBA, LS: one curve each (+ the circle and -1 on the Nyquist, the bound on |S|,
-    # +-e_b on the traces)
-    assert lengths["nyq"] == 3 + 3 and lengths["sens"] == 2 + 3 and lengths["val"] == 3 + 3
+    assert lengths["bode"] == n_lines and lengths["nyqEsc"] == n_lines
+    # J* per DIRECT batch, one point per (experiments, tau) run: the tuner logs ~20 iterations
+    # per experiment (candidates certified on the FRF), the chart needs at most one per run
+    its = page.evaluate("window.settleDashboard.model.iterations")
+    runs = {(x, tau) for x, _, tau in its}
+    assert len(runs) == len(its) == lengths["j"] and 100 < lengths["j"] <= OTHER_BUDGET + 50
+    # one curve per controller the loop view has (ESC-HIGS, FBA-linear; FBA-HIGS was not
+    # certified), + the circle and -1 on the Nyquist, the bound on |S|, +-e_b on the traces
+    names = list(loop["controllers"])
+    validated = [n for n, c in loop["controllers"].items() if c.get("experiment_id")]
+    assert names[0].startswith("ESC") and len(names) >= 2
+    assert lengths["nyq"] == 3 + len(names) and lengths["sens"] == 2 + len(names)
+    assert lengths["val"] == 3 + len(validated)
     # the best controller: parameters with units and the drive's sections
     drive = json.loads(page.text_content("#best-drive"))
-    assert drive["controller"] == "ESC" and drive["drive"]["fs_hz"] == 10_000.0
-    assert drive["theta"] == rec["result"]["controllers"]["ESC"]["theta"]
-    assert page.locator("#best-params tbody tr").count() == len(drive["theta"]) + 4
+    assert drive["controller"] == names[0] and drive["drive"]["fs_hz"] == 10_000.0
+    assert drive["theta"] == rec["result"]["controllers"][names[0]]["theta"]
+    pid_rows = 4 if drive["pid_kp_ki_kd_f"] else 0  # a PID's kp, ki, kd, f
+    assert page.locator("#best-params tbody tr").count() == len(drive["theta"]) + pid_rows
 
     # never a censored window length shown as a settling time
     cells_js = "[...document.querySelectorAll('#experiments tbody tr td:nth-child(4)')]"

@@ -153,3 +153,22 @@ def test_parameter_units_follow_the_families_convention():
     assert [parameter_unit(n) for n in ["fc", "ri", "k", "f_lead", "r_p", "x"]] == [
         "Hz", "1", "N/m", "Hz", "1", "",
     ]  # fmt: skip
+
+
+def test_live_iterations_keep_the_last_point_of_each_run():
+    from services.api.routes_dashboard import last_of_runs
+
+    its = [[0, None, 999], [1, 5e-6, 999], [1, 4e-6, 999], [1, 3e-6, 440], [2, 3e-6, 440],
+           [2, 2e-6, 440], [2, 2e-6, 440], [3, 1e-6, 440]]  # fmt: skip
+    assert last_of_runs(its) == [[0, None, 999], [1, 4e-6, 999], [1, 3e-6, 440], [2, 2e-6, 440],
+                                 [3, 1e-6, 440]]  # fmt: skip
+    # answered in pieces (the page polls), a run split between two answers merges back: the
+    # page's rule, replace its last point when the next has the same experiments and tau
+    for cut in range(len(its) + 1):
+        merged = last_of_runs(its[:cut])
+        for p in last_of_runs(its[cut:]):
+            if merged and merged[-1][0] == p[0] and merged[-1][2] == p[2]:
+                merged[-1] = p
+            else:
+                merged.append(p)
+        assert merged == last_of_runs(its), cut

@@ -7,6 +7,7 @@ Registered before :mod:`services.api.routes_jobs`, whose ``/jobs/{job_id}`` woul
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Annotated, Any
 
 import numpy as np
@@ -39,9 +40,13 @@ class LiveOut(_Out):
 
     ``rows``: those from index ``since`` on and the earlier ones changed after ``version`` (their
     ``j_m`` arrived); pass ``next`` and ``version`` back as ``since`` and ``version``.
-    ``iterations`` from index ``iterations_start``: ``[experiments, J* (m), tau (samples)]`` per
-    DIRECT batch. ``tau_steps`` every bisection decision so far. ``verdicts``: feasibility checks
-    accepted / rejected, and the HIGS certificate's labels. Times in s, errors in m."""
+    ``iterations``: the log's iterations from index ``iterations_start`` to ``iterations_next``
+    (pass it back as ``iterations_since``) as ``[experiments, J* (m), tau (samples)]``, only the
+    last of each run with the same experiments and tau: a tuner that certifies candidates on the
+    FRF logs dozens of iterations per experiment (19 228 for the 800 of the HIGS demo), and J*
+    only falls within a run, so its last point is its best. ``tau_steps`` every bisection
+    decision so far. ``verdicts``: feasibility checks accepted / rejected, and the HIGS
+    certificate's labels. Times in s, errors in m."""
 
     job: JobOut
     e_b_m: float | None
@@ -49,6 +54,7 @@ class LiveOut(_Out):
     next: int
     rows: list[dict[str, Any]]
     iterations_start: int
+    iterations_next: int
     iterations: list[list[float | None]]
     tau_steps: list[dict[str, Any]]
     verdicts: dict[str, Any]
@@ -71,6 +77,18 @@ class TraceView(_Out):
     settling_s: float | None
     theta: list[float | None] | None
     theta_names: list[str]
+
+
+def last_of_runs(points: Iterable[list[float | None]]) -> list[list[float | None]]:
+    """``[experiments, J*, tau]`` points with each run of equal experiments and tau reduced to
+    its last point (what the J* chart draws at that abscissa)."""
+    out: list[list[float | None]] = []
+    for p in points:
+        if out and out[-1][0] == p[0] and out[-1][2] == p[2]:
+            out[-1] = p
+        else:
+            out.append(p)
+    return out
 
 
 def _tail(state: State, job_id: str) -> tuple[dict[str, Any], LogTail]:
@@ -118,16 +136,18 @@ def job_live(
 ) -> LiveOut:
     rec, tail = _tail(state, job_id)
     new_version, rows = tail.rows_since(since, version)
-    its = tail.contents.iterations[iterations_since:]
+    all_its = tail.contents.iterations
+    n_its = len(all_its)
+    its = all_its[iterations_since:n_its]
     steps = [ev.data for ev in tail.contents.events if ev.kind == "tau_step"]
     c = tail.counts
     return LiveOut(
         job=_job_out(rec), e_b_m=tail.e_b_m, version=new_version, next=len(tail.rows), rows=rows,
-        iterations_start=iterations_since,
-        iterations=[
+        iterations_start=iterations_since, iterations_next=max(n_its, iterations_since),
+        iterations=last_of_runs(
             [it.counts.get("experiments", 0), float_list([it.best_j_m])[0], it.extra.get("tau")]
             for it in its
-        ],
+        ),
         tau_steps=steps,
         verdicts={"accepted": c.accepted, "rejected": c.rejected, "certificate": c.by_status},
     )  # fmt: skip

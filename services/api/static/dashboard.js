@@ -602,7 +602,17 @@ function applyLive(live) {
   for (const r of live.rows) model.rows[r.index] = r;
   model.next = live.next;
   model.version = live.version;
-  if (live.iterations.length) { model.iterations.push(...live.iterations); model.itNext = live.iterations_start + live.iterations.length; mark("iterations"); }
+  if (live.iterations.length) {
+    // the server sends the last point of each run of equal (experiments, tau); a run can span
+    // two answers, so the first new point may replace the model's last one
+    const its = model.iterations;
+    for (const p of live.iterations) {
+      const last = its[its.length - 1];
+      if (last && last[0] === p[0] && last[2] === p[2]) its[its.length - 1] = p; else its.push(p);
+    }
+    mark("iterations");
+  }
+  model.itNext = live.iterations_next;
   model.tauSteps = live.tau_steps;
   model.verdicts = live.verdicts;
   if (live.rows.length) mark("rows");
