@@ -13,12 +13,14 @@ The goal "no main-thread task over 200 ms" is checked on the main thread's CPU t
 from Chromium's own trace (``RunTask`` events, thread time): on an engineer's desk the browser
 has a PC of its own, here it shares 2 cores with a job running flat out and whatever else the
 machine runs, so a task's wall time (what the PerformanceObserver sees, printed with ``-s``)
-also counts the time the scheduler gave to other processes.
+also counts the time the scheduler gave to other processes. On a quiet machine (1-minute load
+average below ``QUIET_LOAD`` at the job's end) the wall time is asserted too.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import pytest
@@ -34,6 +36,9 @@ FLAT_OUT_FAMILY = "higs"
 # Playwright's default polling runs a check on every animation frame, which makes the page
 # render a frame each time: polling the long waits less often keeps that load off the page.
 POLL_MS = 250
+# The job, its axis node and the browser keep about 1.5 of the cores busy; a 1-minute load average
+# below this means nobody else ran, and the long tasks' wall time is asserted too.
+QUIET_LOAD = len(os.sched_getaffinity(0)) + 1.0
 
 # Every task over 50 ms (the long-task threshold) from the first paint on.
 LONG_TASKS = """
@@ -205,6 +210,7 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     job_id = _start_from_page(page, _flat_out_spec)
     t_start = page.evaluate("performance.now()")
     _state_badge(page, "done", timeout_s=600)
+    load = os.getloadavg()[0]  # over the last minute of the job
     tasks_cpu, worst_inside = _main_thread_tasks(browser.stop_tracing())
     rec = api.get(f"/jobs/{job_id}").json()
     assert rec["state"] == "done"
@@ -222,12 +228,15 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
         f"{delay_s:.2f} s after the end; main-thread tasks {len(cpu)}, longest CPU "
         f"{cpu[-1]:.0f} ms ({wall_of_worst:.0f} ms wall; next {[round(c) for c in cpu[-5:-1]]}), "
         f"total CPU {sum(cpu) / 1e3:.1f} s; long tasks (wall, observer) {len(during)}, longest "
-        f"{[round(d) for d in during[-5:]]} ms; render steps (ms) {_model(page, 'm.renderMaxMs')}"
+        f"{[round(d) for d in during[-5:]]} ms; render steps (ms) {_model(page, 'm.renderMaxMs')}; "
+        f"load average {load:.1f} at the end"
         f"\nin the longest CPU task: {worst_inside}"
     )
     assert len(cpu) > 1000  # the trace saw the page at work (thousands of events arrived)
     assert cpu[-1] < MAX_TASK_MS, (cpu[-5:], worst_inside)
     assert delay_s < MAX_RESULT_DELAY_S
+    if load < QUIET_LOAD:  # nothing else running: the wall time is the page's own work
+        assert max(during, default=0.0) < MAX_TASK_MS, during[-5:]
 
     # every logged experiment is in the page's model, fetched incrementally
     n_logged = len(api.get(f"/jobs/{job_id}/experiments").json())

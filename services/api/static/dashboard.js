@@ -148,9 +148,12 @@ function render() {
     if (!parts.has(part)) continue;
     const t = performance.now();
     try { fn(); } catch (e) { console.error(e); }
-    // the longest of each render step, for tests and tuning
+    // the longest of each render step, for tests and tuning (script only: uPlot draws in a
+    // microtask after the step, the canvases are rasterised at the end of the task)
     model.renderMaxMs[part] = Math.max(model.renderMaxMs[part] || 0, Math.round(performance.now() - t));
   }
+  // the whole tick with uPlot's drawing (queued after the charts' own microtasks)
+  queueMicrotask(() => { model.renderMaxMs.tick = Math.max(model.renderMaxMs.tick || 0, Math.round(performance.now() - now)); });
 }
 setInterval(render, 100);
 
@@ -635,6 +638,9 @@ function onEvent(ev) {
     mark("job");
   } else if (ev.kind === "state" || ev.kind === "phase" || ev.kind === "result" || ev.kind === "baseline" || ev.kind === "tau_step") {
     if (ev.kind === "state" && job) { job.state = d.state; mark("job"); }
+    // the event carries the whole result: shown on the next tick, not after a round trip (the
+    // server is busiest when a job ends: its loop view is computed then)
+    if (ev.kind === "result" && job && d.controllers) { job.result = d; mark("job"); }
     poll();
   }
 }
