@@ -9,8 +9,14 @@ packet, which breaks the multi-KB array writes of the contract), and :class:`Tar
 offsets inside a symbol for the chunked array transfers.
 
 The run itself is :class:`~hal.backends.sim_driver.SimDriver` on the machine's stage, so the
-traces are those of the ``sim-driver`` (and ``sim``) backend for the same seed. ``pace`` holds
-each run for ``pace`` x its machine time (1.0 = real time, 0 = as fast as it computes).
+traces are those of the ``sim-driver`` (and ``sim``) backend for the same seed. A START / RUN is
+answered first; then the connection thread that answered it computes the run (the compiled
+loop holds the GIL while it computes, so no other thread could serve a request meanwhile
+anyway, and computing it here costs no thread start and no hand-off). ``pace`` holds each run
+for ``pace`` x its machine time (1.0 = real time), counted from that answer: a paced run ends at
+its deadline, taken up by the cycle thread (which sleeps until then, no polling) or by a status
+read; an unpaced one (0, as fast as it computes) ends as soon as it is computed, in the same
+thread, which then sends the notification.
 
 Fault switches (``stFault``, settable over ADS or from the command line): refuse every LOAD, trip
 at a sample, stop answering for a while after START (a stalled PLC), drop every connection after
@@ -18,9 +24,11 @@ START. A run whose connection closes is aborted, as a PLC's host watchdog would.
 
 Device notifications (which ``pyads.testserver`` only fakes inside one process): a host's
 ``AddDeviceNotification`` on any symbol range registers a :class:`Subscription`; after every
-request and at the end of every run (a watcher thread, the PLC cycle that notices the run is
-over) a changed range is sent to its host as an ADS ``DeviceNotification`` frame on that host's
-connection. A stalled target sends none until the stall is over.
+request (an unpaced run's end included: like a PLC's on-change check once per cycle, the
+RUNNING and the DONE of a run computed within that request are one change) and at the end of
+every paced run (the cycle thread) a changed range is sent to its host as an ADS
+``DeviceNotification`` frame on that host's connection. A stalled target sends none until the
+stall is over.
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ from pyads.testserver.handler import AbstractHandler, AmsPacket, AmsResponseData
 from pyads.testserver.testserver import AdsClientConnection
 
 from hal.backends import ads_contract as ct
-from hal.backends.driver import Setpoints
+from hal.backends.driver import Capture, Setpoints
 from hal.backends.sim_driver import SimDriver
 from hal.messages import SafetyLimits
 from hal.safety import Rejected
@@ -71,6 +79,14 @@ class Placed:
 
 
 @dataclass
+class _Run:
+    """A computed run (its ``capture``) and when it ends (``time.monotonic()`` s)."""
+
+    capture: Capture
+    ends_at: float
+
+
+@dataclass
 class Subscription:
     """A host's device notification on ``length`` bytes at ``base`` of the memory image, sent
     on connection ``conn`` to the AMS port of ``route`` as ``handle`` whenever they differ from
@@ -99,7 +115,8 @@ class EmulatedTarget:
     """The PLC side of the contract for stage ``machine_id``: memory image and state machine."""
 
     def __init__(self, machine_id: str, pace: float = 0.0, noise: bool = True) -> None:
-        self.sim = SimDriver(machine_id, pace=pace, noise=noise)
+        self.sim = SimDriver(machine_id, noise=noise)
+        self.pace = float(pace)
         # load every compiled path a run takes now (noise included): loading one holds the GIL
         # for a while, and a host's request would wait out its ADS timeout behind it
         idle = ControllerDescription(fs=self.sim.stage.fs)
@@ -120,14 +137,15 @@ class EmulatedTarget:
         self.aborted = False
         self._trip_at = -1
         self._start_pending = False
+        self._run: _Run | None = None
         self.subs: dict[int, Subscription] = {}
         self._next_handle = 1
         self.on_change = None  # set by the server: push the changed notifications
-        self._run_started = threading.Event()
-        self._closed = threading.Event()
-        self._watcher = threading.Thread(target=self._watch_runs, name="ads-target-cycle",
-                                         daemon=True)  # fmt: skip
-        self._watcher.start()
+        self._closed = False
+        self._due = threading.Condition(self.lock)  # a run started or ended early, or close
+        self._cycle = threading.Thread(target=self._cycle_thread, name="ads-target-cycle",
+                                       daemon=True)  # fmt: skip
+        self._cycle.start()
         self._write_identity()
         self.status(nState=ct.State.IDLE, nTripSample=-1)
         self.faults(nTripAtSample=-1)
@@ -219,7 +237,9 @@ class EmulatedTarget:
         except ValueError:
             self.status(nResult=1, sField=b"stCommand.nCode", sReason=b"unknown command")
         else:
-            self.status(nResult=0, sField=b"", sReason=b"")
+            self.status(nResult=0, sField=b"")
+            if self._state() is not ct.State.TRIPPED:  # the reason of a trip stays with it
+                self.status(sReason=b"")
         self.status(nAckSeq=seq)
 
     def _state(self) -> ct.State:
@@ -258,10 +278,8 @@ class EmulatedTarget:
             if state is S.RUNNING:
                 self._abort()
         elif code is ct.Command.LOAD_SAFE:
-            if state is S.RUNNING:
-                self._abort()
-                self.sim.wait(5.0)  # the run is void: its capture is not kept
-                self.run_owner = None
+            if state is S.RUNNING:  # the run is void: its capture is not kept
+                self._start_pending, self._run, self.run_owner = False, None, None
             self.sim.load_safe_controller()
             self.status(nState=S.IDLE)
         else:
@@ -287,6 +305,7 @@ class EmulatedTarget:
         # the run starts once the answer is out (begin_run): the simulated loop holds the GIL
         # while it computes, so started here it would delay the answer by its whole duration
         self._start_pending = True
+        self._run = None
         if int(faults["nStallMs"]):
             self.stall_until = time.monotonic() + int(faults["nStallMs"]) / 1e3
             self.faults(nStallMs=0)
@@ -295,20 +314,36 @@ class EmulatedTarget:
             self.drop_requested.set()
 
     def begin_run(self) -> None:
-        """Start the run a START / RUN accepted (after its answer was sent): the next cycle."""
+        """Run what a START / RUN accepted, in the calling thread, after its answer was sent:
+        computed now; an unpaced run ends here, a paced one at its deadline (cycle thread)."""
         with self.lock:
             if not self._start_pending:
                 return
             self._start_pending = False
-            self.sim.run()
-            self._run_started.set()
+            started = time.monotonic()
+            try:
+                cap = self.sim.compute()
+            except Exception as exc:  # a bug of ours: the run trips, the target keeps serving
+                traceback.print_exc()
+                cap = Capture("tripped", {c: np.zeros(0) for c in ct.CAPTURE_CHANNELS},
+                              f"target error: {type(exc).__name__}: {exc}", None)  # fmt: skip
+            n = cap.channels["r"].size
+            self._run = _Run(cap, started + self.pace * n / self.sim.stage.fs)
+            if self.pace > 0:
+                self._due.notify()
+            else:
+                self.poll_run()
 
     def poll_run(self) -> None:
-        """The PLC cycle's end-of-run step, done when the host reads ``stStatus`` and by the
-        watcher thread at the end of each run."""
-        if self._state() is not ct.State.RUNNING or self._start_pending or not self.sim.wait(0.0):
+        """The PLC cycle's end-of-run step, done when the host reads ``stStatus``, by the
+        cycle thread at a paced run's deadline, and at once for an unpaced run."""
+        run = self._run
+        if run is None or time.monotonic() < run.ends_at:
             return
-        cap = self.sim.read_capture()
+        self._run = None
+        if self._state() is not ct.State.RUNNING:
+            return
+        cap = run.capture
         status, reason, trip = cap.status, cap.reason, cap.trip_sample
         n = cap.channels["r"].size
         if self.aborted:
@@ -329,11 +364,14 @@ class EmulatedTarget:
 
     def connection_lost(self, owner: object) -> None:
         """The host that started the running experiment is gone: abort it (and forget the
-        host's notifications)."""
+        host's notifications; the other hosts are told)."""
         with self.lock:
             self.subs = {h: sub for h, sub in self.subs.items() if sub.conn is not owner}
-            if self.run_owner is owner and self._state() is ct.State.RUNNING:
+            aborted = self.run_owner is owner and self._state() is ct.State.RUNNING
+            if aborted:
                 self._abort()
+        if aborted and self.on_change is not None:
+            self.on_change()
 
     # ---------------------------------------------------------------- notifications
     def subscribe(self, owner: object, route: bytes, group: int, offset: int, length: int) -> int:
@@ -364,24 +402,30 @@ class EmulatedTarget:
                     out.append((sub, now))
         return out
 
-    def _watch_runs(self) -> None:
-        """The PLC cycle that notices a run's end without a host asking (for notifications)."""
-        while not self._closed.is_set():
-            if not self._run_started.wait(0.5):
-                continue
-            self._run_started.clear()
-            while not self.sim.wait(0.05):
-                if self._closed.is_set():
+    def _cycle_thread(self) -> None:
+        """The PLC cycle that ends a paced run at its deadline without a host asking (for the
+        notification): asleep until the deadline of the run in progress, or until one starts
+        or is aborted."""
+        while True:
+            with self._due:
+                while not self._closed:
+                    run = self._run
+                    if run is not None and time.monotonic() >= run.ends_at:
+                        break
+                    self._due.wait(None if run is None else run.ends_at - time.monotonic())
+                else:
                     return
-            with self.lock:
                 self.poll_run()
             if self.on_change is not None:
                 self.on_change()
 
     def close(self) -> None:
-        self._closed.set()
+        with self._due:
+            self._closed = True
+            self._due.notify()
 
     def _abort(self) -> None:
+        """End the run in progress now: TRIPPED, reason ``aborted by request``."""
         self.aborted = True
         if self._start_pending:  # accepted but never started: over at once
             self._start_pending = False
@@ -390,7 +434,9 @@ class EmulatedTarget:
                         sReason=b"aborted by request")  # fmt: skip
             self.run_owner = None
             return
-        self.sim.abort()
+        if self._run is not None:
+            self._run.ends_at = time.monotonic()
+            self.poll_run()
 
 
 class AdsFault(Exception):
@@ -577,6 +623,7 @@ class TargetServer(AdsTestServer):
         super().__init__(TargetHandler(target), ip_address, port, logging=False)
         self.port = self.server.getsockname()[1]  # the bound one when asked for port 0
         self.server.listen(5)  # now, so a host may connect as soon as this returns
+        self._push_lock = threading.Lock()  # one push at a time: a host gets them in order
         target.on_change = self.push
 
     def hold_while_stalled(self) -> None:
@@ -586,15 +633,21 @@ class TargetServer(AdsTestServer):
 
     def push(self) -> None:
         """Send every changed notification to its host."""
-        for sub, data in self.target.changed():
-            sub.conn.notify(sub.route, sub.handle, data)
+        with self._push_lock:
+            for sub, data in self.target.changed():
+                sub.conn.notify(sub.route, sub.handle, data)
 
     def after_request(self) -> None:
-        self.push()
-        self.target.begin_run()
+        """After each answer: a run it started runs (unless every connection is to be dropped
+        after START: then it never does, and the owner's lost connection aborts it), then the
+        changed notifications go out."""
         if self.target.drop_requested.is_set():
             self.target.drop_requested.clear()
+            self.push()
             self.drop_connections()
+            return
+        self.target.begin_run()
+        self.push()
 
     def drop_connections(self) -> None:
         for c in list(self.clients):

@@ -87,7 +87,23 @@ class SimDriver:
         self._thread = threading.Thread(target=self._loop, name="sim-driver", daemon=True)
         self._thread.start()
 
+    def compute(self) -> Capture:
+        """The armed run, computed in the calling thread without the pace (a caller that
+        emulates a real-time target holds the pace itself); one run per arm, as ``run``."""
+        if self._limits is None:
+            raise Rejected("run", "arm first")
+        cap = self._simulate()
+        self._limits = None
+        return cap
+
     def _loop(self) -> None:
+        cap = self._simulate()
+        if self.pace > 0:
+            self._stop.wait(self.pace * cap.channels["r"].size / self.stage.fs)
+        self._capture = cap
+        self._limits = None  # one run per arm
+
+    def _simulate(self) -> Capture:
         sp, desc, limits = self._sp, self._desc, sim_limits(self._limits)
         if np.any(sp.injection_n != 0):
             res = sim_exp.run_injection(
@@ -97,11 +113,8 @@ class SimDriver:
             sig = TaskSignals(self.stage.fs, sp.r, sp.v, sp.a, sp.j, sp.s, segments=sp.segments)
             res = sim_exp.run_motion(self.stage, desc, sig, 1, self._seed, limits, self.noise)
         channels = {c: getattr(res, c) for c in ("r", "y", "e", "u", "u_ff")}
-        if self.pace > 0:
-            self._stop.wait(self.pace * res.r.size / self.stage.fs)
         status = "ok" if res.status == "ok" else "tripped"
-        self._capture = Capture(status, channels, res.reason or "", res.trip_sample)
-        self._limits = None  # one run per arm
+        return Capture(status, channels, res.reason or "", res.trip_sample)
 
     def wait(self, timeout_s: float) -> bool:
         if self._thread is None:
