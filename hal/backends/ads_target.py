@@ -128,6 +128,12 @@ class EmulatedTarget:
             self.placed[sym.path] = Placed(sym, offset, 100 + i)
             offset += -(-sym.size // 8) * 8
         self.mem = np.zeros(offset, np.uint8)
+        # each symbol's structured view, made once: a structured ``view`` costs ~15 us (numpy
+        # checks the fields), and a RUN took ~20 of them; ``mem`` is only written in place
+        self._views: dict[str, np.ndarray] = {}
+        for path, p in self.placed.items():
+            arr = self.mem[p.offset : p.offset + p.symbol.size].view(p.symbol.row_dtype)
+            self._views[path] = arr if p.symbol.rows else arr.reshape(())
         self.by_handle = {p.handle: p for p in self.placed.values()}
         self._t0 = time.monotonic()
         self._seq_seen = 0
@@ -153,10 +159,7 @@ class EmulatedTarget:
     # ---------------------------------------------------------------- memory
     def view(self, sym: ct.Symbol) -> np.ndarray:
         """The symbol's memory as a structured array (rows) or a 0-d record (struct)."""
-        p = self.placed[sym.path]
-        raw = self.mem[p.offset : p.offset + sym.size]
-        arr = raw.view(sym.row_dtype)
-        return arr if sym.rows else arr.reshape(())
+        return self._views[sym.path]
 
     def _set(self, sym: ct.Symbol, **values) -> None:
         rec = self.view(sym)
