@@ -215,6 +215,33 @@ def test_the_driver_waits_on_status_notifications_not_polls(rig, local):
     assert len(reads) <= took / FALLBACK_POLL_S + 1, (len(reads), took)
 
 
+def test_the_run_answer_counts_as_a_status_read_for_the_fallback(rig, local):
+    """The RUN answer carries stStatus: the fallback read (no notification for
+    FALLBACK_POLL_S) counts from it, not from the last notification, which after an idle
+    spell (a tuner thinking between experiments) is older than that: a wait that began at
+    once with a read would cost a round trip and a notification per experiment. Here the
+    driver hears no notification at all, so its reads show when the fallback fires."""
+    target, _ = rig
+    drv = AdsDriver(AdsTarget(tcp_port=target.port, ams_net_id="5.1.2.3.1.1"))
+    drv._on_status = lambda *_: None  # subscribed, but every notification is lost
+    axis = DriverAxis(drv, MACHINE)
+    axis.configure()
+    axis.activate()
+    reads, sent = [], []
+    status, transact = drv.status, drv.transact
+    drv.status = lambda: reads.append(time.monotonic()) or status()
+    drv.transact = lambda *a: sent.append(time.monotonic()) or transact(*a)
+    try:
+        time.sleep(2 * FALLBACK_POLL_S)
+        req = _ref(local, "idle-1", seed=7)  # 52 ms at real time
+        res = axis.run_experiment(req)
+    finally:
+        axis.shutdown()
+    assert res.status == "ok"  # sent[0]: the RUN (the capture is a plain read)
+    np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
+    assert reads and reads[0] - sent[0] >= FALLBACK_POLL_S, (reads[0] - sent[0], len(reads))
+
+
 def test_a_target_without_notifications_is_polled(rig, local):
     """A target that refuses AddDeviceNotification: the driver polls stStatus (fallback)."""
     target, _ = rig

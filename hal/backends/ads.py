@@ -314,6 +314,9 @@ class AdsDriver:
                 cmd[k] = v
             seq = self._seq
             raw = self.transact([*before, (ct.COMMAND, cmd.tobytes())], ct.STATUS)
+            # the answer is a status read: a wait after it falls back to reading stStatus
+            # only FALLBACK_POLL_S after it, not at once when the last notification is older
+            self._polled_at = time.monotonic()
             st = np.frombuffer(raw, ct.STATUS.row_dtype, count=1)[0]
             if int(st["nAckSeq"]) != seq:
                 st = self._await_status(lambda s: int(s["nAckSeq"]) == seq, _ACK_TIMEOUT_S)
