@@ -391,12 +391,14 @@ def test_a_stall_mid_job_is_logged_as_an_error_and_the_job_goes_on(rig, frf_file
     finishes; every other logged experiment finished at the target."""
     target, node = rig
     mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
-    job_id = mgr.create(_job_spec(6, frf_file))
-    until(lambda: mgr.get(job_id)["progress"]["executed"] >= 2, 60, "two experiments")
-    set_faults(target, nStallMs=1500)
-    assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-    log = read_log(mgr.log_path(job_id)).experiments
-    mgr.close()
+    try:  # an open manager's Zenoh session would keep the interpreter from exiting
+        job_id = mgr.create(_job_spec(6, frf_file))
+        until(lambda: mgr.get(job_id)["progress"]["executed"] >= 2, 60, "two experiments")
+        set_faults(target, nStallMs=1500)
+        assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+        log = read_log(mgr.log_path(job_id)).experiments
+    finally:
+        mgr.close()
     status = [x.result.status for x in log]
     assert status.count("error") == 1 and set(status) == {"ok", "error"}, status
     failed = next(x for x in log if x.result.status == "error")
