@@ -190,3 +190,24 @@ def test_bad_input_names_field() -> None:
         nyquist_test(Frd(np.array([0.0, 1.0]), np.ones(2)), 0)
     with pytest.raises(FrdError, match="dc_gain_sign"):
         nyquist_test(loop, 0, dc_gain_sign=0)
+
+
+def test_arc_model_decides_coarse_modes_as_the_eigenvalues_do() -> None:
+    """A 1 % damped mode on the 400-line grid steps the phase by > 60 deg between lines where
+    |L| ~ 1: the chord refuses (legacy call); with a plant disk (here of radius 0) the arcs
+    through neighbouring lines decide, and every decided verdict is the closed loop's."""
+    theta = np.stack([textbook_theta(MASS, fc) for fc in (100.0, 150.0, 200.0, 250.0, 300.0)])
+    decided = {0: 0, 1: 0}
+    for f_mode in (500.0, 800.0, 1200.0):
+        plant = make_plant(modes=((f_mode, 0.01, 0.5),))
+        loop = _loop(plant, WIDE, theta)
+        assert np.all(nyquist_test(loop, 3).reason == Reason.COARSE_PHASE_STEP)
+        res = nyquist_test(loop, 3, radius=np.zeros(1))
+        truth = _truth(plant, WIDE, theta)
+        for i in np.flatnonzero(res.decided):
+            assert res.stable[i] == (truth[i] == 0), (f_mode, i)
+            decided[int(truth[i] == 0)] += 1
+    assert decided[0] >= 2 and decided[1] >= 3  # both verdicts occur
+    # a 0.2 % mode spans more than half its circle between two lines: still undecidable
+    plant = make_plant(modes=((800.0, 0.002, 0.5),))
+    assert not np.any(nyquist_test(_loop(plant, WIDE, theta), 3, radius=np.zeros(1)).decided)

@@ -138,3 +138,72 @@ def test_arc_follows_a_resonance_circle_between_lines() -> None:
     # collinear points: the chord itself
     line = np.array([[0.0 + 1j, 1.0 + 1j, 2.0 + 1j]])
     np.testing.assert_allclose(arc_distance(line, -1.0)[0], segment_distance(line, -1.0)[0])
+
+
+def test_arc_resolves_a_step_only_where_chord_and_arc_wind_alike() -> None:
+    """A segment spanning 60 deg of a circle: with -1 well outside the circle the arc model
+    decides it; with -1 between the chord and the arc (the chord passes right of -1, the
+    circle left of it, so the two wind differently) it must not; nor when the arc comes
+    within the margin."""
+    from optimizer.feasibility.nyquist import arc_resolves
+
+    th = np.radians([90.0, 150.0, 210.0, 270.0])
+    far = (0.3 + 0.5 * np.exp(1j * th))[None, :]
+    assert arc_resolves(far, np.zeros((1, 3)))[0, 1]
+    assert not arc_resolves(far, np.full((1, 3), 0.9))[0, 1]  # arc passes 0.8 + ... < margin
+    lens = (-0.5 + 0.55 * np.exp(1j * th))[None, :]  # chord at x = -0.976, arc at -1.05
+    assert segment_distance_left(lens) and not arc_resolves(lens, np.zeros((1, 3)))[0, 1]
+
+
+def segment_distance_left(pts: np.ndarray) -> bool:
+    """The chord of the middle segment passes right of -1 (so only the arc crosses it)."""
+    a, b = pts[0, 1], pts[0, 2]
+    return bool(a.real > -1.0 and b.real > -1.0)
+
+
+def test_hull_distance_known_answers_and_dense_sample() -> None:
+    from optimizer.feasibility.robustness import hull_distance
+
+    sq = [np.array([3 + 1j]), np.array([3 - 1j]), np.array([5 + 1j]), np.array([5 - 1j])]
+    np.testing.assert_allclose(hull_distance(sq, 0.0), 3.0)
+    np.testing.assert_allclose(hull_distance(sq, 4.0), 0.0)
+    rng = np.random.default_rng(5)
+    pts = [rng.normal(size=200) + 1j * rng.normal(size=200) for _ in range(4)]
+    w = rng.dirichlet(np.ones(4), size=(4000, 200))  # convex combinations
+    sample = np.einsum("kni,in->kn", w, np.stack(pts))
+    ours = hull_distance(pts, -1.0)
+    assert np.all(ours <= np.min(np.abs(sample + 1.0), axis=0) + 1e-12)
+    corners = np.min(np.abs(np.stack(pts) + 1.0), axis=0)
+    assert np.all(ours <= corners + 1e-12)
+
+
+def test_bias_segment_bound_holds_for_sampled_plants_of_the_set() -> None:
+    """The |S| bound with the bias segments is the worst case over every plant of the set: for
+    plants drawn on each line's segment, grown by its radius, the straight-line |S| between the
+    lines never exceeds it, and it is no looser than the disk bound."""
+    rng = np.random.default_rng(3)
+    f = np.geomspace(20.0, 400.0, 60)
+    c = PLANT.frf(f)
+    bias = 0.08 * c * np.exp(1j * rng.uniform(-1, 1, f.size))
+    seg_r = 0.01 * np.abs(c)
+    theta = textbook_theta(MASS, 120.0)
+    ctrl = FAM.frequency_response(theta[None, :], f)[0]
+    loop = Frd(f, (c * ctrl)[None, :])
+    disk = np.abs(ctrl) * (np.abs(bias) + seg_r)
+    seg = ((c * ctrl)[None, :], (ctrl * bias)[None, :])
+    rho = (np.abs(ctrl) * seg_r)[None, :]
+    both = sensitivity_peak(
+        loop, radius=disk[None, :], interpolation="arc", bias=seg, bias_radius=rho
+    )[0]
+    only_disk = sensitivity_peak(loop, radius=disk[None, :], interpolation="arc")[0]
+    assert both <= only_disk
+    t = rng.uniform(-1, 1, (500, f.size))
+    e = (
+        seg_r
+        * np.sqrt(rng.uniform(0, 1, (500, f.size)))
+        * np.exp(2j * np.pi * rng.random((500, f.size)))
+    )
+    plants = c + t * bias + e
+    s = sensitivity_peak(Frd(f, plants * ctrl))
+    assert np.max(s) <= both
+    assert np.max(s) > 0.9 * both  # and the bound is not far from the sampled worst case

@@ -88,6 +88,7 @@ class NyquistOptions:
     max_relative_step: float = 0.05
     max_step_hz: float = 2.0
     resolution_level: float = 0.01
+    arc_between_lines: bool = True
 
 
 @dataclass(frozen=True)
@@ -152,31 +153,53 @@ def interpolation_uncertainty(L: np.ndarray) -> np.ndarray:
     return np.maximum(pad[..., :-1], pad[..., 1:])
 
 
-def _arc_distance(a: np.ndarray, b: np.ndarray, q: np.ndarray, target: complex) -> np.ndarray:
-    """Distance from ``target`` to the arc from ``a`` to ``b`` of the circle through ``a``,
-    ``b``, ``q`` that does not pass ``q`` (the chord where the three are nearly collinear)."""
-    chord = segment_distance(np.stack([a, b], axis=-1), target)[..., 0]
-    # circumcentre of a, b, q
+def _arc_geometry(
+    a: np.ndarray, b: np.ndarray, q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arc from ``a`` to ``b`` of the circle through ``a``, ``b``, ``q`` that does not pass
+    ``q``: ``(centre, radius, start angle, span (rad, counter-clockwise from start), flat)``;
+    ``flat`` where the three are nearly collinear (then the arc is the chord)."""
     u, v = b - a, q - a
     den = 2.0 * (u.real * v.imag - u.imag * v.real)
     with np.errstate(divide="ignore", invalid="ignore"):
         cx = (v.imag * np.abs(u) ** 2 - u.imag * np.abs(v) ** 2) / den
         cy = (u.real * np.abs(v) ** 2 - v.real * np.abs(u) ** 2) / den
-    c = a + cx + 1j * cy
-    r = np.abs(a - c)
-    flat = ~np.isfinite(r) | (r > 1e3 * np.abs(u))
+        c = a + cx + 1j * cy
+        r = np.abs(a - c)
+        flat = ~np.isfinite(r) | (r > 1e3 * np.abs(u))
     c = np.where(flat, 0.0, c)
+    r = np.where(flat, 0.0, r)
     two_pi = 2.0 * np.pi
-    th_a, th_b = np.angle(a - c), np.angle(b - c)
-    th_q, th_t = np.angle(q - c), np.angle(target - c)
+    th_a, th_b, th_q = np.angle(a - c), np.angle(b - c), np.angle(q - c)
     s_ab = (th_b - th_a) % two_pi
     q_on_ab = (th_q - th_a) % two_pi < s_ab
     start = np.where(q_on_ab, th_b, th_a)
     span = np.where(q_on_ab, two_pi - s_ab, s_ab)
-    on_arc = (th_t - start) % two_pi <= span
+    return c, r, start, span, flat
+
+
+def _arc_distance(a: np.ndarray, b: np.ndarray, q: np.ndarray, target: complex) -> np.ndarray:
+    """Distance from ``target`` to the arc from ``a`` to ``b`` of the circle through ``a``,
+    ``b``, ``q`` that does not pass ``q`` (the chord where the three are nearly collinear)."""
+    chord = segment_distance(np.stack([a, b], axis=-1), target)[..., 0]
+    c, r, start, span, flat = _arc_geometry(a, b, q)
+    on_arc = (np.angle(target - c) - start) % (2.0 * np.pi) <= span
     ends = np.minimum(np.abs(a - target), np.abs(b - target))
     arc = np.where(on_arc, np.abs(np.abs(target - c) - r), ends)
     return np.where(flat, chord, arc)
+
+
+def _in_lens(a: np.ndarray, b: np.ndarray, q: np.ndarray, target: complex) -> np.ndarray:
+    """Whether ``target`` lies in the region between the chord ``a -> b`` and the arc of
+    :func:`_arc_geometry` (the disc on the arc's side of the chord): there the arc and the chord
+    wind around ``target`` differently. ``(span, midpoint)`` of the arc are returned too."""
+    c, r, start, span, flat = _arc_geometry(a, b, q)
+    mid = np.where(flat, 0.5 * (a + b), c + r * np.exp(1j * (start + 0.5 * span)))
+    d = b - a
+    side_t = (np.conj(d) * (target - a)).imag
+    side_m = (np.conj(d) * (mid - a)).imag
+    inside = ~flat & (np.abs(target - c) <= r) & (side_t * side_m >= 0.0)
+    return inside, np.where(flat, 0.0, span), mid
 
 
 def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
@@ -197,6 +220,31 @@ def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
     prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)  # L[k-1]; for k = 0: L[2]
     nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)  # L[k+2]; for the last: L[m-3]
     return np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
+
+
+def arc_resolves(L: np.ndarray, margin: np.ndarray, target: complex = -1.0) -> np.ndarray:
+    """Per segment ``(..., m - 1)``: the circle-arc model between the lines
+    (:func:`arc_distance`) decides how the curve passes ``target``, however far the phase steps.
+
+    Near a lightly damped mode ``L`` runs on its modal circle, which the arcs through three
+    neighbouring lines follow (on wb-204's 1 kHz mode, 135 deg of the circle between two lines,
+    the true curve stays within 1 % of the circle's radius, inside the plant disks). A segment
+    is resolved when, for both arcs (through ``L[k-1]`` and through ``L[k+2]``): the arc spans at
+    most 180 deg, ``target`` is not between the arc and the chord (so the chord's winding is
+    the arc's), and the arc clears ``target`` by ``margin`` plus the distance between the two
+    arcs' midpoints (their disagreement, a bound on how far the curve may leave either).
+    margin: ``(..., m - 1)``, e.g. the plant disks' radius in ``L`` per segment.
+    """
+    if L.shape[-1] < 3:
+        return np.zeros((*L.shape[:-1], max(L.shape[-1] - 1, 0)), dtype=bool)
+    a, b = L[..., :-1], L[..., 1:]
+    prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)
+    nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)
+    in1, span1, mid1 = _in_lens(a, b, prev, target)
+    in2, span2, mid2 = _in_lens(a, b, nxt, target)
+    need = margin + np.abs(mid1 - mid2)
+    d = np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
+    return ~in1 & ~in2 & (np.maximum(span1, span2) <= np.pi) & (d > need) & np.isfinite(d)
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
@@ -286,13 +334,16 @@ def nyquist_test(
     coarse = (near & (step > np.radians(opt.max_phase_step_deg))) | (
         far & (step > np.radians(120.0))
     )
-    flag(np.any(coarse, axis=1), Reason.COARSE_PHASE_STEP)
     w = L + 1.0
     seg_angle = np.angle(w[:, 1:] / np.where(w[:, :-1] == 0, 1.0, w[:, :-1]))
-    flag(
-        np.any(np.abs(seg_angle) > np.radians(opt.max_angle_step_deg), axis=1),
-        Reason.COARSE_PHASE_STEP,
-    )
+    coarse |= np.abs(seg_angle) > np.radians(opt.max_angle_step_deg)
+    resolved = np.zeros_like(coarse)
+    if radius is not None and opt.arc_between_lines:
+        # the certificate: where the chord cannot decide, the modal-circle arcs may
+        rad = np.atleast_2d(np.broadcast_to(radius, L.shape))
+        rad_seg = np.maximum(rad[:, 1:], rad[:, :-1])
+        resolved = coarse & arc_resolves(L, rad_seg + opt.min_distance)
+    flag(np.any(coarse & ~resolved, axis=1), Reason.COARSE_PHASE_STEP)
     dist = segment_distance(L, -1.0)
     unc = opt.uncertainty_factor * interpolation_uncertainty(L) + opt.min_distance
     if radius is None:
@@ -308,10 +359,8 @@ def nyquist_test(
         rad = np.atleast_2d(np.broadcast_to(radius, L.shape))
         rad_seg = np.maximum(rad[:, 1:], rad[:, :-1])
         clear = np.minimum(mag[:, 1:] - rad[:, 1:], mag[:, :-1] - rad[:, :-1]) > 1 / opt.near_unity
-        flag(
-            np.any(((dist <= unc) & ~far) | ((dist <= unc + rad_seg) & ~clear), axis=1),
-            Reason.NEAR_CRITICAL_POINT,
-        )
+        near_chord = ((dist <= unc) & ~far) | ((dist <= unc + rad_seg) & ~clear)
+        flag(np.any(near_chord & ~resolved, axis=1), Reason.NEAR_CRITICAL_POINT)
 
     # (c) winding number of L + 1 around the closed contour
     finite = np.all(np.isfinite(L), axis=1)

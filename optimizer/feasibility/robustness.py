@@ -71,6 +71,29 @@ def band_curve(loop: Frd, f_from_hz: float, f_to_hz: float) -> tuple[np.ndarray,
     return np.concatenate(fr), np.concatenate(pts, axis=1)
 
 
+def _triangle_contains(a: np.ndarray, b: np.ndarray, c: np.ndarray, t: complex) -> np.ndarray:
+    def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return (np.conj(u) * v).imag
+
+    s1, s2, s3 = cross(b - a, t - a), cross(c - b, t - b), cross(a - c, t - c)
+    return ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+
+
+def hull_distance(points: list[np.ndarray], target: complex = -1.0) -> np.ndarray:
+    """Distance from ``target`` to the convex hull of four points (elementwise arrays of the
+    same shape; 0 inside): the least distance to the six segments joining them, unless
+    ``target`` lies in one of the four triangles they span."""
+    p = np.stack(points, axis=-1)
+    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    d = np.min(
+        np.stack([segment_distance(p[..., [i, j]], target)[..., 0] for i, j in pairs], -1), -1
+    )
+    inside = np.zeros(d.shape, dtype=bool)
+    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
+        inside |= _triangle_contains(p[..., i], p[..., j], p[..., k], target)
+    return np.where(inside, 0.0, d)
+
+
 def sensitivity_peak(
     loop: Frd,
     f_from_hz: float = 0.0,
@@ -78,6 +101,8 @@ def sensitivity_peak(
     uncertainty_factor: float = 0.0,
     radius: np.ndarray | None = None,
     interpolation: str = "chord",
+    bias: tuple[np.ndarray, np.ndarray] | None = None,
+    bias_radius: np.ndarray | None = None,
 ) -> np.ndarray:
     """``max |1/(1+L)|`` over the interpolated loop in a band, per candidate ``(n,)`` (linear).
 
@@ -90,12 +115,20 @@ def sensitivity_peak(
     points is not missed; 0 = the seed's plain interpolation. radius: absolute uncertainty
     radius of ``L`` per grid point (``|C| r``), subtracted too: the peak over every loop in the
     disks. ``inf`` when the reduced distance is <= 0, ``nan`` when the band misses the grid.
+
+    bias = ``(midpoint, half)``, bias_radius (arc only, with ``radius``): the plants as segments
+    with a margin, the amplitude bias's direction kept
+    (:func:`~optimizer.feasibility.uncertainty.bias_segment` times ``C``): the loop lies within
+    ``bias_radius`` of the segment ``midpoint ± half``. Per grid segment the curve then clears
+    ``-1`` by the distance from ``-1`` to the convex hull of the two lines' segments, less the
+    arc's approach to ``-1`` beyond the chord's (on the nominal ``loop``) and the larger
+    ``bias_radius``; the larger of that and the disk bound counts (the truth is in both sets).
     """
     fb, pts = band_curve(loop, f_from_hz, f_to_hz)
     if pts.shape[1] == 0:
         return np.full(pts.shape[0], np.nan)
     if interpolation == "arc" and loop.frequencies_hz.size >= 3:
-        return _arc_peak(loop, f_from_hz, f_to_hz, uncertainty_factor, radius)
+        return _arc_peak(loop, f_from_hz, f_to_hz, uncertainty_factor, radius, bias, bias_radius)
     if pts.shape[1] == 1:
         d = np.abs(pts[:, :1] + 1.0)
         seg_f = fb
@@ -121,16 +154,30 @@ def _arc_peak(
     f_to_hz: float,
     uncertainty_factor: float,
     radius: np.ndarray | None,
+    bias: tuple[np.ndarray, np.ndarray] | None = None,
+    bias_radius: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`sensitivity_peak` with ``interpolation="arc"``."""
     resp = np.atleast_2d(loop.response)
     f = loop.frequencies_hz
-    d = arc_distance(resp, -1.0)
+    arc = arc_distance(resp, -1.0)
+    d = arc
     if uncertainty_factor > 0.0:
         d = d - uncertainty_factor * interpolation_uncertainty(resp)
     if radius is not None:
         rad = np.atleast_2d(np.broadcast_to(radius, resp.shape))
         d = d - np.maximum(rad[:, 1:], rad[:, :-1])
+        if bias is not None and bias_radius is not None:
+            m = np.atleast_2d(np.broadcast_to(bias[0], resp.shape))
+            b = np.atleast_2d(np.broadcast_to(bias[1], resp.shape))
+            rho = np.atleast_2d(np.broadcast_to(bias_radius, resp.shape))
+            lo, hi = m[:, :-1], m[:, 1:]
+            hull = hull_distance([lo - b[:, :-1], lo + b[:, :-1], hi - b[:, 1:], hi + b[:, 1:]])
+            sag = np.maximum(segment_distance(resp, -1.0) - arc, 0.0)
+            seg = hull - sag - np.maximum(rho[:, 1:], rho[:, :-1])
+            if uncertainty_factor > 0.0:
+                seg = seg - uncertainty_factor * interpolation_uncertainty(resp)
+            d = np.maximum(d, seg)
     overlap = (f[1:] >= f_from_hz) & (f[:-1] <= f_to_hz)
     dmin = np.min(d[:, overlap], axis=1)
     with np.errstate(divide="ignore"):
@@ -295,6 +342,9 @@ def check_lti(
     # neither given (the baselines' call): the measured FRF with the Nyquist test's own
     # allowances, as before issue 15, plus the low-end gain guard
     rad = None if legacy else c_abs * pset.nominal_radius[None, :]
+    c_full = np.atleast_2d(np.broadcast_to(c_resp, loop.response.shape))
+    bias = None if legacy else (c_full * pset.bias_centre, c_full * pset.bias)
+    bias_rad = None if legacy else c_abs * pset.bias_radius[None, :]
     n = loop.response.shape[0]
     f1 = plant.frequencies_hz[0]
     low_s = None
@@ -350,7 +400,8 @@ def check_lti(
         ok &= ~bad
 
     s_meas = sensitivity_peak(loop, uncertainty_factor=spec.s_uncertainty_factor, radius=rad,
-                              interpolation=spec.s_interpolation)  # fmt: skip
+                              interpolation=spec.s_interpolation, bias=bias,
+                              bias_radius=bias_rad)  # fmt: skip
     s_peak_db = _db(s_meas if low_s is None else np.maximum(s_meas, np.max(low_s, axis=1)))
     if spec.modulus_margin_db is not None:
         bad = ~(s_peak_db < spec.modulus_margin_db)
@@ -366,7 +417,9 @@ def check_lti(
             reasons[i].append(f"|L| {peak[i]:.1f} dB > {max_db:.1f} dB in [{lo:g}, {hi:g}] Hz")
         ok &= ~bad
     for lo, hi, max_db in spec.sensitivity_bounds:
-        lin = sensitivity_peak(loop, lo, hi, spec.s_uncertainty_factor, rad, spec.s_interpolation)
+        lin = sensitivity_peak(
+            loop, lo, hi, spec.s_uncertainty_factor, rad, spec.s_interpolation, bias, bias_rad
+        )
         if low_s is not None:
             sel = (controller_low.frequencies_hz >= lo) & (controller_low.frequencies_hz <= hi)
             if np.any(sel):

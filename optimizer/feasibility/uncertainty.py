@@ -49,15 +49,20 @@ from optimizer.frf_data import Frd, FrdError
 @dataclass(frozen=True)
 class UncertaintyOptions:
     """Weights of the terms of the radius (module docstring); ``relative_floor=None``:
-    10 % without a second FRF, 1 % with one."""
+    10 % without a second FRF, 0.5 % of the local ``|P|`` with one; ``direction_factor``: how
+    far the bias may turn away from its segment, ``amplitude_factor_min``: the least ``q`` the
+    segment allows (:func:`bias_segment`)."""
 
     variance_sigmas: float = 3.0
     amplitude_factor: float = 2.0
     relative_floor: float | None = None
     floor_lines: int = 2
+    direction_factor: float = 50.0
+    amplitude_factor_min: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("variance_sigmas", "amplitude_factor"):
+        for name in ("variance_sigmas", "amplitude_factor", "direction_factor",
+                     "amplitude_factor_min"):  # fmt: skip
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise FrdError(name, f"must be finite and >= 0, got {v}")
@@ -127,13 +132,18 @@ class PlantSet:
     """Every plant the measurement could have come from: the measured ``plant`` with its disk
     radius per line (m/N) around it, the low-frequency box below its lowest line, and the same
     set's tighter disk around the bias-corrected ``centre`` (m/N) with ``centre_radius`` (m/N),
-    which the certificate uses (``None``: the measured plant and ``radius``)."""
+    which the certificate uses (``None``: the measured plant and ``radius``), and the same
+    plants as the bias segment ``segment_centre ± segment_half`` grown by ``segment_radius`` (m/N;
+    ``None`` without a second FRF), which keeps the bias's direction (:func:`bias_segment`)."""
 
     plant: Frd
     radius: np.ndarray
     low: LowFrequencyModel
     centre: np.ndarray | None = None
     centre_radius: np.ndarray | None = None
+    segment_centre: np.ndarray | None = None
+    segment_half: np.ndarray | None = None
+    segment_radius: np.ndarray | None = None
 
     @property
     def nominal(self) -> Frd:
@@ -146,6 +156,28 @@ class PlantSet:
     def nominal_radius(self) -> np.ndarray:
         """The disk radius (m/N) around :attr:`nominal`."""
         return self.radius if self.centre_radius is None else self.centre_radius
+
+    @property
+    def bias(self) -> np.ndarray:
+        """Half the bias segment per line (m/N, complex): the bias model puts the plant on the
+        segment :attr:`bias_centre` ``± bias`` (:func:`bias_segment`); zero without a second
+        FRF."""
+        if self.segment_half is None:
+            return np.zeros(np.shape(self.plant.response), dtype=complex)
+        return self.segment_half
+
+    @property
+    def bias_centre(self) -> np.ndarray:
+        """The bias segment's midpoint per line (m/N; without a second FRF :attr:`nominal`)."""
+        if self.segment_centre is None:
+            return np.asarray(self.nominal.response)
+        return self.segment_centre
+
+    @property
+    def bias_radius(self) -> np.ndarray:
+        """How far (m/N) from the bias segment a plant of the set may lie (without a second
+        FRF the disk's radius around :attr:`nominal`)."""
+        return self.nominal_radius if self.segment_radius is None else self.segment_radius
 
     def summary(self) -> dict:
         """For reports and logs: the plant type and the radii relative to ``|P|``."""
@@ -172,4 +204,38 @@ def plant_set(
     c, rc = centred_disk(plant, second, options)
     r = rc + np.abs(c - np.asarray(plant.response))
     low = fit_low_frequency(Frd(plant.frequencies_hz, c), rc, low_options)
-    return PlantSet(plant, r, low, c, rc)
+    if second is None:
+        return PlantSet(plant, r, low, c, rc)
+    return PlantSet(plant, r, low, c, rc, *bias_segment(plant, second, options))
+
+
+def bias_segment(
+    plant: Frd, second: Frd, options: UncertaintyOptions | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The plants of the bias model as a segment with a margin, per line (``(n_freq,)`` each):
+    ``(midpoint (m/N, complex), half segment (m/N, complex), radius (m/N))``.
+
+    The segment is ``P + q (P - P2)``, ``q in [q_min, q_max]`` (``amplitude_factor_min``,
+    ``amplitude_factor``; the disk of :func:`centred_disk` is its cover with ``q_min = 0``),
+    which keeps the bias's direction; the radius is the disk's noise and floor terms plus
+    ``min(1, direction_factor (|d| / |c|)^2) |d|`` (``d = P - P2``, ``c`` the disk's centre).
+
+    Calibrated on wb-111..126 (used by no test or validation), the true linear plant projected
+    on the line ``P + q d`` where ``|d| > 2 %`` of ``|P|``: ``q`` 0.57..1.55 at 10-20 Hz,
+    0.82..1.14 at 20-40 Hz, 0.87..1.07 at 40-100 Hz (friction's bias falls like ``A^-alpha``,
+    ``alpha`` 0.6..1.5); ``q_min = 0.3`` leaves 1.9x. The ``A^-alpha`` law keeps the direction
+    only where friction is a small part of the response; where it is a large part (10-20 Hz,
+    ``|d| / |c|`` 0.1-0.3) it turns with the amplitude: the true plant's distance from the
+    segment, beyond the noise terms, was at most ``31.6 (|d| / |c|)^2 |d|``; the default
+    factor 50 leaves 1.6x on the worst line.
+    """
+    opt = options or UncertaintyOptions()
+    c, rc = centred_disk(plant, second, opt)
+    p = np.asarray(plant.response)
+    d = p - np.asarray(second.response)
+    q_lo, q_hi = min(opt.amplitude_factor_min, opt.amplitude_factor), opt.amplitude_factor
+    rest = np.maximum(rc - 0.5 * q_hi * np.abs(d), 0.0)  # the noise and floor terms
+    with np.errstate(divide="ignore", invalid="ignore"):
+        turn = np.where(np.abs(c) > 0, opt.direction_factor * (np.abs(d) / np.abs(c)) ** 2, 1.0)
+    radius = rest + np.minimum(turn, 1.0) * np.abs(d)
+    return p + 0.5 * (q_lo + q_hi) * d, 0.5 * (q_hi - q_lo) * d, radius
