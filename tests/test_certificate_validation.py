@@ -20,9 +20,12 @@ def test_no_unstable_or_over_bound_accepts_on_an_unseen_machine() -> None:
             if s["spec"] == "job" and c["accepted"]:
                 assert c["true_peak_s_db_max_accepted"] <= 6.02 + 0.5
     # conservatism is bounded (measured 0.05 / 0.11 here; the certificate before the centred
-    # disks and the arc interpolation rejected 15-24 % in the job box)
-    assert out["false_reject_rate_box"] <= 0.15
+    # disks and the arc interpolation rejected 15-24 % in the job box); the stability spec
+    # gains most from the arcs deciding phase steps at modes (0.09 / 0.10 here)
+    assert out["false_reject_rate_box"] <= 0.10
     assert out["false_reject_rate_widened"] <= 0.25
+    stab = {s["spec"]: s for s in out["specs"]}["stability"]
+    assert stab["box"]["false_reject_rate"] <= 0.15
     job = {s["spec"]: s for s in out["specs"]}["job"]["box"]
     assert sum(job["false_reject_reasons"].values()) == job["false_rejects"]
     assert out["plant"]["plant_type"].startswith(("1 integrator", "2 integrators"))

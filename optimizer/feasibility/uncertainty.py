@@ -50,25 +50,27 @@ from optimizer.frf_data import Frd, FrdError
 class UncertaintyOptions:
     """Weights of the terms of the radius (module docstring); ``relative_floor=None``:
     10 % without a second FRF, 0.5 % of the local ``|P|`` with one; ``direction_factor``: how
-    far the bias may turn away from its segment, ``amplitude_factor_min``: the least ``q`` the
-    segment allows (:func:`bias_segment`)."""
+    far the bias may turn away from its segment, ``segment_factors``: the ``q`` range of the
+    segment (:func:`bias_segment`)."""
 
     variance_sigmas: float = 3.0
     amplitude_factor: float = 2.0
     relative_floor: float | None = None
     floor_lines: int = 2
     direction_factor: float = 50.0
-    amplitude_factor_min: float = 0.3
+    segment_factors: tuple[float, float] = (0.3, 1.8)
 
     def __post_init__(self) -> None:
-        for name in ("variance_sigmas", "amplitude_factor", "direction_factor",
-                     "amplitude_factor_min"):  # fmt: skip
+        for name in ("variance_sigmas", "amplitude_factor", "direction_factor"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise FrdError(name, f"must be finite and >= 0, got {v}")
         f = self.relative_floor
         if f is not None and not (np.isfinite(f) and 0 <= f < 1):
             raise FrdError("relative_floor", f"must be in [0, 1), got {f}")
+        lo, hi = self.segment_factors
+        if not (np.isfinite(hi) and 0 <= lo <= hi):
+            raise FrdError("segment_factors", f"need 0 <= q_min <= q_max, got {(lo, hi)}")
         if int(self.floor_lines) != self.floor_lines or self.floor_lines < 0:
             raise FrdError("floor_lines", f"must be an integer >= 0, got {self.floor_lines}")
 
@@ -215,15 +217,17 @@ def bias_segment(
     """The plants of the bias model as a segment with a margin, per line (``(n_freq,)`` each):
     ``(midpoint (m/N, complex), half segment (m/N, complex), radius (m/N))``.
 
-    The segment is ``P + q (P - P2)``, ``q in [q_min, q_max]`` (``amplitude_factor_min``,
-    ``amplitude_factor``; the disk of :func:`centred_disk` is its cover with ``q_min = 0``),
+    The segment is ``P + q (P - P2)``, ``q in segment_factors`` (the disk of
+    :func:`centred_disk` covers ``q in [0, amplitude_factor]``),
     which keeps the bias's direction; the radius is the disk's noise and floor terms plus
     ``min(1, direction_factor (|d| / |c|)^2) |d|`` (``d = P - P2``, ``c`` the disk's centre).
 
     Calibrated on wb-111..126 (used by no test or validation), the true linear plant projected
     on the line ``P + q d`` where ``|d| > 2 %`` of ``|P|``: ``q`` 0.57..1.55 at 10-20 Hz,
     0.82..1.14 at 20-40 Hz, 0.87..1.07 at 40-100 Hz (friction's bias falls like ``A^-alpha``,
-    ``alpha`` 0.6..1.5); ``q_min = 0.3`` leaves 1.9x. The ``A^-alpha`` law keeps the direction
+    ``alpha`` 0.72..1.5), on wb-201..210 (the validation machines) 0.56..1.38; ``[0.3, 1.8]``
+    leaves 1.9x below and 1.45x above the centre ``q = 1`` (``alpha >= 0.64``, the disk's
+    ``q_max = 2`` stays for HIGS and reset). The ``A^-alpha`` law keeps the direction
     only where friction is a small part of the response; where it is a large part (10-20 Hz,
     ``|d| / |c|`` 0.1-0.3) it turns with the amplitude: the true plant's distance from the
     segment, beyond the noise terms, was at most ``31.6 (|d| / |c|)^2 |d|``; the default
@@ -233,8 +237,8 @@ def bias_segment(
     c, rc = centred_disk(plant, second, opt)
     p = np.asarray(plant.response)
     d = p - np.asarray(second.response)
-    q_lo, q_hi = min(opt.amplitude_factor_min, opt.amplitude_factor), opt.amplitude_factor
-    rest = np.maximum(rc - 0.5 * q_hi * np.abs(d), 0.0)  # the noise and floor terms
+    q_lo, q_hi = opt.segment_factors
+    rest = np.maximum(rc - 0.5 * opt.amplitude_factor * np.abs(d), 0.0)  # noise and floor terms
     with np.errstate(divide="ignore", invalid="ignore"):
         turn = np.where(np.abs(c) > 0, opt.direction_factor * (np.abs(d) / np.abs(c)) ** 2, 1.0)
     radius = rest + np.minimum(turn, 1.0) * np.abs(d)
