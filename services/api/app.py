@@ -34,14 +34,28 @@ def open_job_manager(settings: ApiSettings, hal: HalClient):
     from services.api.connector import SharedHalConnector
     from services.jobs.manager import JobManager
     from services.jobs.store import open_store
+    from services.jobs.worker import WorkerSession
 
     where = ", ".join(settings.connect) or "the service's Zenoh session"
     connector = SharedHalConnector(hal, timeout_s=settings.hal_timeout_s, endpoint=where)
     store = open_store(settings.store or settings.runs_dir / "jobs.sqlite")
+    # each job in a worker process with a session of its own to the same endpoints, so the
+    # HTTP server and the job do not share a GIL (services.jobs.worker)
+    session = WorkerSession(
+        connect=tuple(settings.connect), mode=settings.zenoh_mode, lease_ms=settings.lease_ms,
+        tls=settings.tls, timeout_s=settings.hal_timeout_s, endpoint=where,
+    )  # fmt: skip
     return JobManager(
         runs_dir=settings.runs_dir, connector=connector, max_live_jobs=settings.max_live_jobs,
         store=store, instance_id=settings.instance,
+        worker_session=session if _workers_possible(settings) else None,
     )  # fmt: skip
+
+
+def _workers_possible(settings: ApiSettings) -> bool:
+    """Whether jobs run in worker processes: asked for, and the worker's own session can reach
+    the nodes (it connects to ``connect``; nodes that connected to our ``listen`` it cannot)."""
+    return settings.job_workers == "process" and bool(settings.connect) and not settings.listen
 
 
 def open_fleet_manager(settings: ApiSettings, hal: HalClient, jobs):

@@ -9,6 +9,18 @@ from pathlib import Path
 from hal.zenoh_config import DEFAULT_LEASE_MS, TlsFiles
 
 TOKEN_ENV = "SETTLE_API_TOKEN"
+WORKERS_ENV = "SETTLE_JOB_WORKERS"
+
+
+def workers_from_env() -> str:
+    """Where jobs run: ``process`` (default: a worker process per job, see
+    :mod:`services.jobs.worker`) or ``thread`` (in the service's process: no ~1.3 s of CPU to
+    start a worker, but every HTTP request then takes GIL time from the job), from
+    ``SETTLE_JOB_WORKERS``."""
+    value = os.environ.get(WORKERS_ENV, "process") or "process"
+    if value not in ("process", "thread"):
+        raise ValueError(f"{WORKERS_ENV}: expected 'process' or 'thread', got {value!r}")
+    return value
 
 
 def token_from_env() -> str | None:
@@ -44,3 +56,6 @@ class ApiSettings:
     store: str | None = None
     zenoh_mode: str = "peer"
     instance: str | None = None
+    # "process": each job in a worker process (needs ``connect`` endpoints, and no ``listen``:
+    # the worker's own session reaches the nodes through them); "thread": in this process
+    job_workers: str = field(default_factory=workers_from_env)

@@ -1,9 +1,13 @@
 """Busy clients against a flat-out job, for ``settle bench --only clients``.
 
-A ``settle serve --embedded-axis wb-ref`` process (the node flat out, pace 0) runs one long job;
-while it runs the bench switches ``pollers`` clients polling ``GET /jobs/{id}`` once a second
-(what a dashboard does) and ``sse`` clients reading ``/jobs/{id}/events`` on and off in
-alternating windows of ``window_s``. Both conditions are measured in the same run, interleaved,
+A ``settle serve --embedded-axis wb-ref`` process (the node flat out, pace 0) runs PID jobs back
+to back — the tuner ends a job when it is done (issue 18's ends once the tau interval is within
+1 %, ~150 experiments), so whatever it does the bench starts the next — while it switches
+``pollers`` clients polling ``GET /jobs/{id}`` once a second (what a dashboard does) and ``sse``
+clients reading ``/jobs/{id}/events`` on and off in alternating windows of ``window_s``. A window
+counts only when one job was in its ESC phase at both its ends (a job starting or ending in it
+is not flat out), and the bench runs until each kind has ``min_windows`` of them; it raises
+if that takes longer than ``max_s``. Both conditions are measured in the same run, interleaved,
 so a machine whose load drifts (other processes) moves both alike: the figures are ratios of
 on-windows to off-windows. ``measure()`` returns
 
@@ -13,13 +17,17 @@ on-windows to off-windows. ``measure()`` returns
   <= 0.10);
 - ``service_cpu_ms_per_experiment_alone`` / ``_loaded``: CPU time (user + system, from /proc)
   of the service process per ESC experiment in those windows: what the clients cost the service;
+  ``worker_cpu_ms_per_experiment_*``: the same for the job's worker process (the tuner, the
+  certificates, the log; 0 with ``workers="thread"``, where that is in the service's figure);
 - ``sse_delay_p50_s`` / ``sse_delay_p99_s``: how long after the job emitted an event the SSE
   readers had it (same machine, same clock; goal p99 <= 1 s); ``sse_events`` received;
-  ``poll_p50_s`` / ``poll_p99_s``: the pollers' response time (goal p99 <= 1 s);
-- ``windows``: how many of each.
+  ``poll_p50_s`` / ``poll_p99_s``: the pollers' response time;
+- ``windows``: how many of each; ``jobs``: how many jobs ran.
 
-The clients are threads of this process, so they share the machine's two cores with the service
-and the node, as a dashboard on the line PC would.
+The clients are threads of this process, so they share the machine's two cores with the service,
+the job's worker and the node, as a dashboard on the line PC would. ``workers="thread"`` runs the
+jobs in the service's process (``SETTLE_JOB_WORKERS=thread``), as before issue 13's worker
+processes, for a paired comparison: ``python -m services.bench.clients thread``.
 """
 
 from __future__ import annotations
@@ -100,67 +108,143 @@ def _clients_on(url: str, job_id: str, pollers: int, sse: int, polls: list, dela
     return stop, threads
 
 
-def _job(url: str, pid: int, n: int, pollers: int, sse: int, window_s: float) -> dict[str, Any]:
-    """One job with the clients switched on and off; per window (start, end, on, CPU s)."""
-    import httpx
+class _Jobs:
+    """Jobs back to back on the axis: a tuner that ends early (issue 18's PID ends once the tau
+    interval is within 1 %, ~150 experiments) must not end the bench. ``now()``: the current
+    job's id and whether it is in its ESC phase."""
 
+    def __init__(self, url: str, n: int) -> None:
+        import httpx
+
+        self.http = httpx.Client(base_url=url, timeout=60)
+        self.n = n
+        self.ids: list[str] = []
+        self._lock = threading.Lock()
+
+    def now(self) -> tuple[str, bool]:
+        """The running job (starting the next one when the last ended) and whether its ESC
+        phase runs."""
+        with self._lock:
+            if self.ids:
+                j = self.http.get(f"/jobs/{self.ids[-1]}").json()
+                if j["state"] not in _FINAL:
+                    return self.ids[-1], j["progress"].get("phase") == "esc"
+                if j["state"] != "done":
+                    raise RuntimeError(f"bench job {self.ids[-1]} {j['state']}: {j['error']}")
+            r = self.http.post("/jobs", json=_spec(self.n))
+            r.raise_for_status()
+            self.ids.append(r.json()["id"])
+            return self.ids[-1], False
+
+    def esc_times(self, job_id: str) -> np.ndarray:
+        """Log times (s since the epoch) of the job's ESC experiments."""
+        xs = self.http.get(f"/jobs/{job_id}/experiments").json()
+        return np.array([x["log_time_ns"] for x in xs if "-esc-" in x["experiment_id"]]) * 1e-9
+
+
+def _job(
+    url: str, pid: int, n: int, pollers: int, sse: int, window_s: float, min_windows: int,
+    max_s: float,
+) -> dict[str, Any]:  # fmt: skip
+    """Clients switched on and off in alternating windows, jobs back to back, until each kind
+    has ``min_windows`` whole windows inside one job's ESC phase; per window (start, end, on,
+    service CPU s, job workers' CPU s, job id). Raises when that takes more than ``max_s``."""
     polls: list[float] = []
     delays: list[float] = []
-    windows: list[tuple[float, float, bool, float]] = []
-    with httpx.Client(base_url=url, timeout=60) as http:
-        r = http.post("/jobs", json=_spec(n))
-        r.raise_for_status()
-        job_id = r.json()["id"]
-        # the FRF and the first experiments (start-up) run before the first window
-        while http.get(f"/jobs/{job_id}").json()["progress"].get("experiments", 0) < 5:
-            time.sleep(0.2)
-        deadline, on = time.monotonic() + 900, False
-        while True:
+    windows: list[tuple[float, float, bool, float, float, str]] = []
+    jobs = _Jobs(url, n)
+    try:
+        deadline, on = time.monotonic() + max_s, False
+        while min(sum(w[2] == k for w in windows) for k in (False, True)) < min_windows:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"bench job {job_id} did not end within 900 s")
+                _check_windows(windows, min_windows, f"within {max_s:g} s")
+            job0, esc0 = jobs.now()
             stop, threads = (
-                _clients_on(url, job_id, pollers, sse, polls, delays) if on else (None, [])
+                _clients_on(url, job0, pollers, sse, polls, delays) if on else (None, [])
             )
             t0, cpu0 = time.time(), _cpu_s(pid)
+            wcpu0 = _workers_cpu_s(pid)
             time.sleep(window_s)
             t1, cpu1 = time.time(), _cpu_s(pid)
+            wcpu1 = _workers_cpu_s(pid)
             if stop is not None:
                 stop.set()
-            state = http.get(f"/jobs/{job_id}").json()["state"]
-            windows.append((t0, t1, on, cpu1 - cpu0))
+            job1, esc1 = jobs.now()
             for t in threads:
                 t.join(0.0)  # readers leave at their next event; never waited for
-            if state in _FINAL:
-                break
+            whole = job0 == job1 and esc0 and esc1 and set(wcpu0) == set(wcpu1)
+            if whole:  # else a job ended or began in it: not a flat-out window
+                worker = sum(wcpu1.values()) - sum(wcpu0.values())
+                windows.append((t0, t1, on, cpu1 - cpu0, worker, job0))
             on = not on
-        xs = http.get(f"/jobs/{job_id}/experiments").json()
-    t = np.array([x["log_time_ns"] for x in xs if "-esc-" in x["experiment_id"]], float) * 1e-9
-    return {"t": t, "windows": windows, "polls": polls, "delays": delays}
+        times = {j: jobs.esc_times(j) for j in {w[5] for w in windows}}
+    finally:
+        jobs.http.close()
+    return {"times": times, "windows": windows, "polls": polls, "delays": delays,
+            "jobs": len(jobs.ids)}  # fmt: skip
 
 
-def _rates(t: np.ndarray, windows: list, settle_s: float) -> dict[bool, tuple[float, float, int]]:
+def _check_windows(windows: list, min_windows: int, when: str) -> None:
+    """Raise unless each kind (alone, loaded) has ``min_windows`` windows: a figure from fewer
+    is no figure (a NaN or one window would pass for a result)."""
+    k = {c: sum(w[2] == c for w in windows) for c in (False, True)}
+    if min(k.values()) < min_windows:
+        raise RuntimeError(
+            f"clients bench: {k[False]} windows alone and {k[True]} loaded inside an ESC phase "
+            f"{when}; {min_windows} of each are needed"
+        )
+
+
+def _workers_cpu_s(pid: int) -> dict[int, float]:
+    """CPU seconds so far of each job worker process (:mod:`services.jobs.worker`) of ``pid``
+    that is running a job (a spare waiting for one is left out: it does not run)."""
+    out = {}
+    for child in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (child / "stat").read_text()
+            if int(stat.rsplit(")", 1)[1].split()[1]) != pid:
+                continue
+            cmd = (child / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if b"services.jobs.worker" in cmd:
+            out[int(child.name)] = _cpu_s(int(child.name))
+    return out
+
+
+def _rates(
+    times: dict[str, np.ndarray], windows: list, settle_s: float
+) -> dict[bool, tuple[float, float, float, int]]:
     """Per condition (clients off / on): ESC experiments per s over its windows, each trimmed
-    by ``settle_s`` at its start; service CPU ms per ESC experiment over the whole windows;
-    the number of windows. The last window (where the job ended) is left out."""
+    by ``settle_s`` at its start; the service's and the job workers' CPU ms per ESC experiment
+    over the whole windows; the number of windows."""
     out = {}
     for on in (False, True):
-        mine = [(a, b, c) for a, b, o, c in windows[:-1] if o == on]
-        count = sum(int(np.count_nonzero((t >= a + settle_s) & (t < b))) for a, b, _ in mine)
-        dur = sum(b - a - settle_s for a, b, _ in mine)
-        whole = sum(int(np.count_nonzero((t >= a) & (t < b))) for a, b, _ in mine)
-        cpu_ms = 1e3 * sum(c for _, _, c in mine)
+        mine = [w for w in windows if w[2] == on]
+        count = whole = 0
+        for a, b, _, _, _, job in mine:
+            t = times[job]
+            count += int(np.count_nonzero((t >= a + settle_s) & (t < b)))
+            whole += int(np.count_nonzero((t >= a) & (t < b)))
+        dur = sum(w[1] - w[0] - settle_s for w in mine)
+        cpu_ms = 1e3 * sum(w[3] for w in mine)
+        worker_ms = 1e3 * sum(w[4] for w in mine)
+        nan = float("nan")
         out[on] = (
-            count / dur if dur > 0 else float("nan"),
-            cpu_ms / whole if whole else float("nan"),
+            count / dur if dur > 0 else nan,
+            cpu_ms / whole if whole else nan,
+            worker_ms / whole if whole else nan,
             len(mine),
         )
     return out
 
 
 def measure(
-    n: int = 1500, pollers: int = 16, sse: int = 4, window_s: float = 4.0, settle_s: float = 0.5
-) -> dict[str, Any]:
-    """See the module docstring; ``n`` ESC experiments in the job."""
+    n: int = 1500, pollers: int = 16, sse: int = 4, window_s: float = 4.0, settle_s: float = 0.5,
+    min_windows: int = 6, max_s: float = 900.0, workers: str = "process",
+) -> dict[str, Any]:  # fmt: skip
+    """See the module docstring; ``n`` ESC experiments at most per job; ``workers``: where the
+    service runs jobs (``SETTLE_JOB_WORKERS``: ``process`` or ``thread``)."""
     import httpx
 
     from services.embedded import free_port
@@ -170,6 +254,7 @@ def measure(
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PACKAGE_ROOT), env.get("PYTHONPATH")) if p)
     env.pop("SETTLE_API_TOKEN", None)
+    env["SETTLE_JOB_WORKERS"] = workers
     with tempfile.TemporaryDirectory() as runs:
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "serve", "--port", str(port),
@@ -187,22 +272,29 @@ def measure(
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError("settle serve did not come up for the clients bench")
                 time.sleep(0.2)
-            run = _job(url, proc.pid, n, pollers, sse, window_s)
+            run = _job(url, proc.pid, n, pollers, sse, window_s, min_windows, max_s)
         finally:
             proc.terminate()
             proc.wait(30)
-    rates = _rates(run["t"], run["windows"], settle_s)
-    (alone, cpu_alone, k_off), (loaded, cpu_loaded, k_on) = rates[False], rates[True]
+    _check_windows(run["windows"], min_windows, "at the end")
+    rates = _rates(run["times"], run["windows"], settle_s)
+    (alone, cpu_alone, w_alone, k_off), (loaded, cpu_loaded, w_loaded, k_on) = (
+        rates[False], rates[True]
+    )  # fmt: skip
     d = np.array(run["delays"]) if run["delays"] else np.array([np.nan])
     p = np.array(run["polls"]) if run["polls"] else np.array([np.nan])
     return {
         "clients": {"pollers_1hz": pollers, "sse": sse},
+        "job_workers": workers,
+        "jobs": run["jobs"],
         "windows": {"alone": k_off, "loaded": k_on, "window_s": window_s},
         "experiments_per_s_alone": round(alone, 1),
         "experiments_per_s_loaded": round(loaded, 1),
         "throughput_loss": round(1.0 - loaded / alone, 3),
         "service_cpu_ms_per_experiment_alone": round(cpu_alone, 2),
         "service_cpu_ms_per_experiment_loaded": round(cpu_loaded, 2),
+        "worker_cpu_ms_per_experiment_alone": round(w_alone, 2),
+        "worker_cpu_ms_per_experiment_loaded": round(w_loaded, 2),
         "sse_events": int(len(run["delays"])),
         "sse_delay_p50_s": round(float(np.percentile(d, 50)), 3),
         "sse_delay_p99_s": round(float(np.percentile(d, 99)), 3),
@@ -212,4 +304,4 @@ def measure(
 
 
 if __name__ == "__main__":
-    print(json.dumps(measure(), indent=2))
+    print(json.dumps(measure(workers=sys.argv[1] if len(sys.argv) > 1 else "process"), indent=2))

@@ -80,17 +80,16 @@ from services.jobs.connectors import AxisLink, HalConnector, LocalConnector
 from services.jobs.errors import (
     AxisBusy,
     AxisUnavailable,
-    JobCancelled,
     JobConflict,
-    JobFailed,
     JobNotFound,
     QueueFull,
 )
-from services.jobs.runner import JobRun
+from services.jobs.execution import LiveJob, execute, request_stop
 from services.jobs.spec import JobSpec, parse_logged_spec, parse_spec
 from services.jobs.store import JobStore, json_safe
 from services.jobs.subscription import Subscription
-from services.mcap_log import JobLog, LogContents, read_log
+from services.jobs.worker import JobOrder, WorkerHandle, WorkerPool, WorkerSession
+from services.mcap_log import LogContents, read_log
 
 __all__ = ["JobManager", "FINAL_STATES", "RESUMABLE_STATES", "new_job_id"]
 
@@ -112,63 +111,8 @@ def new_job_id(machine: str) -> str:
     return f"{machine}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
 
 
-class _Job:
-    """A job's live state in this process; mutated only under ``cond``."""
-
-    def __init__(self, job_id: str, spec: JobSpec, log_path: Path) -> None:
-        self.id = job_id
-        self.spec = spec
-        self.log_path = log_path
-        self.state = "queued"
-        self.error = ""
-        self.result: dict[str, Any] | None = None
-        self.progress: dict[str, Any] = {
-            "phase": "queued", "experiments": 0, "executed": 0, "replayed": 0,
-            "max_experiments": spec.budget.max_experiments, "tau_lo": None, "tau_hi": None,
-            "j_best_m": None, "best_settling_ms": None,
-        }  # fmt: skip
-        self.cond = threading.Condition()
-        self.pause_requested = False
-        self.cancel_requested = False
-        self.interrupt_requested = False
-        self.lease_lost: str | None = None
-        self.log: _GatedLog | None = None
-        self.running_experiment: str | None = None
-        self.link: AxisLink | None = None
-        self.thread: threading.Thread | None = None
-        self.seq = 0
-        self.subscribers: list[Subscription] = []
-
-
-class _GatedLog:
-    """The job's log as the pipeline sees it: after :meth:`shut` every ``write_*`` is dropped,
-    so an experiment aborted by an interrupt is not logged as if it had run (a resume must run
-    it again). A write in progress finishes before :meth:`shut` returns."""
-
-    def __init__(self, log: JobLog) -> None:
-        self._log = log
-        self._open = True
-        self._gate = threading.Lock()
-
-    def shut(self) -> None:
-        with self._gate:
-            self._open = False
-
-    def size(self, path: Path) -> int | None:
-        """``path``'s size now, between two writes."""
-        with self._gate:
-            return path.stat().st_size if path.exists() else None
-
-    def __getattr__(self, name: str) -> Any:
-        attr = getattr(self._log, name)
-        if not (name.startswith("write_") and callable(attr)):
-            return attr
-
-        def gated(*args: Any, **kwargs: Any) -> Any:
-            with self._gate:
-                return attr(*args, **kwargs) if self._open else None
-
-        return gated
+# a job's live state in this process (the name the runner's type hints use)
+_Job = LiveJob
 
 
 class JobManager:
@@ -184,6 +128,7 @@ class JobManager:
         max_live_jobs: int = 16,
         instance_id: str | None = None,
         heartbeat_s: float = 1.0,
+        worker_session: WorkerSession | None = None,
     ) -> None:
         self.runs_dir = Path(runs_dir)
         self.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -205,6 +150,9 @@ class JobManager:
         self.store.heartbeat(self.instance)
         self._heart = threading.Thread(target=self._beat, name="store-heartbeat", daemon=True)
         self._heart.start()
+        # jobs in worker processes (the service) or in threads of this one (settle run)
+        self.worker_session = worker_session
+        self._workers = WorkerPool() if worker_session is not None else None
 
     def _beat(self) -> None:
         while not self._beating.wait(self.heartbeat_s):
@@ -271,6 +219,7 @@ class JobManager:
                 raise JobConflict(f"state: job {job_id!r} is {job.state}")
             job.pause_requested = True
             job.cond.notify_all()
+        self._tell(job, ("pause",))
 
     def resume(self, job_id: str) -> None:
         """Un-pause a paused job, or restart an interrupted / failed one from its log."""
@@ -281,6 +230,7 @@ class JobManager:
                     raise JobConflict(f"state: job {job_id!r} is {job.state}, not paused")
                 job.pause_requested = False
                 job.cond.notify_all()
+            self._tell(job, ("resume",))
             return
         rec = self.store.get(job_id)
         if rec is None:
@@ -327,10 +277,9 @@ class JobManager:
         with job.cond:
             if job.state in FINAL_STATES:
                 raise JobConflict(f"state: job {job_id!r} is {job.state}")
-            job.cancel_requested = True
-            eid, link = job.running_experiment, job.link
-            job.cond.notify_all()
-        self._abort_at_axis(eid, link)
+        eid = request_stop(job, interrupt=False)
+        if not self._tell(job, ("cancel",)):
+            self._abort_at_axis(eid, job.link)
 
     @staticmethod
     def _abort_at_axis(eid: str | None, link: AxisLink | None) -> None:
@@ -372,6 +321,9 @@ class JobManager:
         record the writer has not finished."""
         path = self.log_path(job_id)
         job = self._jobs.get(job_id)
+        if job is not None and job.worker is not None and job.thread.is_alive():
+            with job.cond:  # as the worker last reported it, after a write
+                return path, job.log_size
         gate = None if job is None or job.log is None else job.log
         if gate is not None:
             return path, gate.size(path)
@@ -467,19 +419,24 @@ class JobManager:
         deadline = time.monotonic() + timeout_s
         for job in live:
             job.thread.join(max(deadline - time.monotonic(), 0.1))
+        if self._workers is not None:
+            self._workers.close()
         self.connector.close()
         self._beating.set()
         self._heart.join()
         self.store.close()
 
     def _interrupt(self, job: _Job) -> None:
-        with job.cond:
-            job.interrupt_requested = job.cancel_requested = True
-            eid, link, log = job.running_experiment, job.link, job.log
-            job.cond.notify_all()
-        if log is not None:
-            log.shut()
-        self._abort_at_axis(eid, link)
+        eid = request_stop(job, interrupt=True)
+        if not self._tell(job, ("interrupt",)):
+            self._abort_at_axis(eid, job.link)
+
+    @staticmethod
+    def _tell(job: _Job, msg: tuple) -> bool:
+        """Send a control to the job's worker; False when it runs in a thread here (or its
+        worker is gone), where the flags set under ``job.cond`` are the control."""
+        worker: WorkerHandle | None = job.worker
+        return worker is not None and worker.send(msg)
 
     # ------------------------------------------------------------------ internals
     def _live(self, job_id: str) -> _Job:
@@ -533,12 +490,10 @@ class JobManager:
             except Exception:  # the node is away (the pipeline waits for it): renew when back
                 continue
             if not reply.granted:
-                with job.cond:
-                    job.lease_lost = "lease lost: " + busy_message(axis.machine, axis.axis, reply)
-                    job.cancel_requested = True
-                    eid = job.running_experiment
-                    job.cond.notify_all()
-                self._abort_at_axis(eid, job.link)
+                lost = "lease lost: " + busy_message(axis.machine, axis.axis, reply)
+                eid = request_stop(job, interrupt=False, lease_lost=lost)
+                if not self._tell(job, ("lease_lost", lost)):
+                    self._abort_at_axis(eid, job.link)
                 return
 
     def _start(self, job: _Job, resume: bool) -> None:
@@ -549,12 +504,14 @@ class JobManager:
         )
         job.thread.start()
 
-    def emit(self, job: _Job, kind: str, data: dict[str, Any]) -> None:
+    def emit(self, job: _Job, kind: str, data: dict[str, Any], at: float | None = None) -> None:
+        """Send an event to the job's subscribers and every listener; ``at``: when it happened
+        (s since the epoch; a worker's clock is ours), default now."""
         with job.cond:
             job.seq += 1
             event = {
-                "job_id": job.id, "seq": job.seq, "time": time.time(), "kind": kind,
-                "data": json_safe(data),
+                "job_id": job.id, "seq": job.seq, "time": time.time() if at is None else at,
+                "kind": kind, "data": json_safe(data),
             }  # fmt: skip
             subs = list(job.subscribers)
         for q in subs:
@@ -585,7 +542,10 @@ class JobManager:
         )
         holder.start()
         try:
-            state, error = self._execute(job, resume)
+            if self._workers is None:
+                state, error = execute(self, job, resume)
+            else:
+                state, error = self._follow_worker(job, resume)
         finally:
             done.set()
             holder.join()
@@ -593,64 +553,64 @@ class JobManager:
         # final only once the axis is free: whoever waits for it may take the axis at once
         self.set_state(job, state, error)
 
-    def _execute(self, job: _Job, resume: bool) -> tuple[str, str | None]:
-        """The pipeline with its log; the final state and error (the log closed)."""
-        log: JobLog | None = None
+    def _follow_worker(self, job: _Job, resume: bool) -> tuple[str, str | None]:
+        """Run the job in a worker process and mirror it here until its final message; the
+        final state and error (see :mod:`services.jobs.worker`)."""
+        assert self._workers is not None and self.worker_session is not None
+        worker = self._workers.take()
+        order = JobOrder(job.id, job.spec, str(job.log_path), resume, self.progress_every_s,
+                         self.lease_ttl_s, self.worker_session)  # fmt: skip
+        worker.send(order)  # first: the worker takes its first message for the order
+        with job.cond:
+            job.worker = worker
+            stop = job.interrupt_requested, job.cancel_requested, job.pause_requested
+        # a control that came before the worker was known here (twice is harmless)
+        if stop[0] or stop[1]:
+            worker.send(("interrupt",) if stop[0] else ("cancel",))
+        elif stop[2]:
+            worker.send(("pause",))
         try:
-            self.set_state(job, "running")
-            if resume:
-                log = JobLog.resume(job.log_path)
-                cache: dict[str, Any] = {
-                    x.result.experiment_id: x.result for x in log.previous.frfs
-                }
-                cache.update(
-                    {x.request.experiment_id: (x.request, x.result)
-                     for x in log.previous.experiments}
-                )  # fmt: skip
-                log.write_event("resumed", f"{len(cache)} logged experiments to replay")
-            else:
-                job.log_path.parent.mkdir(parents=True, exist_ok=True)
-                log = JobLog(job.log_path, job.id)
-                log.write_spec(job.spec)
-                cache = {}
-            gated = _GatedLog(log)
-            with job.cond:
-                job.log = gated
-                stopping = job.interrupt_requested
-            if stopping:  # close() came while the log was opening
-                gated.shut()
-                raise JobCancelled()
-            result = JobRun(self, job, job.link, gated, cache).run()
-            log.write_result(result)
-            log.close()
-            with job.cond:
-                job.result = result
-            self.store.update(job.id, result=result)
-            self.emit(job, "result", result)
-            return "done", None
-        except JobCancelled:
-            if job.interrupt_requested:
-                self._close_log(log, "interrupted", "the process is stopping; resumable")
-                return "interrupted", None
-            if job.lease_lost is not None:
-                self._close_log(log, "failed", job.lease_lost)
-                return "failed", job.lease_lost
-            self._close_log(log, "cancelled", "cancelled by request")
-            return "cancelled", None
-        except JobFailed as exc:
-            self._close_log(log, "failed", str(exc))
-            return "failed", str(exc)
-        except Exception as exc:  # a bug or an unexpected axis answer: the job fails, with why
-            reason = f"{type(exc).__name__}: {exc}"
-            self._close_log(log, "failed", reason)
-            return "failed", reason
+            while True:
+                try:
+                    msg = worker.recv()
+                except EOFError:
+                    return self._worker_died(job, worker)
+                kind, progress, size = msg[0], msg[-2], msg[-1]
+                with job.cond:
+                    job.progress = progress
+                    if size is not None:
+                        job.log_size = size
+                if kind == "event":
+                    self.emit(job, msg[1], msg[2], at=msg[3])
+                elif kind == "state":
+                    self.set_state(job, msg[1], msg[2])
+                elif kind == "store":
+                    fields = msg[1]
+                    if "result" in fields:
+                        with job.cond:
+                            job.result = fields["result"]
+                    self.store.update(job.id, **fields)
+                elif kind == "final":
+                    worker.close()
+                    worker.wait(10)
+                    return msg[1], msg[2]
+        finally:
+            worker.close()
 
-    @staticmethod
-    def _close_log(log: JobLog | None, kind: str, message: str) -> None:
-        if log is None:
-            return
-        try:
-            log.write_event(kind, message)
-            log.close()
-        except RuntimeError:  # already closed
-            pass
+    def _worker_died(self, job: _Job, worker: WorkerHandle) -> tuple[str, str | None]:
+        """The worker ended without its final message: it was killed or crashed. Whatever ran
+        at the axis is aborted (we hold the lease, so it is this job's); the log holds what
+        was flushed, and a resume continues from it."""
+        code = worker.wait(10)
+        if job.link is not None and job.link.abort is not None:
+            try:
+                job.link.abort(None)
+            except Exception:  # the axis may be gone too
+                pass
+        if job.interrupt_requested:
+            return "interrupted", None
+        how = f"signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        return "failed", (
+            f"the job's worker process (pid {worker.pid}) died ({how}); resume continues from "
+            "its log"
+        )
