@@ -53,10 +53,16 @@ _UPPER = [2.0e6, 3.3e8, 2866.0, 4500.0]
 _FINAL = ("done", "failed", "cancelled")
 
 
-def _spec(n: int) -> dict[str, Any]:
+def _spec(n: int, family: str = "pid") -> dict[str, Any]:
+    """The bench's job: PID (ESC with issue 18's model-based levels: ~100 ms of tuner CPU per
+    experiment) or ``higs`` (the DIRECT levels: a few ms; the node's HIGS loop is the cost)."""
+    controller = (
+        {"search": "pid", "lower": _LOWER, "upper": _UPPER} if family == "pid" else
+        {"family": family}
+    )  # fmt: skip
     return {
         "name": "bench clients", "axis": {"machine": "wb-ref"}, "baselines": [],
-        "controller": {"search": "pid", "lower": _LOWER, "upper": _UPPER},
+        "controller": controller,
         "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
         "budget": {"max_experiments": n, "max_experiments_per_tau": n},
     }  # fmt: skip
@@ -113,11 +119,12 @@ class _Jobs:
     interval is within 1 %, ~150 experiments) must not end the bench. ``now()``: the current
     job's id and whether it is in its ESC phase."""
 
-    def __init__(self, url: str, n: int) -> None:
+    def __init__(self, url: str, n: int, family: str) -> None:
         import httpx
 
         self.http = httpx.Client(base_url=url, timeout=60)
         self.n = n
+        self.family = family
         self.ids: list[str] = []
         self._lock = threading.Lock()
 
@@ -131,7 +138,7 @@ class _Jobs:
                     return self.ids[-1], j["progress"].get("phase") == "esc"
                 if j["state"] != "done":
                     raise RuntimeError(f"bench job {self.ids[-1]} {j['state']}: {j['error']}")
-            r = self.http.post("/jobs", json=_spec(self.n))
+            r = self.http.post("/jobs", json=_spec(self.n, self.family))
             r.raise_for_status()
             self.ids.append(r.json()["id"])
             return self.ids[-1], False
@@ -144,7 +151,7 @@ class _Jobs:
 
 def _job(
     url: str, pid: int, n: int, pollers: int, sse: int, window_s: float, min_windows: int,
-    max_s: float,
+    max_s: float, family: str,
 ) -> dict[str, Any]:  # fmt: skip
     """Clients switched on and off in alternating windows, jobs back to back, until each kind
     has ``min_windows`` whole windows inside one job's ESC phase; per window (start, end, on,
@@ -152,7 +159,7 @@ def _job(
     polls: list[float] = []
     delays: list[float] = []
     windows: list[tuple[float, float, bool, float, float, str]] = []
-    jobs = _Jobs(url, n)
+    jobs = _Jobs(url, n, family)
     try:
         deadline, on = time.monotonic() + max_s, False
         while min(sum(w[2] == k for w in windows) for k in (False, True)) < min_windows:
@@ -241,7 +248,7 @@ def _rates(
 
 def measure(
     n: int = 1500, pollers: int = 16, sse: int = 4, window_s: float = 4.0, settle_s: float = 0.5,
-    min_windows: int = 6, max_s: float = 900.0, workers: str = "process",
+    min_windows: int = 6, max_s: float = 900.0, workers: str = "process", family: str = "pid",
 ) -> dict[str, Any]:  # fmt: skip
     """See the module docstring; ``n`` ESC experiments at most per job; ``workers``: where the
     service runs jobs (``SETTLE_JOB_WORKERS``: ``process`` or ``thread``)."""
@@ -272,7 +279,7 @@ def measure(
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError("settle serve did not come up for the clients bench")
                 time.sleep(0.2)
-            run = _job(url, proc.pid, n, pollers, sse, window_s, min_windows, max_s)
+            run = _job(url, proc.pid, n, pollers, sse, window_s, min_windows, max_s, family)
         finally:
             proc.terminate()
             proc.wait(30)
@@ -286,6 +293,7 @@ def measure(
     return {
         "clients": {"pollers_1hz": pollers, "sse": sse},
         "job_workers": workers,
+        "family": family,
         "jobs": run["jobs"],
         "windows": {"alone": k_off, "loaded": k_on, "window_s": window_s},
         "experiments_per_s_alone": round(alone, 1),
@@ -304,4 +312,7 @@ def measure(
 
 
 if __name__ == "__main__":
-    print(json.dumps(measure(workers=sys.argv[1] if len(sys.argv) > 1 else "process"), indent=2))
+    # python -m services.bench.clients [process|thread] [pid|higs]
+    given = sys.argv[1:3]
+    argv = given + ["process", "pid"][len(given) :]
+    print(json.dumps(measure(workers=argv[0], family=argv[1]), indent=2))
