@@ -19,6 +19,8 @@ on-windows to off-windows. ``measure()`` returns
   of the service process per ESC experiment in those windows: what the clients cost the service;
   ``worker_cpu_ms_per_experiment_*``: the same for the job's worker process (the tuner, the
   certificates, the log; 0 with ``workers="thread"``, where that is in the service's figure);
+  ``worker_cpu_s_per_s_*``: the worker's CPU seconds per second, the share of the machine the
+  job got;
 - ``sse_delay_p50_s`` / ``sse_delay_p99_s``: how long after the job emitted an event the SSE
   readers had it (same machine, same clock; goal p99 <= 1 s); ``sse_events`` received;
   ``poll_p50_s`` / ``poll_p99_s``: the pollers' response time;
@@ -179,9 +181,14 @@ def _job(
             job1, esc1 = jobs.now()
             for t in threads:
                 t.join(0.0)  # readers leave at their next event; never waited for
-            whole = job0 == job1 and esc0 and esc1 and set(wcpu0) == set(wcpu1)
-            if whole:  # else a job ended or began in it: not a flat-out window
-                worker = sum(wcpu1.values()) - sum(wcpu0.values())
+            busy = {p for p, (_, job) in wcpu1.items() if job}
+            spare_s = sum(c for p, (c, _) in wcpu1.items() if p not in busy) - sum(
+                c for p, (c, _) in wcpu0.items() if p not in busy
+            )
+            # a job ended or began in it, or the next job's spare worker was starting (~1.3 s of
+            # CPU for its imports): not a flat-out window
+            if job0 == job1 and esc0 and esc1 and set(wcpu0) == set(wcpu1) and spare_s < 0.05:
+                worker = sum(wcpu1[p][0] - wcpu0[p][0] for p in busy)
                 windows.append((t0, t1, on, cpu1 - cpu0, worker, job0))
             on = not on
         times = {j: jobs.esc_times(j) for j in {w[5] for w in windows}}
@@ -202,9 +209,9 @@ def _check_windows(windows: list, min_windows: int, when: str) -> None:
         )
 
 
-def _workers_cpu_s(pid: int) -> dict[int, float]:
-    """CPU seconds so far of each job worker process (:mod:`services.jobs.worker`) of ``pid``
-    that is running a job (a spare waiting for one is left out: it does not run)."""
+def _workers_cpu_s(pid: int) -> dict[int, tuple[float, bool]]:
+    """CPU seconds so far of each job worker process (:mod:`services.jobs.worker`) of ``pid``,
+    and whether it runs a job (has a job log open; else it is the spare)."""
     out = {}
     for child in Path("/proc").glob("[0-9]*"):
         try:
@@ -215,8 +222,15 @@ def _workers_cpu_s(pid: int) -> dict[int, float]:
         except (OSError, ValueError):
             continue
         if b"services.jobs.worker" in cmd:
-            out[int(child.name)] = _cpu_s(int(child.name))
+            out[int(child.name)] = (_cpu_s(int(child.name)), _holds_log(child))
     return out
+
+
+def _holds_log(proc: Path) -> bool:
+    try:
+        return any(os.readlink(fd).endswith("job.mcap") for fd in (proc / "fd").iterdir())
+    except OSError:
+        return False
 
 
 def _rates(
@@ -244,6 +258,15 @@ def _rates(
             len(mine),
         )
     return out
+
+
+def _share(windows: list, on: bool) -> float:
+    """The job workers' CPU seconds per second of the ``on`` windows: the machine's share the
+    job got. Unlike experiments/s it does not move with the tuner's cost per experiment, which
+    varies by +-30 % over a PID job (the model's size), so on a slow machine with few windows
+    it tells what the clients took from the job more surely."""
+    mine = [w for w in windows if w[2] == on]
+    return round(sum(w[4] for w in mine) / sum(w[1] - w[0] for w in mine), 3) if mine else 0.0
 
 
 def measure(
@@ -303,6 +326,8 @@ def measure(
         "service_cpu_ms_per_experiment_loaded": round(cpu_loaded, 2),
         "worker_cpu_ms_per_experiment_alone": round(w_alone, 2),
         "worker_cpu_ms_per_experiment_loaded": round(w_loaded, 2),
+        "worker_cpu_s_per_s_alone": _share(run["windows"], False),
+        "worker_cpu_s_per_s_loaded": _share(run["windows"], True),
         "sse_events": int(len(run["delays"])),
         "sse_delay_p50_s": round(float(np.percentile(d, 50)), 3),
         "sse_delay_p99_s": round(float(np.percentile(d, 99)), 3),

@@ -1,5 +1,10 @@
 """The job manager: creates, runs and controls jobs, each a :class:`~services.jobs.spec.JobSpec`
-run against one axis by :class:`~services.jobs.runner.JobRun` in a thread of its own.
+run against one axis by :class:`~services.jobs.runner.JobRun` — in a thread of its own, or, with
+a ``worker_session`` (``settle serve``), in a worker process of its own
+(:mod:`services.jobs.worker`: the HTTP server and the job then do not share a GIL), which a
+thread here follows: the job's state, progress and events are mirrored from the worker's
+messages, so the API below is the same either way (:func:`services.jobs.execution.execute` is
+the code both run).
 
 Every step of a job is logged to ``runs/<job_id>/job.mcap`` (:class:`services.mcap_log.JobLog`);
 what the steps are is the runner's (the same for every controller family).
@@ -13,7 +18,7 @@ Public API (used by ``settle run``, ``settle demo`` and the REST service)::
     mgr.pause(job_id); mgr.resume(job_id); mgr.cancel(job_id)
     mgr.subscribe(job_id) -> Subscription        # events from now on (bounded, coalescing);
                                                  # unsubscribe(job_id, sub)
-    mgr.add_listener(callback)         # callback(event) for every job (called on the job thread)
+    mgr.add_listener(callback)         # callback(event) for every job (on the job's thread here)
     mgr.experiments(job_id) -> list[dict]        # summaries of the logged experiments
     mgr.trace(job_id, experiment_id) -> dict     # one experiment's traces (lists of floats)
     mgr.log_path(job_id) -> Path
@@ -557,7 +562,10 @@ class JobManager:
         """Run the job in a worker process and mirror it here until its final message; the
         final state and error (see :mod:`services.jobs.worker`)."""
         assert self._workers is not None and self.worker_session is not None
-        worker = self._workers.take()
+        try:
+            worker = self._workers.take()
+        except OSError as exc:  # no process could start (out of memory, process limit)
+            return "failed", f"no worker process for the job: {exc}"
         order = JobOrder(job.id, job.spec, str(job.log_path), resume, self.progress_every_s,
                          self.lease_ttl_s, self.worker_session)  # fmt: skip
         worker.send(order)  # first: the worker takes its first message for the order
