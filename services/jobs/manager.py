@@ -157,7 +157,7 @@ class JobManager:
         self._heart.start()
         # jobs in worker processes (the service) or in threads of this one (settle run)
         self.worker_session = worker_session
-        self._workers = WorkerPool() if worker_session is not None else None
+        self._workers = WorkerPool(worker_session) if worker_session is not None else None
 
     def _beat(self) -> None:
         while not self._beating.wait(self.heartbeat_s):
@@ -328,7 +328,12 @@ class JobManager:
         job = self._jobs.get(job_id)
         if job is not None and job.worker is not None and job.thread.is_alive():
             with job.cond:  # as the worker last reported it, after a write
-                return path, job.log_size
+                # a job just created: its worker opens the log within moments
+                job.cond.wait_for(
+                    lambda: job.log_size is not None or job.state in FINAL_STATES, 5.0
+                )
+                if job.log_size is not None:
+                    return path, job.log_size
         gate = None if job is None or job.log is None else job.log
         if gate is not None:
             return path, gate.size(path)
@@ -567,7 +572,7 @@ class JobManager:
         except OSError as exc:  # no process could start (out of memory, process limit)
             return "failed", f"no worker process for the job: {exc}"
         order = JobOrder(job.id, job.spec, str(job.log_path), resume, self.progress_every_s,
-                         self.lease_ttl_s, self.worker_session)  # fmt: skip
+                         self.lease_ttl_s)  # fmt: skip
         worker.send(order)  # first: the worker takes its first message for the order
         with job.cond:
             job.worker = worker
@@ -586,8 +591,9 @@ class JobManager:
                 kind, progress, size = msg[0], msg[-2], msg[-1]
                 with job.cond:
                     job.progress = progress
-                    if size is not None:
+                    if size is not None and size != job.log_size:
                         job.log_size = size
+                        job.cond.notify_all()
                 if kind == "event":
                     self.emit(job, msg[1], msg[2], at=msg[3])
                 elif kind == "state":

@@ -77,7 +77,6 @@ class JobOrder:
     resume: bool
     progress_every_s: float
     lease_ttl_s: float
-    session: WorkerSession
 
 
 class WorkerHandle:
@@ -125,8 +124,9 @@ class WorkerHandle:
             return self.proc.wait(10)
 
 
-def spawn_worker() -> WorkerHandle:
-    """Start a worker tied to this process by a socket pair (its only link to us)."""
+def spawn_worker(session: WorkerSession) -> WorkerHandle:
+    """Start a worker tied to this process by a socket pair (its only link to us); it opens
+    ``session`` while it waits for its job."""
     from services.embedded import PACKAGE_ROOT
 
     ours, theirs = socket.socketpair()
@@ -144,14 +144,17 @@ def spawn_worker() -> WorkerHandle:
         )  # fmt: skip
     finally:
         theirs.close()
-    return WorkerHandle(proc, Connection(ours.detach()))
+    handle = WorkerHandle(proc, Connection(ours.detach()))
+    handle.send(session)
+    return handle
 
 
 class WorkerPool:
     """One spare worker, started ahead (imports take ~1.3 s of CPU), handed out by :meth:`take`
     and replaced in the background."""
 
-    def __init__(self) -> None:
+    def __init__(self, session: WorkerSession) -> None:
+        self.session = session
         self._lock = threading.Lock()
         self._spare: WorkerHandle | None = None
         self._closed = False
@@ -160,7 +163,7 @@ class WorkerPool:
     def _refill(self) -> None:
         def start() -> None:
             try:
-                w = spawn_worker()
+                w = spawn_worker(self.session)
             except OSError:
                 return
             with self._lock:
@@ -176,7 +179,7 @@ class WorkerPool:
         with self._lock:
             w, self._spare = self._spare, None
         if w is None or not w.alive():
-            w = spawn_worker()
+            w = spawn_worker(self.session)
         self._refill()
         return w
 
@@ -259,41 +262,48 @@ def _stop(job: LiveJob, interrupt: bool, lease_lost: str | None = None) -> None:
             pass
 
 
-def _link(order: JobOrder) -> tuple[Any, Any, str | None]:
-    """The worker's own session and link to the job's axis, holding the job's lease (taken by
-    the manager: acquiring it again as its owner renews it and names it in our requests); or
-    the reason it cannot."""
-    from hal.client import HalClient, HalError
+def _open(s: WorkerSession) -> Any:
+    """The worker's own :class:`hal.client.HalClient`, as ``s`` says."""
+    from hal.client import HalClient
+
+    kwargs = {} if s.lease_ms is None else {"lease_ms": s.lease_ms}
+    return HalClient(list(s.connect), [], tls=s.tls, mode=s.mode, **kwargs)
+
+
+def _link(hal: Any, s: WorkerSession, order: JobOrder) -> tuple[Any, str | None]:
+    """The link to the job's axis over ``hal``, holding the job's lease (taken by the manager:
+    acquiring it again as its owner renews it and names it in our requests); or the reason it
+    cannot."""
+    from hal.client import HalError
     from hal.lease import LeaseRequest, busy_message
     from services.jobs.connectors import hal_link
 
-    s, axis = order.session, order.spec.axis
-    kwargs = {} if s.lease_ms is None else {"lease_ms": s.lease_ms}
-    hal = HalClient(list(s.connect), [], tls=s.tls, mode=s.mode, **kwargs)
+    axis = order.spec.axis
     link = hal_link(hal, axis, s.timeout_s, s.endpoint or hal.where)
     if not hal.wait_for_axis(axis.machine, axis.axis, s.find_timeout_s):
-        return hal, link, (
+        return link, (
             f"axis {axis.machine}/{axis.axis}: no node answers at {link.endpoint} (no "
             f"liveliness token within {s.find_timeout_s:g} s)"
         )  # fmt: skip
     try:
         reply = link.lease(LeaseRequest(op="acquire", owner=order.job_id, ttl_s=order.lease_ttl_s))
     except HalError as exc:
-        return hal, link, f"axis {axis.machine}/{axis.axis} at {link.endpoint}: {exc}"
+        return link, f"axis {axis.machine}/{axis.axis} at {link.endpoint}: {exc}"
     if not reply.granted:
-        return hal, link, "lease lost: " + busy_message(axis.machine, axis.axis, reply)
-    return hal, link, None
+        return link, "lease lost: " + busy_message(axis.machine, axis.axis, reply)
+    return link, None
 
 
-def _run_order(conn: Connection, order: JobOrder) -> None:
+def _run_order(conn: Connection, hal: Any, session: WorkerSession, order: JobOrder) -> None:
     job = LiveJob(order.job_id, order.spec, Path(order.log_path))
     relay = _Relay(conn, job, order.progress_every_s)
     threading.Thread(target=_control, args=(conn, job), name="control", daemon=True).start()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: threading.Thread(target=_stop, args=(job, True)).start())
-    hal = None
     try:
-        hal, job.link, why = _link(order)
+        if isinstance(hal, Exception):
+            raise hal
+        job.link, why = _link(hal, session, order)
         if why is not None:
             state, error = "failed", why
         else:
@@ -301,25 +311,30 @@ def _run_order(conn: Connection, order: JobOrder) -> None:
     except Exception as exc:  # the session could not open: the job fails, with why
         state, error = "failed", f"{type(exc).__name__}: {exc}"
     relay.send(job, ("final", state, error))
-    if hal is not None:
-        hal.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.jobs.worker")
     parser.add_argument("--fd", type=int, required=True, help="our end of the socket pair")
     args = parser.parse_args(argv)
-    # a spare waits here; a terminal's Ctrl-C never reaches it (own session), SIGTERM ends it
+    # a spare waits here, the pipeline imported and its session open; a terminal's Ctrl-C
+    # never reaches it (own session), and the manager's EOF ends it
     conn = Connection(args.fd)
-    import services.jobs.runner  # noqa: F401  (the imports, before the job comes)
-
     try:
+        session: WorkerSession = conn.recv()
+        import services.jobs.runner  # noqa: F401  (the imports, before the job comes)
+
+        try:
+            hal: Any = _open(session)
+        except Exception as exc:  # reported with the job
+            hal = exc
         order = conn.recv()
     except (EOFError, OSError):
-        return 0  # a spare the manager did not need
-    _run_order(conn, order)
-    conn.close()
-    return 0
+        os._exit(0)  # a spare the manager did not need (an open session would hang the exit)
+    _run_order(conn, hal, session, order)
+    # the final message is out and the log closed: nothing left to clean up (the node sees the
+    # session go; the manager releases the lease), and a Zenoh session can hang an exit
+    os._exit(0)
 
 
 if __name__ == "__main__":
