@@ -87,6 +87,21 @@ class WorkerHandle:
         self.proc = proc
         self.conn = conn
         self._send = threading.Lock()
+        # set once the worker said it is ready (pipeline imported, session open) or is gone
+        self.ready = threading.Event()
+
+    def await_ready(self) -> None:
+        """Read the worker's ``ready`` (its first message) in a thread: until then it is not
+        handed out, so that thread is the only reader."""
+
+        def wait() -> None:
+            try:
+                self.recv()
+            except EOFError:
+                pass
+            self.ready.set()
+
+        threading.Thread(target=wait, name=f"worker-{self.pid}-ready", daemon=True).start()
 
     @property
     def pid(self) -> int:
@@ -146,19 +161,23 @@ def spawn_worker(session: WorkerSession) -> WorkerHandle:
         theirs.close()
     handle = WorkerHandle(proc, Connection(ours.detach()))
     handle.send(session)
+    handle.await_ready()
     return handle
 
 
 class WorkerPool:
-    """One spare worker, started ahead (imports take ~1.3 s of CPU), handed out by :meth:`take`
-    and replaced in the background."""
+    """One spare worker, started ahead (imports take ~1.3 s of CPU, 10 s and more on a loaded
+    machine), handed out by :meth:`take` once ready and replaced in the background. The pool
+    is made with its first spare ready (up to ``ready_timeout_s``), so a service that answers
+    starts its first job at once, as one with jobs in threads does."""
 
-    def __init__(self, session: WorkerSession) -> None:
+    def __init__(self, session: WorkerSession, ready_timeout_s: float = 120.0) -> None:
         self.session = session
+        self.ready_timeout_s = float(ready_timeout_s)
         self._lock = threading.Lock()
-        self._spare: WorkerHandle | None = None
+        self._spare: WorkerHandle | None = spawn_worker(session)
         self._closed = False
-        self._refill()
+        self._spare.ready.wait(self.ready_timeout_s)
 
     def _refill(self) -> None:
         def start() -> None:
@@ -181,6 +200,7 @@ class WorkerPool:
         if w is None or not w.alive():
             w = spawn_worker(self.session)
         self._refill()
+        w.ready.wait(self.ready_timeout_s)  # a spare still starting is nearer ready than a new one
         return w
 
     def close(self) -> None:
@@ -328,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
             hal: Any = _open(session)
         except Exception as exc:  # reported with the job
             hal = exc
+        conn.send(("ready",))
         order = conn.recv()
     except (EOFError, OSError):
         os._exit(0)  # a spare the manager did not need (an open session would hang the exit)
