@@ -207,3 +207,43 @@ def test_bias_segment_bound_holds_for_sampled_plants_of_the_set() -> None:
     s = sensitivity_peak(Frd(f, plants * ctrl))
     assert np.max(s) <= both
     assert np.max(s) > 0.9 * both  # and the bound is not far from the sampled worst case
+
+
+def test_bias_hull_bound_evaluated_near_the_peak_only_equals_the_dense_bound() -> None:
+    """The hull bound is evaluated only on segments that can lower the minimum distance; the
+    |S| peak must be exactly the one of the dense evaluation (every segment, as written in
+    the docstring of ``sensitivity_peak``), for many loops, bands and uncertainty factors."""
+    from optimizer.feasibility.nyquist import arc_distance, interpolation_uncertainty
+    from optimizer.feasibility.nyquist import segment_distance as seg_dist
+    from optimizer.feasibility.robustness import hull_distance
+
+    rng = np.random.default_rng(11)
+    f = np.geomspace(10.0, 2000.0, 120)
+    c = PLANT.frf(f)
+    theta = np.array([textbook_theta(MASS, fc) for fc in rng.uniform(60.0, 260.0, 300)])
+    ctrl = FAM.frequency_response(theta, f)
+    resp = c * ctrl
+    mid = resp
+    scale = rng.uniform(0.05, 0.6, (theta.shape[0], 1))  # some loops' sets reach -1
+    half = scale * resp * np.exp(1j * rng.uniform(-1, 1, resp.shape))
+    rho = 0.02 * np.abs(resp)
+    disk = np.abs(half) + rho
+    kinds: set[bool] = set()
+    for uf, band in ((0.0, (0.0, np.inf)), (1.0, (30.0, 500.0)), (0.5, (100.0, 101.0))):
+        ours = sensitivity_peak(
+            Frd(f, resp), band[0], band[1], uf, radius=disk, interpolation="arc",
+            bias=(mid, half), bias_radius=rho,
+        )  # fmt: skip
+        arc = arc_distance(resp, -1.0)
+        unc = uf * interpolation_uncertainty(resp)
+        d = arc - unc - np.maximum(disk[:, 1:], disk[:, :-1])
+        lo, hi, blo, bhi = mid[:, :-1], mid[:, 1:], half[:, :-1], half[:, 1:]
+        hull = hull_distance([lo - blo, lo + blo, hi - bhi, hi + bhi])
+        sag = np.maximum(seg_dist(resp, -1.0) - arc, 0.0)
+        seg = hull - sag - np.maximum(rho[:, 1:], rho[:, :-1]) - unc
+        overlap = (f[1:] >= band[0]) & (f[:-1] <= band[1])
+        dmin = np.min(np.maximum(d, seg)[:, overlap], axis=1)
+        dense = np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+        np.testing.assert_array_equal(ours, dense)
+        kinds |= {bool(x) for x in np.isfinite(ours)}
+    assert kinds == {True, False}  # finite peaks and sets that reach -1 both occurred

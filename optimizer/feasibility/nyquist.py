@@ -222,7 +222,9 @@ def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
     return np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
 
 
-def arc_resolves(L: np.ndarray, margin: np.ndarray, target: complex = -1.0) -> np.ndarray:
+def arc_resolves(
+    L: np.ndarray, margin: np.ndarray, target: complex = -1.0, where: np.ndarray | None = None
+) -> np.ndarray:
     """Per segment ``(..., m - 1)``: the circle-arc model between the lines
     (:func:`arc_distance`) decides how the curve passes ``target``, however far the phase steps.
 
@@ -234,12 +236,30 @@ def arc_resolves(L: np.ndarray, margin: np.ndarray, target: complex = -1.0) -> n
     the arc's), and the arc clears ``target`` by ``margin`` plus the distance between the two
     arcs' midpoints (their disagreement, a bound on how far the curve may leave either).
     margin: ``(..., m - 1)``, e.g. the plant disks' radius in ``L`` per segment.
+    where: ``(..., m - 1)`` bool, the segments to decide (the rest are False): the arc geometry
+    costs more than the rest of the Nyquist test, and only the few segments the chord refuses
+    need it.
     """
+    out = np.zeros((*L.shape[:-1], max(L.shape[-1] - 1, 0)), dtype=bool)
     if L.shape[-1] < 3:
-        return np.zeros((*L.shape[:-1], max(L.shape[-1] - 1, 0)), dtype=bool)
+        return out
     a, b = L[..., :-1], L[..., 1:]
     prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)
     nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)
+    margin = np.broadcast_to(margin, a.shape)
+    if where is None:
+        out[...] = _arcs_resolve(a, b, prev, nxt, margin, target)
+    else:
+        idx = np.nonzero(where)
+        out[idx] = _arcs_resolve(a[idx], b[idx], prev[idx], nxt[idx], margin[idx], target)
+    return out
+
+
+def _arcs_resolve(
+    a: np.ndarray, b: np.ndarray, prev: np.ndarray, nxt: np.ndarray, margin: np.ndarray,
+    target: complex,
+) -> np.ndarray:  # fmt: skip
+    """:func:`arc_resolves` on segments ``a -> b`` with their neighbours ``prev`` / ``nxt``."""
     in1, span1, mid1 = _in_lens(a, b, prev, target)
     in2, span2, mid2 = _in_lens(a, b, nxt, target)
     need = margin + np.abs(mid1 - mid2)
@@ -342,7 +362,7 @@ def nyquist_test(
         # the certificate: where the chord cannot decide, the modal-circle arcs may
         rad = np.atleast_2d(np.broadcast_to(radius, L.shape))
         rad_seg = np.maximum(rad[:, 1:], rad[:, :-1])
-        resolved = coarse & arc_resolves(L, rad_seg + opt.min_distance)
+        resolved = arc_resolves(L, rad_seg + opt.min_distance, where=coarse)
     flag(np.any(coarse & ~resolved, axis=1), Reason.COARSE_PHASE_STEP)
     dist = segment_distance(L, -1.0)
     unc = opt.uncertainty_factor * interpolation_uncertainty(L) + opt.min_distance

@@ -162,26 +162,62 @@ def _arc_peak(
     f = loop.frequencies_hz
     arc = arc_distance(resp, -1.0)
     d = arc
-    if uncertainty_factor > 0.0:
-        d = d - uncertainty_factor * interpolation_uncertainty(resp)
-    if radius is not None:
-        rad = np.atleast_2d(np.broadcast_to(radius, resp.shape))
-        d = d - np.maximum(rad[:, 1:], rad[:, :-1])
-        if bias is not None and bias_radius is not None:
-            m = np.atleast_2d(np.broadcast_to(bias[0], resp.shape))
-            b = np.atleast_2d(np.broadcast_to(bias[1], resp.shape))
-            rho = np.atleast_2d(np.broadcast_to(bias_radius, resp.shape))
-            lo, hi = m[:, :-1], m[:, 1:]
-            hull = hull_distance([lo - b[:, :-1], lo + b[:, :-1], hi - b[:, 1:], hi + b[:, 1:]])
-            sag = np.maximum(segment_distance(resp, -1.0) - arc, 0.0)
-            seg = hull - sag - np.maximum(rho[:, 1:], rho[:, :-1])
-            if uncertainty_factor > 0.0:
-                seg = seg - uncertainty_factor * interpolation_uncertainty(resp)
-            d = np.maximum(d, seg)
+    unc = interpolation_uncertainty(resp) if uncertainty_factor > 0.0 else None
+    if unc is not None:
+        d = d - uncertainty_factor * unc
     overlap = (f[1:] >= f_from_hz) & (f[:-1] <= f_to_hz)
-    dmin = np.min(d[:, overlap], axis=1)
+    if radius is None:
+        dmin = np.min(d[:, overlap], axis=1)
+    else:
+        rad = np.atleast_2d(np.broadcast_to(radius, resp.shape))
+        d = np.where(overlap, d - np.maximum(rad[:, 1:], rad[:, :-1]), np.inf)
+        if bias is not None and bias_radius is not None:
+            dmin = _min_with_bias_hull(resp, arc, d, unc, uncertainty_factor, bias, bias_radius)
+        else:
+            dmin = np.min(d, axis=1)
     with np.errstate(divide="ignore"):
         return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+
+
+def _min_with_bias_hull(
+    resp: np.ndarray,
+    arc: np.ndarray,
+    d: np.ndarray,
+    unc: np.ndarray | None,
+    uncertainty_factor: float,
+    bias: tuple[np.ndarray, np.ndarray],
+    bias_radius: np.ndarray,
+) -> np.ndarray:
+    """Per candidate ``min_k max(d_k, seg_k)``: ``d`` the disk bound's distance per segment
+    (``inf`` outside the band), ``seg_k`` the bias segments' hull bound of :func:`_arc_peak`.
+
+    ``seg_k`` costs ~30 times the rest, and only segments with ``d_k`` below the result can
+    lower it: with ``tau = max(d, seg)`` at each candidate's least ``d`` (an upper bound of the
+    minimum), ``seg`` is evaluated only where ``d_k < tau``, the few segments near the peak;
+    the minimum is exact.
+    """
+    m = np.broadcast_to(bias[0], resp.shape)
+    b = np.broadcast_to(bias[1], resp.shape)
+    rho = np.broadcast_to(bias_radius, resp.shape)
+
+    def seg_at(rows: np.ndarray, k: np.ndarray) -> np.ndarray:
+        lo, hi = m[rows, k], m[rows, k + 1]
+        blo, bhi = b[rows, k], b[rows, k + 1]
+        hull = hull_distance([lo - blo, lo + blo, hi - bhi, hi + bhi])
+        chord = segment_distance(np.stack([resp[rows, k], resp[rows, k + 1]], axis=-1))[..., 0]
+        sag = np.maximum(chord - arc[rows, k], 0.0)
+        seg = hull - sag - np.maximum(rho[rows, k], rho[rows, k + 1])
+        if unc is not None:
+            seg = seg - uncertainty_factor * unc[rows, k]
+        return seg
+
+    rows = np.arange(d.shape[0])
+    k0 = np.argmin(d, axis=1)
+    tau = np.maximum(d[rows, k0], seg_at(rows, k0))
+    r, k = np.nonzero(d < tau[:, None])
+    out = tau.copy()
+    np.minimum.at(out, r, np.maximum(d[r, k], seg_at(r, k)))
+    return out
 
 
 def loop_gain_peak(loop: Frd, f_from_hz: float, f_to_hz: float) -> np.ndarray:
