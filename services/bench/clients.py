@@ -55,16 +55,22 @@ _UPPER = [2.0e6, 3.3e8, 2866.0, 4500.0]
 _FINAL = ("done", "failed", "cancelled")
 
 
+# the bench's job's controller section per family: PID (ESC with issue 18's model-based levels:
+# ~100 ms of tuner CPU per experiment) in a box around the feasible set, or HIGS at its defaults
+# (the DIRECT levels: a few ms; the node's HIGS loop is the cost)
+_CONTROLLERS: dict[str, dict[str, Any]] = {
+    "pid": {"family": "pid", "search": "pid", "lower": _LOWER, "upper": _UPPER},
+    "higs": {"family": "higs"},
+}
+
+
 def _spec(n: int, family: str = "pid") -> dict[str, Any]:
-    """The bench's job: PID (ESC with issue 18's model-based levels: ~100 ms of tuner CPU per
-    experiment) or ``higs`` (the DIRECT levels: a few ms; the node's HIGS loop is the cost)."""
-    controller = (
-        {"search": "pid", "lower": _LOWER, "upper": _UPPER} if family == "pid" else
-        {"family": family}
-    )  # fmt: skip
+    """The bench's job: ``n`` experiments of the ``family`` controller (:data:`_CONTROLLERS`)."""
+    if family not in _CONTROLLERS:
+        raise ValueError(f"family: the clients bench has a job for {sorted(_CONTROLLERS)}")
     return {
         "name": "bench clients", "axis": {"machine": "wb-ref"}, "baselines": [],
-        "controller": controller,
+        "controller": _CONTROLLERS[family],
         "task": {"dwell_s": 0.015, "validation_dwell_s": 0.03},
         "budget": {"max_experiments": n, "max_experiments_per_tau": n},
     }  # fmt: skip
