@@ -31,7 +31,9 @@ class ServeProcess:
         endpoint: str | None = None,
         extra: tuple[str, ...] = (),
         axis_args: list[str] | None = None,
+        nice: int = 0,
     ) -> None:
+        """nice: the service's (and so its nodes' and job workers') scheduling niceness."""
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.runs_dir = runs_dir
@@ -47,6 +49,8 @@ class ServeProcess:
             axis = list(axis_args)
         cmd = [sys.executable, "-m", "services.cli", "serve", "--port", str(self.port), *axis,
                "--runs-dir", str(runs_dir), "--log-level", "warning", *extra]  # fmt: skip
+        if nice:
+            cmd = ["nice", "-n", str(int(nice)), *cmd]  # nice execs it: the pid stays the service's
         self.proc = subprocess.Popen(
             cmd, cwd=REPO_ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT,
             start_new_session=True,

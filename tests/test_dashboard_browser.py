@@ -49,9 +49,17 @@ new PerformanceObserver((list) => {
 """
 
 
+# On an engineer's desk the dashboard has a PC of its own; here the service, its axis node and
+# the flat-out job share the 2 cores with the browser. At niceness 10 they yield the cores to the
+# browser when it has work, as a separate machine would, so a long task's wall time is the
+# page's own work (on the quiet machine at equal priority one task in ~20 000 waited 215 ms wall
+# for 60 ms of CPU, behind the job's worker).
+SERVICE_NICE = 10
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    with serving(tmp_path_factory.mktemp("runs")) as srv:
+    with serving(tmp_path_factory.mktemp("runs"), nice=SERVICE_NICE) as srv:
         yield srv
 
 
