@@ -303,6 +303,12 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     eid = _model(page, "m.trace.experiment_id")
     assert eid == _model(page, "m.traceId") and f"exp={eid}" in page.evaluate("location.hash")
     trace = api.get(f"/jobs/{job_id}/traces/{eid}").json()
+    # the model holds the trace at once, the chart is drawn at the page's next render tick
+    page.wait_for_function(
+        "(c => c !== undefined && c.data[1].length > 0)"
+        "(window.settleDashboard.charts['chart-trace'])",
+        timeout=10_000,
+    )
     n_trace = page.evaluate("window.settleDashboard.charts['chart-trace'].data[1].length")
     assert n_trace == len(trace["e"]) > 1000
     assert eid in page.text_content("#trace-caption")
