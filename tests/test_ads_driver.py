@@ -31,6 +31,7 @@ from services.embedded import EmbeddedAxis
 from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
+from tests.job_results import comparable
 from tests.process_helpers import until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -323,7 +324,8 @@ def sim_job(frf_file, tmp_path_factory):
             job_id = mgr.create(_job_spec(4, frf_file))
             assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
             rec = mgr.get(job_id)
-            return _comparable(rec["result"]), read_log(mgr.log_path(job_id)), job_id
+            result = comparable(rec["result"], ignore=("state",))
+            return result, read_log(mgr.log_path(job_id)), job_id
         finally:
             mgr.close()
 
@@ -350,7 +352,7 @@ def test_a_job_over_ads_equals_the_job_over_the_sim_backend(rig, frf_file, sim_j
     try:
         job_id = mgr.create(_job_spec(4, frf_file))
         assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-        assert _comparable(mgr.get(job_id)["result"]) == sim_job[0]
+        assert comparable(mgr.get(job_id)["result"], ignore=("state",)) == sim_job[0]
         _same_experiments(read_log(mgr.log_path(job_id)), job_id, sim_job)
     finally:
         mgr.close()
@@ -377,7 +379,7 @@ def test_target_killed_and_restarted_mid_job_loses_and_repeats_nothing(
         target.__init__(MACHINE, pace=1.0, port=target.port)
         assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
         rec = mgr.get(job_id)
-        assert _comparable(rec["result"]) == sim_job[0]
+        assert comparable(rec["result"], ignore=("state",)) == sim_job[0]
         log = read_log(mgr.log_path(job_id))
     finally:
         mgr.close()
@@ -404,11 +406,3 @@ def test_a_stall_mid_job_is_logged_as_an_error_and_the_job_goes_on(rig, frf_file
     failed = next(x for x in log if x.result.status == "error")
     assert "ADS GVL_Settle." in failed.result.reason and failed.result.e.size == 0
     assert all(x.result.e.size > 0 for x in log if x.result.status == "ok")
-
-
-def _comparable(result: dict) -> dict:
-    skip = ("job_id", "state", "wall_s", "controllers")
-    return {k: v for k, v in result.items() if k not in skip} | {
-        name: {k: v for k, v in c.items() if k != "validation_id"}
-        for name, c in result["controllers"].items()
-    }

@@ -26,6 +26,7 @@ from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
+from tests.job_results import comparable
 from tests.job_specs import fast_job
 from tests.process_helpers import alive, descendants, until
 
@@ -65,14 +66,6 @@ def _final(http: httpx.Client, job_id: str, timeout_s: float = 120.0) -> dict:
         and j,
         timeout_s, f"job {job_id} final", 0.1,
     )  # fmt: skip
-
-
-def _comparable(result: dict) -> dict:
-    skip = ("job_id", "wall_s", "controllers")
-    return {k: v for k, v in result.items() if k not in skip} | {
-        name: {k: v for k, v in c.items() if k != "validation_id"}
-        for name, c in result["controllers"].items()
-    }
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +121,7 @@ def test_worker_runs_the_job_streams_its_events_and_matches_a_thread(node, tmp_p
         ref_log = read_log(mgr.log_path(ref_id))
     finally:
         mgr.close()
-    assert _comparable(job["result"]) == _comparable(ref)
+    assert comparable(job["result"]) == comparable(ref)
     strip = len(job_id)
     assert [
         (x.request.experiment_id[strip:], x.result.status, x.metrics) for x in log.experiments

@@ -26,6 +26,7 @@ from services.jobs.connectors import HalConnector
 from services.jobs.errors import AxisBusy, JobConflict
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
+from tests.job_results import comparable
 from tests.process_helpers import executions, until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -124,14 +125,6 @@ def _settle_run(args: list[str], **kw) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, **kw)  # fmt: skip
 
 
-def _comparable(result: dict) -> dict:
-    skip = ("job_id", "state", "wall_s", "controllers")
-    return {k: v for k, v in result.items() if k not in skip} | {
-        name: {k: v for k, v in c.items() if k != "validation_id"}
-        for name, c in result["controllers"].items()
-    }
-
-
 def test_kill_9_mid_job_then_resume_repeats_no_experiment(fast_node, frf_npz, tmp_path):
     n = 30
     # the uninterrupted reference run
@@ -162,7 +155,7 @@ def test_kill_9_mid_job_then_resume_repeats_no_experiment(fast_node, frf_npz, tm
     line = json.loads(out.strip().splitlines()[-1])
     assert line["state"] == "done"
     assert count == ref_count  # no experiment executed twice at the axis
-    assert _comparable(line) == _comparable(ref)
+    assert comparable(line, ignore=("state",)) == comparable(ref, ignore=("state",))
     log = read_log(logs[0])
     ids = [x.request.experiment_id for x in log.experiments]
     assert len(ids) == len(set(ids)) == count and log.complete

@@ -24,6 +24,7 @@ from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
 from tests.api_server import ServeProcess
+from tests.job_results import comparable
 from tests.process_helpers import executions, until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,15 +63,6 @@ def _spec(n: int, frf_file: str, **axis) -> dict:
         "frf": {"file": frf_file},
         "baselines": ["ls"],
         "budget": {"max_experiments": n, "max_experiments_per_tau": n},
-    }
-
-
-def _comparable(result: dict) -> dict:
-    """The result without what names or times this particular run."""
-    skip = ("job_id", "wall_s", "controllers")
-    return {k: v for k, v in result.items() if k not in skip} | {
-        name: {k: v for k, v in c.items() if k != "validation_id"}
-        for name, c in result["controllers"].items()
     }
 
 
@@ -167,7 +159,7 @@ def test_service_killed_mid_job_then_resumed_matches_an_uninterrupted_run(frf_np
             svc.stop()
         count = executions(node)
     assert count == ref_count  # not one experiment executed twice at the axis
-    assert _comparable(job["result"]) == _comparable(ref)
+    assert comparable(job["result"]) == comparable(ref)
     assert job["result"]["controllers"]["ESC"]["theta"] == ref["controllers"]["ESC"]["theta"]
     log = read_log(log_path)
     ids = [x.request.experiment_id for x in log.experiments]
