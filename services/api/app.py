@@ -54,17 +54,8 @@ def open_job_manager(settings: ApiSettings, hal: HalClient):
 
 def _workers_possible(settings: ApiSettings) -> bool:
     """Whether jobs run in worker processes: asked for, and the worker's own session can reach
-    the nodes (it connects to ``connect``; nodes that connected to our ``listen`` it cannot).
-    Not through a router (``zenoh_mode == "client"``): the service waits for its router
-    (``--router-wait``), a spare worker's client session does not, and one opened before the
-    router came up never reached a node (tests/test_fleet_instances.py), so jobs run in threads
-    there."""
-    return (
-        settings.job_workers == "process"
-        and bool(settings.connect)
-        and not settings.listen
-        and settings.zenoh_mode != "client"
-    )
+    the nodes (it connects to ``connect``; nodes that connected to our ``listen`` it cannot)."""
+    return settings.job_workers == "process" and bool(settings.connect) and not settings.listen
 
 
 def open_fleet_manager(settings: ApiSettings, hal: HalClient, jobs):
