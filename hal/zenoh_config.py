@@ -70,6 +70,18 @@ class TlsFiles:
             raise ValueError("--tls-mtls: needs --tls-ca, --tls-cert and --tls-key")
         return self
 
+    @staticmethod
+    def arguments_of(tls: TlsFiles | None) -> list[str]:
+        """The ``--tls-*`` options (:func:`add_tls_arguments`) that give a Settle process
+        ``tls`` (none for None): how a parent passes its TLS files to a child it starts."""
+        if tls is None:
+            return []
+        out: list[str] = []
+        for opt, path in (("--tls-ca", tls.ca), ("--tls-cert", tls.cert), ("--tls-key", tls.key)):
+            if path is not None:
+                out += [opt, str(path)]
+        return out + (["--tls-mtls"] if tls.mtls else [])
+
     def insert(self, conf: zenoh.Config, listen: Sequence[str], connect: Sequence[str]) -> None:
         """This TLS setup into ``conf`` (zenoh's ``transport/link/tls``); ``ValueError``
         naming the endpoint a ``tls/`` listener or connection cannot work without."""

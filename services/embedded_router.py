@@ -22,18 +22,7 @@ from types import TracebackType
 from hal.zenoh_config import TlsFiles
 from services.embedded import EmbeddedAxisError, free_port, spawn_node
 
-__all__ = ["EmbeddedRouter", "router_command", "tls_arguments"]
-
-
-def tls_arguments(tls: TlsFiles | None) -> list[str]:
-    """The ``--tls-*`` options that give a Settle process ``tls`` (none for None)."""
-    if tls is None:
-        return []
-    out: list[str] = []
-    for opt, path in (("--tls-ca", tls.ca), ("--tls-cert", tls.cert), ("--tls-key", tls.key)):
-        if path is not None:
-            out += [opt, str(path)]
-    return out + (["--tls-mtls"] if tls.mtls else [])
+__all__ = ["EmbeddedRouter", "router_command"]
 
 
 def router_command(
@@ -44,7 +33,7 @@ def router_command(
     extra = [] if config_file is None else ["--config", config_file]
     scheme = "tcp" if tls is None else "tls"
     return [sys.executable, "-m", "hal.router", "--listen", f"{scheme}/127.0.0.1:{port}", *extra,
-            *tls_arguments(tls)]  # fmt: skip
+            *TlsFiles.arguments_of(tls)]  # fmt: skip
 
 
 class EmbeddedRouter:

@@ -28,7 +28,15 @@ from optimizer.feasibility.robustness import FeasibilityReport, FeasibilitySpec,
 from optimizer.feasibility.uncertainty import PlantSet, UncertaintyOptions, plant_set
 from optimizer.frf_data import Frd
 
-__all__ = ["Verdicts", "Checker", "lti_checker", "check_family", "higs_checker", "labelled_checker"]
+__all__ = [
+    "Verdicts",
+    "Checker",
+    "lti_checker",
+    "check_family",
+    "higs_checker",
+    "labelled_checker",
+    "plant_sets",
+]
 
 
 class Verdicts(NamedTuple):
@@ -44,7 +52,7 @@ class Verdicts(NamedTuple):
 Checker = Callable[[Frd, Any, np.ndarray], Verdicts]
 
 
-def _plant_sets(
+def plant_sets(
     second: Frd | None,
     uncertainty: UncertaintyOptions | None = None,
     low: LowFrequencyOptions | None = None,
@@ -76,7 +84,7 @@ def lti_checker(
     floor only), the controller evaluated below the lowest line too. ``plants``: the set of the
     job's FRF, already built (then it is not built again for ``plants.plant``)."""
     spec = spec or FeasibilitySpec()
-    plants_of = _plant_sets(second, uncertainty, low, plants)
+    plants_of = plant_sets(second, uncertainty, low, plants)
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
         rep = check_family(plant, family, thetas, spec, plants_of(plant))
@@ -116,7 +124,7 @@ def higs_checker(
     Reasons are prefixed by the certificate status (``"uncertified: circle: ..."``,
     ``"rejected: necessary: ..."``) or by ``"describing function: "`` for the robustness spec.
     """
-    plants_of = _plant_sets(second, plants=plants)
+    plants_of = plant_sets(second, plants=plants)
 
     def certify(plant: Frd, family: Any, thetas: np.ndarray) -> Any:
         return certify_family(family, thetas, plant, options, plants=plants_of(plant))

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from optimizer.families.gfbi import GfbiFamily, gfore_discrete
-from optimizer.feasibility.checkers import Checker, labelled_checker
+from optimizer.feasibility.checkers import Checker, labelled_checker, plant_sets
 from optimizer.feasibility.low_frequency import LowFrequencyModel, low_grid, nominal_response
 from optimizer.feasibility.nyquist import NyquistOptions, nyquist_test
 from optimizer.feasibility.robustness import FeasibilitySpec
@@ -223,13 +223,9 @@ def reset_checker(
     ``"describing function: "``.
     """
 
-    lows: dict[int, tuple[Frd, LowFrequencyModel]] = {}
+    plants_of = plant_sets(None)  # the low end estimated once per FRF object
 
     def certify(plant: Frd, family: GfbiFamily, thetas: np.ndarray) -> Any:
-        # the low end is estimated once per FRF object (a checker sees the job's one FRF)
-        if id(plant) not in lows or lows[id(plant)][0] is not plant:
-            lows.clear()
-            lows[id(plant)] = (plant, low_end(plant))
-        return certify_gfbi(family, thetas, plant, options, lows[id(plant)][1])
+        return certify_gfbi(family, thetas, plant, options, plants_of(plant).low)
 
     return labelled_checker(certify, df_spec)

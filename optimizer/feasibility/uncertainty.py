@@ -208,14 +208,19 @@ def plant_set(
     low = fit_low_frequency(Frd(plant.frequencies_hz, c), rc, low_options)
     if second is None:
         return PlantSet(plant, r, low, c, rc)
-    return PlantSet(plant, r, low, c, rc, *bias_segment(plant, second, options))
+    return PlantSet(plant, r, low, c, rc, *bias_segment(plant, second, c, rc, options))
 
 
 def bias_segment(
-    plant: Frd, second: Frd, options: UncertaintyOptions | None = None
+    plant: Frd,
+    second: Frd,
+    centre: np.ndarray,
+    centre_radius: np.ndarray,
+    options: UncertaintyOptions | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The plants of the bias model as a segment with a margin, per line (``(n_freq,)`` each):
-    ``(midpoint (m/N, complex), half segment (m/N, complex), radius (m/N))``.
+    ``(midpoint (m/N, complex), half segment (m/N, complex), radius (m/N))``; ``centre`` and
+    ``centre_radius`` are :func:`centred_disk`'s for the same FRFs and options.
 
     The segment is ``P + q (P - P2)``, ``q in segment_factors`` (the disk of
     :func:`centred_disk` covers ``q in [0, amplitude_factor]``),
@@ -234,7 +239,7 @@ def bias_segment(
     factor 50 leaves 1.6x on the worst line.
     """
     opt = options or UncertaintyOptions()
-    c, rc = centred_disk(plant, second, opt)
+    c, rc = centre, centre_radius
     p = np.asarray(plant.response)
     d = p - np.asarray(second.response)
     q_lo, q_hi = opt.segment_factors

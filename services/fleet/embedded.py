@@ -19,7 +19,7 @@ from types import TracebackType
 from hal.client import HalClient
 from hal.zenoh_config import TlsFiles
 from services.embedded import EmbeddedAxisError, spawn_node
-from services.embedded_router import EmbeddedRouter, tls_arguments
+from services.embedded_router import EmbeddedRouter
 
 __all__ = ["EmbeddedFleet"]
 
@@ -47,7 +47,7 @@ class EmbeddedFleet:
         return [
             sys.executable, "-m", "hal.node", self.backend, "--machine", machine, "--axis",
             self.axis, "--connect", self.router.endpoint, "--pace", str(self.pace),
-            *tls_arguments(self.tls),
+            *TlsFiles.arguments_of(self.tls),
         ]  # fmt: skip
 
     def start(self) -> EmbeddedFleet:

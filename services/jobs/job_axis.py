@@ -30,7 +30,8 @@ from services.mcap_log import JobLog
 
 if TYPE_CHECKING:
     from services.jobs.connectors import AxisLink
-    from services.jobs.manager import JobManager, _Job
+    from services.jobs.execution import LiveJob
+    from services.jobs.manager import JobManager
 
 __all__ = ["JobAxis"]
 
@@ -40,7 +41,7 @@ class JobAxis:
     ids to logged ``(request, result)`` / FRF results)."""
 
     def __init__(
-        self, mgr: JobManager, job: _Job, link: AxisLink, log: JobLog, cache: dict[str, Any]
+        self, mgr: JobManager, job: LiveJob, link: AxisLink, log: JobLog, cache: dict[str, Any]
     ) -> None:
         self.mgr = mgr
         self.job = job

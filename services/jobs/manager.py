@@ -116,10 +116,6 @@ def new_job_id(machine: str) -> str:
     return f"{machine}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
 
 
-# a job's live state in this process (the name the runner's type hints use)
-_Job = LiveJob
-
-
 class JobManager:
     """Creates, runs and controls jobs; see the module docstring."""
 
@@ -143,7 +139,7 @@ class JobManager:
         self.lease_ttl_s = float(lease_ttl_s)
         self.max_live_jobs = int(max_live_jobs)
         self._closed = False
-        self._jobs: dict[str, _Job] = {}
+        self._jobs: dict[str, LiveJob] = {}
         self._listeners: list[Callable[[dict], None]] = []
         self._lock = threading.Lock()
         self._read: tuple[Path, tuple[int, int], LogContents] | None = None
@@ -190,7 +186,7 @@ class JobManager:
         log_path = self.runs_dir / job_id / "job.mcap"
         if log_path.exists():
             raise JobConflict(f"id: {job_id!r} already has a log at {log_path}")
-        job = _Job(job_id, spec, log_path)
+        job = LiveJob(job_id, spec, log_path)
         self._take_axis(job)
         try:
             self.store.add(job_id, spec.model_dump(mode="json"), str(log_path),
@@ -247,7 +243,7 @@ class JobManager:
         if not Path(rec.log_path).exists():
             raise JobConflict(f"log: {rec.log_path} is missing; cannot resume {job_id!r}")
         spec = parse_logged_spec(read_log(rec.log_path).spec or rec.spec)
-        job = _Job(job_id, spec, Path(rec.log_path))
+        job = LiveJob(job_id, spec, Path(rec.log_path))
         self._take_axis(job)
         self.store.update(job_id, owner=self.instance)
         self._start(job, resume=True)
@@ -262,7 +258,7 @@ class JobManager:
         log = Path(rec.log_path)
         resume = log.exists() and read_log(log).spec is not None
         spec = parse_logged_spec(read_log(log).spec) if resume else parse_spec(rec.spec)
-        job = _Job(job_id, spec, log)
+        job = LiveJob(job_id, spec, log)
         self._take_axis(job)
         self._start(job, resume=resume)
 
@@ -405,7 +401,7 @@ class JobManager:
         rec = self.store.get(job_id)
         if rec is not None and rec.state not in RESUMABLE_STATES:
             raise JobConflict(f"state: job {job_id!r} is {rec.state}")
-        job = _Job(job_id, spec, log)
+        job = LiveJob(job_id, spec, log)
         self._take_axis(job)
         if rec is None:
             self.store.add(job_id, spec.model_dump(mode="json"), str(log), state="interrupted",
@@ -436,20 +432,20 @@ class JobManager:
         self._heart.join()
         self.store.close()
 
-    def _interrupt(self, job: _Job) -> None:
+    def _interrupt(self, job: LiveJob) -> None:
         eid = request_stop(job, interrupt=True)
         if not self._tell(job, ("interrupt",)):
             self._abort_at_axis(eid, job.link)
 
     @staticmethod
-    def _tell(job: _Job, msg: tuple) -> bool:
+    def _tell(job: LiveJob, msg: tuple) -> bool:
         """Send a control to the job's worker; False when it runs in a thread here (or its
         worker is gone), where the flags set under ``job.cond`` are the control."""
         worker: WorkerHandle | None = job.worker
         return worker is not None and worker.send(msg)
 
     # ------------------------------------------------------------------ internals
-    def _live(self, job_id: str) -> _Job:
+    def _live(self, job_id: str) -> LiveJob:
         job = self._jobs.get(job_id)
         if job is None:
             if self.store.get(job_id) is None:
@@ -457,7 +453,7 @@ class JobManager:
             raise JobConflict(f"state: job {job_id!r} is not running in this process")
         return job
 
-    def _take_axis(self, job: _Job) -> None:
+    def _take_axis(self, job: LiveJob) -> None:
         """Link to the job's axis and acquire its lease for ``job.id``; or raise."""
         from hal.client import HalError
 
@@ -481,7 +477,7 @@ class JobManager:
             self._release_axis(job)
             raise QueueFull(f"jobs: {live} jobs are live, the limit is {self.max_live_jobs}")
 
-    def _release_axis(self, job: _Job) -> None:
+    def _release_axis(self, job: LiveJob) -> None:
         if job.link is None:
             return
         try:
@@ -489,7 +485,7 @@ class JobManager:
         except Exception:  # the node is gone: its lease went with it, or lapses
             pass
 
-    def _hold_axis(self, job: _Job, done: threading.Event) -> None:
+    def _hold_axis(self, job: LiveJob, done: threading.Event) -> None:
         """Renew the job's lease until ``done``; a lease taken by another owner meanwhile (ours
         lapsed: this process or its link was frozen) stops the job."""
         axis = job.spec.axis
@@ -506,7 +502,7 @@ class JobManager:
                     self._abort_at_axis(eid, job.link)
                 return
 
-    def _start(self, job: _Job, resume: bool) -> None:
+    def _start(self, job: LiveJob, resume: bool) -> None:
         with self._lock:
             self._jobs[job.id] = job
         job.thread = threading.Thread(
@@ -514,7 +510,7 @@ class JobManager:
         )
         job.thread.start()
 
-    def emit(self, job: _Job, kind: str, data: dict[str, Any], at: float | None = None) -> None:
+    def emit(self, job: LiveJob, kind: str, data: dict[str, Any], at: float | None = None) -> None:
         """Send an event to the job's subscribers and every listener; ``at``: when it happened
         (s since the epoch; a worker's clock is ours), default now."""
         with job.cond:
@@ -531,7 +527,7 @@ class JobManager:
         for cb in listeners:
             cb(event)
 
-    def set_state(self, job: _Job, state: str, error: str | None = None) -> None:
+    def set_state(self, job: LiveJob, state: str, error: str | None = None) -> None:
         with job.cond:
             if job.state == state and error is None:
                 return
@@ -545,7 +541,7 @@ class JobManager:
         self.store.update(job.id, state=state, error=error, progress=progress)
         self.emit(job, "state", {"state": state, "error": job.error})
 
-    def _run(self, job: _Job, resume: bool) -> None:
+    def _run(self, job: LiveJob, resume: bool) -> None:
         done = threading.Event()
         holder = threading.Thread(
             target=self._hold_axis, args=(job, done), name=f"lease-{job.id}", daemon=True
@@ -563,7 +559,7 @@ class JobManager:
         # final only once the axis is free: whoever waits for it may take the axis at once
         self.set_state(job, state, error)
 
-    def _follow_worker(self, job: _Job, resume: bool) -> tuple[str, str | None]:
+    def _follow_worker(self, job: LiveJob, resume: bool) -> tuple[str, str | None]:
         """Run the job in a worker process and mirror it here until its final message; the
         final state and error (see :mod:`services.jobs.worker`)."""
         assert self._workers is not None and self.worker_session is not None
@@ -611,7 +607,7 @@ class JobManager:
         finally:
             worker.close()
 
-    def _worker_died(self, job: _Job, worker: WorkerHandle) -> tuple[str, str | None]:
+    def _worker_died(self, job: LiveJob, worker: WorkerHandle) -> tuple[str, str | None]:
         """The worker ended without its final message: it was killed or crashed. Whatever ran
         at the axis is aborted (we hold the lease, so it is this job's); the log holds what
         was flushed, and a resume continues from it."""

@@ -102,25 +102,20 @@ class PostgresJobStore(SqlJobStore):
                     raise
                 time.sleep(0.2)
 
-    def _execute(self, sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
-        def work() -> tuple[list[tuple], int]:
-            cur = self._db.execute(_pg(sql), args)
-            rows = cur.fetchall() if cur.description is not None else []
-            return rows, cur.rowcount
+    def _run(self, sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
+        """One statement on the current connection (the caller holds the lock)."""
+        cur = self._db.execute(_pg(sql), args)
+        rows = cur.fetchall() if cur.description is not None else []
+        return rows, cur.rowcount
 
-        return self._retrying(work)
+    def _execute(self, sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
+        return self._retrying(lambda: self._run(sql, args))
 
     def _transaction(self, statements: Any) -> Any:
         def work() -> Any:
             with self._db.transaction():
                 self._db.execute("LOCK TABLE fleets IN SHARE ROW EXCLUSIVE MODE")
-
-                def execute(sql: str, args: tuple = ()) -> tuple[list[tuple], int]:
-                    cur = self._db.execute(_pg(sql), args)
-                    rows = cur.fetchall() if cur.description is not None else []
-                    return rows, cur.rowcount
-
-                return statements(execute)
+                return statements(self._run)
 
         return self._retrying(work)
 
