@@ -129,6 +129,7 @@ class TunerConfig:
     direct_max_iters: int = 5000
     direct_eps: float = 1e-4
     tau_probe_ratio: float = math.inf
+    tau_probe_step: float = 0.0
     tau_hi_from_cache: bool = True
     retry_starved_tau: bool = True
     inner: str = "direct"
@@ -136,6 +137,8 @@ class TunerConfig:
     model_trust_region: float = 0.2
     model_trust_region_min: float = 0.01
     model_failures: int = 4
+    model_restarts: int = 0
+    model_restarts_per_level: int = 1
     tau_rel_tol: float = 0.0
     ff_gains: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     repetitions: int = 1
@@ -158,6 +161,8 @@ class TunerConfig:
                 raise ValueError(f"{name}: must be >= 1")
         if not self.max_wall_s > 0:
             raise ValueError(f"max_wall_s: must be > 0 s, got {self.max_wall_s}")
+        if not 0.0 <= self.tau_probe_step < 1.0:
+            raise ValueError(f"tau_probe_step: must be in [0, 1), got {self.tau_probe_step}")
         if not self.tau_probe_ratio >= 1.0:
             raise ValueError(f"tau_probe_ratio: must be >= 1, got {self.tau_probe_ratio}")
         if self.inner not in ("model", "direct"):
@@ -171,6 +176,9 @@ class TunerConfig:
             )
         if self.model_failures < 1:
             raise ValueError(f"model_failures: must be >= 1, got {self.model_failures}")
+        for name in ("model_restarts", "model_restarts_per_level"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.tau_rel_tol < 1.0:
             raise ValueError(f"tau_rel_tol: must be in [0, 1), got {self.tau_rel_tol}")
         if len(self.ff_gains) != 5:
@@ -326,6 +334,10 @@ class SettlingTuner:
         self._gp: Any = None
         self._gp_fitted_at = 0
         self._gp_tau = -1
+        # (centre in the unit cube, tau) of every model trust region that collapsed at tau
+        # without reaching e_b; restarts of search_model keep away from them
+        self.converged_regions: list[tuple[np.ndarray, int]] = []
+        self.restarts = 0
 
     # ------------------------------------------------------------------ evaluation
     @staticmethod
@@ -537,8 +549,12 @@ class SettlingTuner:
         Candidates lie in a trust region around the level's best trace (TuRBO, Eriksson et al.
         2019): a box of side ``model_trust_region`` of the unit cube, doubled after 3 improving
         experiments in a row, halved after ``model_failures`` experiments without improvement.
-        The level ends: ``target`` once a trace reaches ``e_b``; ``converged`` when the region is
-        smaller than ``model_trust_region_min`` (the best basin found cannot reach ``e_b``);
+        When the region is smaller than ``model_trust_region_min`` its basin cannot reach
+        ``e_b``; while the job has restarts left (``model_restarts``, at most
+        ``model_restarts_per_level`` per level) a new region of the initial side starts at
+        :meth:`_restart_centre`, away from every region that collapsed at this ``tau`` or
+        above, and is centred on its own best trace. The level ends: ``target`` once a trace
+        reaches ``e_b``; ``converged`` when a region has collapsed and no restart is left;
         ``max_experiments_per_tau`` when its budget is spent. Before the first fit,
         ``model_initial`` space-filling experiments (the certified Sobol pool in order)."""
         from scipy.stats import norm
@@ -551,6 +567,9 @@ class SettlingTuner:
         log_eb = math.log(cfg.e_b_m)
         side = cfg.model_trust_region
         wins = losses = 0
+        # the measurements of a restarted region (None: the first region, on the best trace)
+        region: list[bytes] | None = None
+        restarts = 0
         while True:
             x, y, keys = self._model_data(tau)
             best = (math.inf, None)
@@ -568,8 +587,6 @@ class SettlingTuner:
                     return best[0], best[1], "empty"
                 self._tell_level(tau, self.measure(pool[i]))
                 continue
-            if side < cfg.model_trust_region_min:
-                return best[0], best[1], "converged"
             yc = self._model_target(y)
             stale = self._gp_tau != tau or self._gp_fitted_at + _REFIT_EVERY <= y.size
             if self._gp is None or stale:
@@ -578,7 +595,28 @@ class SettlingTuner:
                 self._gp = fit_gp(x[sub], yc[sub], start_p)
                 self._gp_fitted_at, self._gp_tau = y.size, tau
             gp = _refit_posterior(self._gp, x, yc)
-            cand_u = self._trust_candidates(x[int(np.argmin(y))], side)
+            if region is None:
+                c_i = int(np.argmin(y))
+            else:
+                pos = {k: i for i, k in enumerate(keys)}
+                mine = [pos[k] for k in region if k in pos]
+                c_i = mine[int(np.argmin(y[mine]))] if mine else int(np.argmin(y))
+            centre, ref = x[c_i], float(np.exp(y[c_i]))
+            if side < cfg.model_trust_region_min:
+                self.converged_regions.append((centre.copy(), tau))
+                if restarts >= cfg.model_restarts_per_level or self.restarts >= cfg.model_restarts:
+                    return best[0], best[1], "converged"
+                u = self._restart_centre(tau, gp, x, log_eb)
+                if u is None:
+                    return best[0], best[1], "converged"
+                restarts += 1
+                self.restarts += 1
+                m = self.measure(self._theta(u))
+                self._tell_level(tau, m)
+                region = [self.key(m.theta)]
+                side, wins, losses = cfg.model_trust_region, 0, 0
+                continue
+            cand_u = self._trust_candidates(centre, side)
             mu, sd = gp.predict(cand_u)
             prob = norm.cdf((log_eb - mu) / sd)
             # ties (all far from the bound): the lower predicted J first
@@ -590,7 +628,9 @@ class SettlingTuner:
                 continue
             m = self.measure(cand[i])
             self._tell_level(tau, m)
-            if m.status == "ok" and m.j(tau) < best[0] * (1.0 - _IMPROVEMENT):
+            if region is not None:
+                region.append(self.key(m.theta))
+            if m.status == "ok" and m.j(tau) < ref * (1.0 - _IMPROVEMENT):
                 wins, losses = wins + 1, 0
             else:
                 wins, losses = 0, losses + 1
@@ -598,6 +638,28 @@ class SettlingTuner:
                 side, wins = min(2.0 * side, _TR_MAX), 0
             if losses >= cfg.model_failures:
                 side, losses = side / 2.0, 0
+
+    def _restart_centre(
+        self, tau: int, gp: Any, measured_u: np.ndarray, log_eb: float
+    ) -> np.ndarray | None:
+        """Where a restarted trust region starts (unit cube): of the certified pool and the
+        measured points farther than half the initial region side (max-norm) from the centre
+        of every region that collapsed at ``tau`` or above (a basin that cannot reach ``e_b``
+        at a tau cannot at a smaller one: ``J`` is non-increasing in tau), the one the model
+        gives the highest probability of ``J(tau) <= e_b`` (ties: the lower predicted
+        ``J``). None when every candidate is that close to one."""
+        from scipy.stats import norm
+
+        centres = [c for c, t in self.converged_regions if t >= tau]
+        cand = np.concatenate([self._pool(), measured_u])
+        if centres:
+            dist = np.max(np.abs(cand[:, None, :] - np.array(centres)[None, :, :]), axis=2)
+            cand = cand[np.all(dist > self.config.model_trust_region / 2.0, axis=1)]
+        if cand.shape[0] == 0:
+            return None
+        mu, sd = gp.predict(cand)
+        order = np.lexsort((mu, -norm.cdf((log_eb - mu) / sd)))
+        return cand[order[0]]
 
     def _tell_level(self, tau: int, m: Measurement) -> None:
         self.callbacks.on_iteration(
@@ -631,6 +693,11 @@ class SettlingTuner:
             return mid
         near = np.flatnonzero(self._best_profile()[:hi] <= ratio * self.config.e_b_m)
         if near.size == 0:
+            step = self.config.tau_probe_step
+            if step > 0.0:
+                # no trace is near the bound below tau_hi (its best profile steps down at tau_hi):
+                # a small step below it, not the midpoint, where a level would only fail
+                return int(max(mid, hi - max(self.config.tau_tol, math.ceil(step * hi))))
             return mid
         return int(min(max(mid, int(near[0])), hi - 1))
 
@@ -641,7 +708,18 @@ class SettlingTuner:
 
     # ------------------------------------------------------------------ outer loop
     def run(self) -> TunerResult:
-        """Bisection on tau with an inner search per tau; stops at the tolerance or a budget."""
+        """Bisection on tau with an inner search per tau; stops at the tolerance or a budget.
+
+        BLAS runs on one thread meanwhile: the model's matrices (~120 points) and the
+        certificate's batches are small, and OpenBLAS's threads beside other work on the same
+        cores cost ~6x the CPU of a Gaussian-process fit (README, issue 18) for the same
+        numbers."""
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._run()
+
+    def _run(self) -> TunerResult:
         cfg = self.config
         self._t0 = time.perf_counter()
         lo, hi = cfg.tau_lo, self.tau_hi

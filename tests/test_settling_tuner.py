@@ -205,3 +205,79 @@ def test_controller_message_gets_the_job_feedforward(setup):
         to_controller_msg(msg, np.array([1.0, np.nan, 0, 0, 0]))
     with pytest.raises(ValueError, match="^desc"):
         to_controller_msg(object())
+
+
+# ------------------------------------------------------------------ restarts of the model levels
+_FS = 1000.0
+_WRONG, _RIGHT = np.array([0.3, 0.6]), np.array([0.8, 0.2])
+
+
+def _decay_samples(u: np.ndarray) -> float:
+    """Time constant (samples) of the error after a move at the unit point ``u``: a broad basin
+    around ``_WRONG`` (at best 20 samples) and a narrower, faster one around ``_RIGHT`` (10)."""
+    return min(20.0 + 100.0 * np.sum((u - _WRONG) ** 2), 10.0 + 600.0 * np.sum((u - _RIGHT) ** 2))
+
+
+class _TwoBasinFamily:
+    """Two parameters in [1, 2]^2 (the unit cube shifted by 1), carried to the axis in c_pre."""
+
+    fs = _FS
+    lower, upper, log_scale = np.ones(2), np.full(2, 2.0), np.zeros(2, bool)
+
+    def to_description(self, theta: np.ndarray):
+        from hal.messages import ControllerMsg
+
+        return ControllerMsg(fs_hz=_FS, c_pre=np.array([[*theta, 0.0, 1.0, 0.0, 0.0]]))
+
+
+class _TwoBasinAxis:
+    """A stand-in for a physical axis with a known answer: after each of the two moves the
+    error is ``1e-4 exp(-k / T(theta))`` m, so ``J(tau) = 1e-4 exp(-tau / T)``."""
+
+    def run_experiment(self, req: ExperimentRequest):
+        from hal.messages import ExperimentResult
+
+        n = 200
+        e = 1e-4 * np.exp(-np.arange(n) / _decay_samples(req.controller.c_pre[0, :2] - 1.0))
+        return ExperimentResult(
+            experiment_id=req.experiment_id, status="ok", fs_hz=_FS, e=np.r_[e, -e],
+            segments=np.array([[0, 0, n], [n, n, 2 * n]]),
+        )  # fmt: skip
+
+
+def _all_certified(plant, family, thetas):
+    from optimizer.feasibility.checkers import Verdicts
+
+    return Verdicts(np.ones(len(thetas), bool), [[] for _ in thetas])
+
+
+@pytest.mark.parametrize("restarts", [0, 1])
+def test_a_model_level_restarts_away_from_a_wrong_basin(restarts):
+    """At tau = 70 samples only the narrow basin reaches e_b (T <= 70 / ln 100 = 15.2 samples);
+    the level's first trust region collapses in the broad one (T = 20 at best). Without a
+    restart the level ends there; with one it starts again away from it and reaches e_b."""
+    from optimizer.task import forward_back_moves
+
+    cfg = TunerConfig(inner="model", max_experiments=300, max_experiments_per_tau=200,
+                      model_restarts=restarts, noise=False)  # fmt: skip
+    tuner = SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
+                          forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+                          checker=_all_certified)  # fmt: skip
+    j, theta, stop = tuner.search_model(70)
+    (centre, tau), *_ = tuner.converged_regions
+    assert tau == 70 and np.max(np.abs(centre - _WRONG)) < 0.01  # the first region: wrong basin
+    assert tuner.restarts == restarts
+    assert j == pytest.approx(1e-4 * np.exp(-70 / _decay_samples(theta - 1.0)), rel=1e-12)
+    if restarts == 0:
+        assert stop == "converged" and j > 1e-6
+    else:
+        assert stop == "target" and j <= 1e-6
+        assert _decay_samples(theta - 1.0) <= 70 / np.log(100.0)
+        assert np.max(np.abs(theta - 1.0 - _RIGHT)) < 0.1
+
+
+def test_bad_model_restart_config_names_the_field():
+    with pytest.raises(ValueError, match="^model_restarts"):
+        TunerConfig(model_restarts=-1)
+    with pytest.raises(ValueError, match="^model_restarts_per_level"):
+        TunerConfig(model_restarts_per_level=-1)

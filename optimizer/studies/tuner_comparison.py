@@ -241,8 +241,10 @@ def compare(
 ) -> list[dict[str, Any]]:
     """Every method on every machine and seed; one row per (machine, seed, method) with the
     validated settling time (ms) at each budget (None beyond the method's budget cap in
-    ``caps``: the run was stopped there to save time). Rows are appended to ``out/rows.jsonl`` as
-    they finish (a killed study keeps what it measured; a rerun skips those rows)."""
+    ``caps``: the run was stopped there to save time) and the run's CPU time ``cpu_s``
+    (``time.process_time``: the method and the in-process simulated experiments). Rows are
+    appended to ``out/rows.jsonl`` as they finish (a killed study keeps what it measured; a
+    rerun skips those rows)."""
     missing = missing_study_packages(methods)
     if missing:
         raise SystemExit(
@@ -272,7 +274,9 @@ def compare(
             progress(f"{machine} seed {seed}: problem set up in {time.perf_counter() - t0:.1f} s")
             for method in todo:
                 cap = min(top, caps.get(method, top))
+                cpu0 = time.process_time()
                 trace, wall = run_method(problem, method, cap, seed)
+                cpu = time.process_time() - cpu0
                 # a budget beyond the method's cap was not run: None, not its last value
                 best = [
                     x if b <= cap else None
@@ -298,7 +302,7 @@ def compare(
                     "machine": machine, "seed": seed, "method": method,
                     "budgets": list(budgets), "validated_ms": val_ms, "tuning_ms": tune_ms,
                     "cap": cap,
-                    "experiments": len(trace), "wall_s": round(wall, 1),
+                    "experiments": len(trace), "wall_s": round(wall, 1), "cpu_s": round(cpu, 2),
                     "best_curve_ms": [round(1e3 * x, 3) for x in np.minimum.accumulate(ts)]
                     if ts.size else [],
                     "theta": None if best[-1] is None else [float(x) for x in best[-1][1]],
