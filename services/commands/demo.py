@@ -40,12 +40,12 @@ if TYPE_CHECKING:
 
 __all__ = ["register", "DEFAULT_BUDGET", "OTHER_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
 
-# The pid family's demo budget (its plan's ``demo_budget``): with the model-based levels
-# (issue 18) the tuner ends on its own once the tau interval is within 1 %: after 195 / 170 /
-# 146 experiments on wb-ref (seeds 0 / 1 / 2), 228 on wb-001, 281 on wb-002, 68 on wb-003, 103 on
-# wb-004 (README, issue 18); 300 is the smallest round budget that lets it finish on all of them.
+# The pid family's demo budget (its plan's ``demo_budget``): with the model-based levels and
+# their restarts (issue 18) the tuner ends on its own once the tau interval is within 1 %: after
+# 396 / 296 / 270 experiments on wb-ref (seeds 0 / 1 / 2), 125 on wb-001, 232 on wb-002, 170 on
+# wb-003, 145 on wb-004 (README, issue 18); 400 lets it finish on all of them.
 # A family whose plan names none gets OTHER_BUDGET (its DIRECT levels spend the whole budget).
-DEFAULT_BUDGET = 300
+DEFAULT_BUDGET = 400
 OTHER_BUDGET = 800
 DEFAULT_PER_TAU = 200
 
