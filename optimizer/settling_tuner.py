@@ -536,7 +536,7 @@ class SettlingTuner:
         return np.clip(np.concatenate([inside, box, near]), 0.0, 1.0)
 
     def search_model(
-        self, tau: int, budget: int | None = None
+        self, tau: int, budget: int | None = None, restart: bool = False
     ) -> tuple[float, np.ndarray | None, str]:
         """Minimise ``J(tau, .)`` by a surrogate in a trust region; returns ``(J*, theta*,
         stop reason)``.
@@ -555,6 +555,8 @@ class SettlingTuner:
         :meth:`_restart_centre`, away from every region that collapsed at this ``tau`` or
         above, and is centred on its own best trace. The level ends: ``target`` once a trace
         reaches ``e_b``; ``converged`` when a region has collapsed and no restart is left;
+        ``restart``: the level's first region is taken as collapsed (a rerun of a level that
+        failed: it starts with a restart);
         ``max_experiments_per_tau`` when its budget is spent. Before the first fit,
         ``model_initial`` space-filling experiments (the certified Sobol pool in order)."""
         from scipy.stats import norm
@@ -565,7 +567,7 @@ class SettlingTuner:
         budget = cfg.max_experiments_per_tau if budget is None else int(budget)
         start = self.experiments
         log_eb = math.log(cfg.e_b_m)
-        side = cfg.model_trust_region
+        side = 0.0 if restart else cfg.model_trust_region
         wins = losses = 0
         # the measurements of a restarted region (None: the first region, on the best trace)
         region: list[bytes] | None = None
@@ -725,7 +727,9 @@ class SettlingTuner:
         lo, hi = cfg.tau_lo, self.tau_hi
         hi_ok: int | None = None
         stop = "tau_tol"
-        inner_search = self.search_model if cfg.inner == "model" else self.search
+        # taus rerun with a restart once the interval had converged onto them
+        rerun: set[int] = set()
+        restart_next = False
         # tau -> number of inner runs there that ran out of their per-tau budget
         starved: dict[int, int] = {}
         # every tau a level did not reach (none is a proof: a trace measured later may reach it)
@@ -739,7 +743,12 @@ class SettlingTuner:
                     j_star, source, inner = j_cached, "cache", "cache"
                 else:
                     runs = 1 + starved.get(tau, 0)
-                    j_star, _, inner = inner_search(tau, runs * cfg.max_experiments_per_tau)
+                    budget = runs * cfg.max_experiments_per_tau
+                    if cfg.inner == "model":
+                        j_star, _, inner = self.search_model(tau, budget, restart_next)
+                    else:
+                        j_star, _, inner = self.search(tau, budget)
+                    restart_next = False
                     source = cfg.inner
                     if inner in _STARVED:
                         starved[tau] = runs
@@ -749,6 +758,8 @@ class SettlingTuner:
                 if ok:
                     hi, hi_ok = tau, tau
                     failed.discard(tau)
+                    if tau <= lo:  # a rerun reached its failed level: open down to the next
+                        lo = max((t for t in failed if t < tau), default=cfg.tau_lo)
                 elif tau == self.tau_hi:
                     stop = "tau_hi_unreachable"
                 else:
@@ -774,6 +785,16 @@ class SettlingTuner:
                 gap = hi - lo
                 if gap <= max(cfg.tau_tol, cfg.tau_rel_tol * hi):
                     # within the tolerance a rerun of a starved lo gains at most the tolerance
+                    if (
+                        cfg.inner == "model" and lo in failed and lo not in rerun
+                        and lo not in starved and self.restarts < cfg.model_restarts
+                    ):  # fmt: skip
+                        # the failed level below the converged interval ended in a basin that
+                        # could not reach e_b: with restarts left, it is searched once more
+                        # away from every collapsed region before the job ends
+                        tau, restart_next = lo, True
+                        rerun.add(lo)
+                        continue
                     if gap > cfg.tau_tol or not (cfg.retry_starved_tau and lo in starved):
                         stop = "tau_tol" if gap <= cfg.tau_tol else "tau_rel_tol"
                         break

@@ -281,3 +281,29 @@ def test_bad_model_restart_config_names_the_field():
         TunerConfig(model_restarts=-1)
     with pytest.raises(ValueError, match="^model_restarts_per_level"):
         TunerConfig(model_restarts_per_level=-1)
+
+
+def test_a_converged_interval_reruns_its_failed_level_with_a_restart_left():
+    """The cascade on the two-basin axis: the interval converges onto (92, 93) in the broad
+    basin (T = 20 samples settles at 20 ln 100 = 92.1); with restarts left, the failed level
+    at 92 runs once more, starting with a restart, before the job ends."""
+    from optimizer.task import forward_back_moves
+
+    def cascade(restarts: int) -> tuple[SettlingTuner, object]:
+        cfg = TunerConfig(inner="model", max_experiments=300, max_experiments_per_tau=200,
+                          model_restarts=restarts, tau_probe_ratio=1.1, tau_probe_step=0.05,
+                          tau_rel_tol=0.01, noise=False)  # fmt: skip
+        tuner = SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
+                              forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+                              checker=_all_certified)  # fmt: skip
+        return tuner, tuner.run()
+
+    one, r1 = cascade(1)
+    three, r3 = cascade(3)
+    assert [h["tau"] for h in r1.history][-1:] == [92] and one.restarts == 1
+    # the second run at 92 is the rerun; it used one more restart and more experiments
+    assert [h["tau"] for h in r3.history][-2:] == [92, 92] and three.restarts == 2
+    assert r3.experiments > r1.experiments and r3.history[:-1] == r1.history
+    for r in (r1, r3):
+        assert r.tau_interval == (92, 93) and r.stop_reason == "tau_tol"
+        assert r.settling_time_s == pytest.approx(0.0921, abs=2e-4)
