@@ -250,7 +250,7 @@ _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 # perturbations of the best points (unit-cube standard deviations), points the hyperparameters
 # are fitted to (the lowest J: the fit costs O(n^3 d)) and how often they are refitted
 _POOL_SIZE = 4096
-_POOL_BATCH = 1024
+_POOL_BATCH = 128
 _CERTIFY_CHUNK = 32
 # trust region: uniform and Gaussian candidates per experiment, largest side (unit cube), the
 # improving experiments in a row that double it, the relative decrease of J that counts
@@ -482,7 +482,8 @@ class SettlingTuner:
     def _pool(self) -> np.ndarray:
         """The global candidates (unit cube): the certified points of a scrambled Sobol
         sequence over the box seeded by the job's seed, in sequence order (certified once, in
-        batches: a check call costs ~10 ms besides ~0.4 ms per candidate)."""
+        batches of 128: a check call costs ~10 ms besides ~0.3 ms per candidate, and batches of
+        1024 cost twice that per candidate, for the same verdicts)."""
         if self._pool_unit is None:
             from scipy.stats import qmc
 
