@@ -95,7 +95,7 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
-    # the model-based cascade ends on its own before this (125-396 experiments in the study),
+    # the model-based cascade ends on its own before this (149-396 experiments in the study),
     # and 400 is the smallest study budget within 2 % of the best known on wb-ref (README,
     # issue 18)
     demo_budget = 400

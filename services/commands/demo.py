@@ -42,8 +42,8 @@ __all__ = ["register", "DEFAULT_BUDGET", "OTHER_BUDGET", "DEFAULT_PER_TAU", "dem
 
 # The pid family's demo budget (its plan's ``demo_budget``): with the model-based levels and
 # their restarts (issue 18) the tuner ends on its own once the tau interval is within 1 %: after
-# 396 / 296 / 270 experiments on wb-ref (seeds 0 / 1 / 2), 125 on wb-001, 232 on wb-002, 170 on
-# wb-003, 145 on wb-004 (README, issue 18); 400 lets it finish on all of them.
+# 396 / 296 / 270 experiments on wb-ref (seeds 0 / 1 / 2) and 149-378 on wb-001..wb-004 (seeds
+# 0-2, README, issue 18); 400 lets it finish on all of them.
 # A family whose plan names none gets OTHER_BUDGET (its DIRECT levels spend the whole budget).
 DEFAULT_BUDGET = 400
 OTHER_BUDGET = 800
