@@ -238,12 +238,15 @@ class TunerResult:
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
 _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 
-# the model-based level search (search_model): global candidates, candidates certified per call,
-# perturbations of the best points (unit-cube standard deviations), points the hyperparameters
-# are fitted to (the lowest J: the fit costs O(n^3 d)) and how often they are refitted
+# the model-based level search (search_model): global candidates and the candidates certified
+# per call, points the hyperparameters are fitted to (the lowest J: the fit costs O(n^3 d)) and
+# how often they are refitted. A certificate call costs ~5 ms plus ~0.35 ms per candidate up to
+# ~128 of them (more per candidate beyond: cache), so ordered candidates are certified in calls
+# of 8, 16, 32, ... 128: the first feasible is usually among the first 8, and a trust region
+# with none costs a few large calls instead of many small ones (the same verdicts either way)
 _POOL_SIZE = 4096
-_POOL_BATCH = 1024
-_CERTIFY_CHUNK = 32
+_CERTIFY_FIRST = 8
+_CERTIFY_MAX = 128
 # trust region: uniform and Gaussian candidates per experiment, largest side (unit cube), the
 # improving experiments in a row that double it, the relative decrease of J that counts
 _TR_UNIFORM = 256
@@ -470,7 +473,7 @@ class SettlingTuner:
     def _pool(self) -> np.ndarray:
         """The global candidates (unit cube): the certified points of a scrambled Sobol
         sequence over the box seeded by the job's seed, in sequence order (certified once, in
-        batches: a check call costs ~10 ms besides ~0.4 ms per candidate)."""
+        batches of ``_CERTIFY_MAX``)."""
         if self._pool_unit is None:
             from scipy.stats import qmc
 
@@ -478,20 +481,22 @@ class SettlingTuner:
             u = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
             th = self._theta(u)
             ok = np.concatenate(
-                [self.feasible(th[i : i + _POOL_BATCH]) for i in range(0, len(th), _POOL_BATCH)]
+                [self.feasible(th[i : i + _CERTIFY_MAX]) for i in range(0, len(th), _CERTIFY_MAX)]
             )
             self._pool_unit = u[ok]
         return self._pool_unit
 
     def _first_feasible(self, thetas: np.ndarray, skip_measured: bool = True) -> int | None:
-        """Index of the first feasible, not yet measured row of ``thetas`` (certified in chunks,
-        in order, so only what is needed is checked and logged)."""
-        for s in range(0, thetas.shape[0], _CERTIFY_CHUNK):
-            chunk = thetas[s : s + _CERTIFY_CHUNK]
+        """Index of the first feasible, not yet measured row of ``thetas`` (certified in growing
+        chunks, in order, so only what is needed is checked and logged)."""
+        s, size = 0, _CERTIFY_FIRST
+        while s < thetas.shape[0]:
+            chunk = thetas[s : s + size]
             feas = self.feasible(chunk)
             for i in np.flatnonzero(feas):
                 if not skip_measured or self.key(chunk[i]) not in self.measured:
                     return s + int(i)
+            s, size = s + size, min(2 * size, _CERTIFY_MAX)
         return None
 
     def _model_data(self, tau: int) -> tuple[np.ndarray, np.ndarray, list[bytes]]:
