@@ -80,6 +80,7 @@ from optimizer import metrics, unit_box
 from optimizer.direct import STOP_MAX_EVALS, STOP_MAX_ITERS, ModifiedDirect
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
 from optimizer.feasibility.checkers import Checker, lti_checker
+from optimizer.feasibility.nyquist import COARSE_GRID, grid_spacing
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 
@@ -769,15 +770,18 @@ def estimate_search_box(
     theta = 10.0 ** (np.log10(lo) + u * (np.log10(hi) - np.log10(lo)))
     # In batches: one check holds several (candidates x frequencies) complex arrays, ~660 MB
     # for all 16384 candidates on a 260-point FRF at once; ~40 MB per batch of 1024.
-    feasible = np.concatenate(
-        [
-            np.asarray(check(plant, fam, theta[i : i + batch]).feasible, dtype=bool)
-            for i in range(0, n_samples, batch)
-        ]
-    )
+    verdicts = [check(plant, fam, theta[i : i + batch]) for i in range(0, n_samples, batch)]
+    feasible = np.concatenate([np.asarray(v.feasible, dtype=bool) for v in verdicts])
     ok = theta[feasible]
     if ok.shape[0] < 2:
-        raise ValueError("wide_lower/wide_upper: fewer than 2 feasible samples in the wide box")
+        # a grid too coarse to certify any loop is the FRF's fault, not the box's: say which
+        if any(COARSE_GRID in r for v in verdicts for rs in v.reasons for r in rs):
+            opts = (spec or FeasibilitySpec()).nyquist
+            raise ValueError(f"frf.lines: {grid_spacing(plant, opts)}")
+        raise ValueError(
+            f"wide_lower/wide_upper: {ok.shape[0]} of {n_samples} samples of the wide box pass "
+            "the feasibility check, 2 are needed to estimate the search box"
+        )
     new_lo = np.maximum(ok.min(axis=0) / widen, lo)
     new_hi = np.minimum(ok.max(axis=0) * widen, hi)
     return new_lo, new_hi

@@ -91,6 +91,27 @@ class NyquistOptions:
     arc_between_lines: bool = True
 
 
+#: the words of a verdict whose FRF grid, not the candidate, left it open (``COARSE_SPACING``)
+COARSE_GRID = "grid spacing too coarse"
+
+
+def grid_spacing(plant: Frd, options: NyquistOptions | None = None) -> str:
+    """Why ``plant``'s grid is too coarse for the Nyquist test (its widest step against the
+    allowed ``max(max_relative_step f, max_step_hz)``), for an error message."""
+    opt = options or NyquistOptions()
+    f = plant.frequencies_hz
+    d = np.diff(f)
+    allowed = np.maximum(opt.max_relative_step * f[:-1], opt.max_step_hz)
+    i = int(np.argmax(d / allowed))
+    return (
+        f"{f.size} lines over {f[0]:g}-{f[-1]:g} Hz are too coarse for the stability "
+        f"certificate: the step {f[i]:.4g} -> {f[i + 1]:.4g} Hz is {100 * d[i] / f[i]:.1f} % of f, "
+        f"the Nyquist test allows max({100 * opt.max_relative_step:g} % of f, "
+        f"{opt.max_step_hz:g} Hz) where |L| >= {opt.resolution_level:g} (a mode of damping "
+        f"0.025 could lie between two lines); measure more lines (the default 300 pass)"
+    )
+
+
 @dataclass(frozen=True)
 class NyquistResult:
     """Per-candidate verdicts; every array has the candidate shape ``(n,)``.

@@ -36,10 +36,9 @@ from optimizer.families.base import ControllerError, ControllerFamily
 from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.feasibility.checkers import Checker, lti_checker
-from optimizer.feasibility.nyquist import NyquistOptions
+from optimizer.feasibility.nyquist import COARSE_GRID, grid_spacing
 from optimizer.feasibility.reset_plant_set import reset_set_checker
 from optimizer.feasibility.robustness import FeasibilitySpec
-from optimizer.frf_data import Frd
 from optimizer.gfa import GfaProblem, GfaResult, GfaSpec, reference_linear, run_gfa
 from optimizer.tuning.esc import EscMethod
 from optimizer.tuning.method import (
@@ -274,27 +273,6 @@ class GfbiTuning(FamilyTuning):
                 "esc_linear": (_EscAround(linear, spec, stable),),
             },
         )
-
-
-#: the Nyquist test's reason when the FRF grid, not the candidate, leaves the verdict open
-COARSE_GRID = "grid spacing too coarse"
-
-
-def grid_spacing(plant: Frd, options: NyquistOptions | None = None) -> str:
-    """Why ``plant``'s grid is too coarse for the Nyquist test (its widest step against the
-    allowed ``max(max_relative_step f, max_step_hz)``), for an error message."""
-    opt = options or NyquistOptions()
-    f = plant.frequencies_hz
-    d = np.diff(f)
-    allowed = np.maximum(opt.max_relative_step * f[:-1], opt.max_step_hz)
-    i = int(np.argmax(d / allowed))
-    return (
-        f"{f.size} lines over {f[0]:g}-{f[-1]:g} Hz are too coarse for the stability "
-        f"certificate: the step {f[i]:.4g} -> {f[i + 1]:.4g} Hz is {100 * d[i] / f[i]:.1f} % of f, "
-        f"the Nyquist test allows max({100 * opt.max_relative_step:g} % of f, "
-        f"{opt.max_step_hz:g} Hz) where |L| >= {opt.resolution_level:g} (a mode of damping "
-        f"0.025 could lie between two lines); measure more lines (the default 300 pass)"
-    )
 
 
 def no_design_error(method: GfaMethod, ctx: TuningContext) -> ValueError:
