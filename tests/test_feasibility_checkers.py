@@ -41,7 +41,15 @@ def test_lti_checker_is_check_lti(axis_plant) -> None:
         plants=plant_set(plant), controller_low=Frd(fl, fam.frequency_response(theta, fl)),
     )  # fmt: skip
     np.testing.assert_array_equal(v.feasible, rep.feasible)
-    assert v.reasons == rep.reasons
+    # the candidates the |S| floor at the lines rejects skip the full check and carry that
+    # reason alone; the full check fails them on the modulus margin too; the rest carry its own
+    floor = np.array([any("at the lines" in r for r in rs) for rs in v.reasons])
+    assert 0 < floor.sum() < (~v.feasible).sum()
+    for rs, full, screened in zip(v.reasons, rep.reasons, floor, strict=True):
+        if screened:
+            assert len(rs) == 1 and any(r.startswith("modulus margin") for r in full)
+        else:
+            assert rs == full
     assert 0 < v.feasible.sum() < theta.shape[0]  # the sample is informative
     assert v.status is None
     assert all(bool(r) != bool(ok) for r, ok in zip(v.reasons, v.feasible, strict=True))

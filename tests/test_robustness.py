@@ -247,3 +247,31 @@ def test_bias_hull_bound_evaluated_near_the_peak_only_equals_the_dense_bound() -
         np.testing.assert_array_equal(ours, dense)
         kinds |= {bool(x) for x in np.isfinite(ours)}
     assert kinds == {True, False}  # finite peaks and sets that reach -1 both occurred
+
+
+def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None:
+    """The checker rejects candidates whose |S| floor at the lines breaks the modulus margin
+    without the full check (``sensitivity_floor``): on a plant set with bias segments (a second
+    FRF at another amplitude) its verdicts equal the full check's for candidates on both
+    sides of the margin, and the floor never exceeds the full check's |S| peak."""
+    from optimizer.feasibility.checkers import check_family, lti_checker
+    from optimizer.feasibility.robustness import sensitivity_floor
+    from optimizer.feasibility.uncertainty import plant_set
+
+    rng = np.random.default_rng(5)
+    f = np.geomspace(10.0, 4000.0, 300)
+    first = Frd(f, PLANT.frf(f))
+    second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
+    pset = plant_set(first, second)
+    base = np.array([textbook_theta(MASS, fc) for fc in rng.uniform(40.0, 400.0, 600)])
+    theta = np.clip(base * np.exp(rng.uniform(-1.0, 1.0, base.shape)), FAM.lower, FAM.upper)
+    spec = FeasibilitySpec()
+    screened = lti_checker(spec, second)(first, FAM, theta)
+    full = check_family(first, FAM, theta, spec, pset)
+    np.testing.assert_array_equal(screened.feasible, full.feasible)
+    floor = sensitivity_floor(pset, FAM.frequency_response(theta, f))
+    assert np.all(floor <= 10.0 ** (full.s_peak_db / 20.0) * (1 + 1e-12))
+    by_floor = np.array(["at the lines" in " ".join(r) for r in screened.reasons])
+    # both kinds occurred: accepted ones, and rejections the screen decided alone
+    assert 0 < np.count_nonzero(full.feasible) and 0 < np.count_nonzero(by_floor)
+    assert not np.any(by_floor & full.feasible)

@@ -24,7 +24,12 @@ import numpy as np
 
 from optimizer.feasibility.circle import CERTIFIED, CircleOptions, certify_family
 from optimizer.feasibility.low_frequency import LowFrequencyOptions, low_grid
-from optimizer.feasibility.robustness import FeasibilityReport, FeasibilitySpec, check_lti
+from optimizer.feasibility.robustness import (
+    FeasibilityReport,
+    FeasibilitySpec,
+    check_lti,
+    sensitivity_floor,
+)
 from optimizer.feasibility.uncertainty import PlantSet, UncertaintyOptions, plant_set
 from optimizer.frf_data import Frd
 
@@ -87,8 +92,30 @@ def lti_checker(
     plants_of = plant_sets(second, uncertainty, low, plants)
 
     def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
-        rep = check_family(plant, family, thetas, spec, plants_of(plant))
-        return Verdicts(rep.feasible.copy(), [list(r) for r in rep.reasons])
+        pset = plants_of(plant)
+        thetas = np.asarray(thetas, float)
+        feasible = np.zeros(thetas.shape[0], dtype=bool)
+        reasons: list[list[str]] = [[] for _ in range(thetas.shape[0])]
+        todo = np.arange(thetas.shape[0])
+        if spec.modulus_margin_db is not None and thetas.shape[0]:
+            # most candidates a search proposes near the certified set's edge break the margin
+            # already at the lines (~half of the rejected ones): they skip the full check,
+            # whose verdict the floor decides (sensitivity_floor)
+            c = family.frequency_response(thetas, plant.frequencies_hz)
+            floor_db = 20.0 * np.log10(sensitivity_floor(pset, c))
+            out = floor_db >= spec.modulus_margin_db
+            for i in np.flatnonzero(out):
+                reasons[i].append(
+                    f"modulus margin: |S| >= {floor_db[i]:.1f} dB at the lines > "
+                    f"{spec.modulus_margin_db:.1f} dB"
+                )
+            todo = np.flatnonzero(~out)
+        if todo.size:
+            rep = check_family(plant, family, thetas[todo], spec, pset)
+            feasible[todo] = rep.feasible
+            for j, i in enumerate(todo):
+                reasons[i] = list(rep.reasons[j])
+        return Verdicts(feasible, reasons)
 
     return check
 

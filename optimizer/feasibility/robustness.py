@@ -148,6 +148,26 @@ def sensitivity_peak(
         return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
 
 
+def sensitivity_floor(plants: PlantSet, controller: np.ndarray) -> np.ndarray:
+    """A lower bound of :func:`check_lti`'s ``max |S|`` over the set, from the lines alone
+    (linear, per candidate ``(n,)``), ~1 % of the check's cost.
+
+    controller: ``C`` on the set's grid ``(n, n_freq)`` (N/m). At every line the check's
+    distance of the set's loops to ``-1`` is at most ``max(|1 + L_k|, |1 + M_k|)``: the disk
+    bound's arc and chord pass through the nominal ``L_k = C_k P_k`` (and the radii and
+    interpolation allowances only shorten it), the bias bound's hull holds the segment's
+    midpoint ``M_k = C_k m_k``. So ``max_k 1 / max(|1 + L_k|, |1 + M_k|) <= max |S|`` whatever
+    the interpolation, and a candidate whose floor breaks the modulus margin fails the check
+    (``tests/test_robustness.py`` compares both on random candidates)."""
+    c = np.atleast_2d(controller)
+    near = np.maximum(
+        np.abs(1.0 + c * plants.nominal.response[None, :]),
+        np.abs(1.0 + c * plants.bias_centre[None, :]),
+    )
+    with np.errstate(divide="ignore"):
+        return np.max(1.0 / near, axis=1)
+
+
 def _arc_peak(
     loop: Frd,
     f_from_hz: float,
