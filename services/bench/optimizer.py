@@ -7,6 +7,10 @@
   6 dB modulus margin for every plant of the set, the controller also on the grid below the
   lowest line), vectorised batch of ``batch`` candidates, plant set built beforehand (a job builds
   it once, :attr:`~optimizer.tuning.method.TuningContext.plants`);
+* ``checker_checks_per_s``: the same candidates through the job's checker
+  (:func:`~optimizer.feasibility.checkers.lti_checker`: the same verdicts, the candidates whose
+  ``|S|`` floor at the lines breaks the margin rejected without the full check) and
+  ``floor_rejected_fraction``, the share it rejects so;
 * ``plant_set_ms``: building that set (disks and the low-frequency fit with its four LPs), once
   per job;
 * ``nominal_checks_per_s``: the check on the measured FRF alone (Nyquist with a 10 %
@@ -27,7 +31,7 @@ import time
 import numpy as np
 
 from optimizer.families.pid import PidFamily
-from optimizer.feasibility.checkers import check_family
+from optimizer.feasibility.checkers import check_family, lti_checker
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
 from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
@@ -76,10 +80,16 @@ def measure(batch: int = 2000, repeats: int = 3, seed: int = 0) -> dict[str, flo
         check_lti(plant, Frd(f, fam.frequency_response(theta, f)), spec, fam.integrators)
 
     cert_s = _best_s(lambda: check_family(plant, fam, theta, spec, pset), repeats)
+    checker = lti_checker(spec, second, plants=pset)
+    checker_s = _best_s(lambda: checker(plant, fam, theta), repeats)
+    reasons = checker(plant, fam, theta).reasons
+    floor = np.mean([any("at the lines" in r for r in rs) for rs in reasons])
     set_s = _best_s(lambda: plant_set(plant, second), repeats)
     nominal_s = _best_s(nominal, repeats)
     return {
         "feasibility_checks_per_s": float(batch / cert_s),
+        "checker_checks_per_s": float(batch / checker_s),
+        "floor_rejected_fraction": float(floor),
         "plant_set_ms": float(1e3 * set_s),
         "nominal_checks_per_s": float(batch / nominal_s),
         "direct_overhead_us_per_eval": float(measure_overhead_us_per_eval(repeats=repeats)),
