@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+import hal  # noqa: F401  (before numpy: one BLAS thread in the test process too, as in ours)
+
 # A failed test that leaves a Zenoh session open can keep the interpreter from exiting after the
 # report (its native threads outlive the test), and CI would then wait out its whole time budget
 # instead of showing the failure. faulthandler's watchdog is a C thread: it still fires when
