@@ -80,6 +80,7 @@ from optimizer import metrics, unit_box
 from optimizer.direct import STOP_MAX_EVALS, STOP_MAX_ITERS, ModifiedDirect
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
 from optimizer.feasibility.checkers import Checker, lti_checker
+from optimizer.feasibility.nyquist import COARSE_GRID, grid_spacing
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 
@@ -105,6 +106,8 @@ class TunerConfig:
     the cache), until it reaches ``e_b`` or the total budget ends.
     tau_probe_ratio: how far above ``e_b`` the best measured ``J(tau)`` may be at a probed ``tau``
     (dimensionless, >= 1; ``inf`` = plain bisection); see the module docstring.
+    tau_probe_step: when no trace is within ``tau_probe_ratio`` of the bound below ``tau_hi``,
+    probe this fraction of ``tau_hi`` below it instead of the midpoint (0 = the midpoint).
     inner: the search inside a tau level: ``"model"`` (a Gaussian process of ``log J(tau, .)``
     fitted to every measured trace proposes the candidate most likely to reach ``e_b``; the
     level ends once no candidate is likely to, see :meth:`SettlingTuner.search_model`) or
@@ -113,6 +116,9 @@ class TunerConfig:
     model_trust_region / model_trust_region_min / model_failures: the ``"model"`` level's trust
     region: initial and smallest side (fractions of the unit cube) and the experiments without
     improvement that halve it (see :meth:`SettlingTuner.search_model`).
+    model_restarts / model_restarts_per_level: trust regions that collapsed without reaching
+    ``e_b`` restart elsewhere this many times a job / a level; with restarts left, a failed
+    level below a converged interval is rerun once, starting with a restart.
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -246,12 +252,15 @@ class TunerResult:
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
 _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 
-# the model-based level search (search_model): global candidates, candidates certified per call,
-# perturbations of the best points (unit-cube standard deviations), points the hyperparameters
-# are fitted to (the lowest J: the fit costs O(n^3 d)) and how often they are refitted
+# the model-based level search (search_model): global candidates and the candidates certified
+# per call, points the hyperparameters are fitted to (the lowest J: the fit costs O(n^3 d)) and
+# how often they are refitted. A certificate call costs ~5 ms plus ~0.35 ms per candidate up to
+# ~128 of them (more per candidate beyond: cache), so ordered candidates are certified in calls
+# of 8, 16, 32, ... 128: the first feasible is usually among the first 8, and a trust region
+# with none costs a few large calls instead of many small ones (the same verdicts either way)
 _POOL_SIZE = 4096
-_POOL_BATCH = 128
-_CERTIFY_CHUNK = 32
+_CERTIFY_FIRST = 8
+_CERTIFY_MAX = 128
 # trust region: uniform and Gaussian candidates per experiment, largest side (unit cube), the
 # improving experiments in a row that double it, the relative decrease of J that counts
 _TR_UNIFORM = 256
@@ -482,8 +491,7 @@ class SettlingTuner:
     def _pool(self) -> np.ndarray:
         """The global candidates (unit cube): the certified points of a scrambled Sobol
         sequence over the box seeded by the job's seed, in sequence order (certified once, in
-        batches of 128: a check call costs ~10 ms besides ~0.3 ms per candidate, and batches of
-        1024 cost twice that per candidate, for the same verdicts)."""
+        batches of ``_CERTIFY_MAX``)."""
         if self._pool_unit is None:
             from scipy.stats import qmc
 
@@ -491,20 +499,22 @@ class SettlingTuner:
             u = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
             th = self._theta(u)
             ok = np.concatenate(
-                [self.feasible(th[i : i + _POOL_BATCH]) for i in range(0, len(th), _POOL_BATCH)]
+                [self.feasible(th[i : i + _CERTIFY_MAX]) for i in range(0, len(th), _CERTIFY_MAX)]
             )
             self._pool_unit = u[ok]
         return self._pool_unit
 
     def _first_feasible(self, thetas: np.ndarray, skip_measured: bool = True) -> int | None:
-        """Index of the first feasible, not yet measured row of ``thetas`` (certified in chunks,
-        in order, so only what is needed is checked and logged)."""
-        for s in range(0, thetas.shape[0], _CERTIFY_CHUNK):
-            chunk = thetas[s : s + _CERTIFY_CHUNK]
+        """Index of the first feasible, not yet measured row of ``thetas`` (certified in growing
+        chunks, in order, so only what is needed is checked and logged)."""
+        s, size = 0, _CERTIFY_FIRST
+        while s < thetas.shape[0]:
+            chunk = thetas[s : s + size]
             feas = self.feasible(chunk)
             for i in np.flatnonzero(feas):
                 if not skip_measured or self.key(chunk[i]) not in self.measured:
                     return s + int(i)
+            s, size = s + size, min(2 * size, _CERTIFY_MAX)
         return None
 
     def _model_data(self, tau: int) -> tuple[np.ndarray, np.ndarray, list[bytes]]:
@@ -711,18 +721,7 @@ class SettlingTuner:
 
     # ------------------------------------------------------------------ outer loop
     def run(self) -> TunerResult:
-        """Bisection on tau with an inner search per tau; stops at the tolerance or a budget.
-
-        BLAS runs on one thread meanwhile: the model's matrices (~120 points) and the
-        certificate's batches are small, and OpenBLAS's threads beside other work on the same
-        cores cost ~6x the CPU of a Gaussian-process fit (README, issue 18) for the same
-        numbers."""
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(limits=1, user_api="blas"):
-            return self._run()
-
-    def _run(self) -> TunerResult:
+        """Bisection on tau with an inner search per tau; stops at the tolerance or a budget."""
         cfg = self.config
         self._t0 = time.perf_counter()
         lo, hi = cfg.tau_lo, self.tau_hi
@@ -864,15 +863,18 @@ def estimate_search_box(
     theta = 10.0 ** (np.log10(lo) + u * (np.log10(hi) - np.log10(lo)))
     # In batches: one check holds several (candidates x frequencies) complex arrays, ~660 MB
     # for all 16384 candidates on a 260-point FRF at once; ~40 MB per batch of 1024.
-    feasible = np.concatenate(
-        [
-            np.asarray(check(plant, fam, theta[i : i + batch]).feasible, dtype=bool)
-            for i in range(0, n_samples, batch)
-        ]
-    )
+    verdicts = [check(plant, fam, theta[i : i + batch]) for i in range(0, n_samples, batch)]
+    feasible = np.concatenate([np.asarray(v.feasible, dtype=bool) for v in verdicts])
     ok = theta[feasible]
     if ok.shape[0] < 2:
-        raise ValueError("wide_lower/wide_upper: fewer than 2 feasible samples in the wide box")
+        # a grid too coarse to certify any loop is the FRF's fault, not the box's: say which
+        if any(COARSE_GRID in r for v in verdicts for rs in v.reasons for r in rs):
+            opts = (spec or FeasibilitySpec()).nyquist
+            raise ValueError(f"frf.lines: {grid_spacing(plant, opts)}")
+        raise ValueError(
+            f"wide_lower/wide_upper: {ok.shape[0]} of {n_samples} samples of the wide box pass "
+            "the feasibility check, 2 are needed to estimate the search box"
+        )
     new_lo = np.maximum(ok.min(axis=0) / widen, lo)
     new_hi = np.minimum(ok.max(axis=0) * widen, hi)
     return new_lo, new_hi
