@@ -106,6 +106,8 @@ class TunerConfig:
     the cache), until it reaches ``e_b`` or the total budget ends.
     tau_probe_ratio: how far above ``e_b`` the best measured ``J(tau)`` may be at a probed ``tau``
     (dimensionless, >= 1; ``inf`` = plain bisection); see the module docstring.
+    tau_probe_step: when no trace is within ``tau_probe_ratio`` of the bound below ``tau_hi``,
+    probe this fraction of ``tau_hi`` below it instead of the midpoint (0 = the midpoint).
     inner: the search inside a tau level: ``"model"`` (a Gaussian process of ``log J(tau, .)``
     fitted to every measured trace proposes the candidate most likely to reach ``e_b``; the
     level ends once no candidate is likely to, see :meth:`SettlingTuner.search_model`) or
@@ -114,6 +116,9 @@ class TunerConfig:
     model_trust_region / model_trust_region_min / model_failures: the ``"model"`` level's trust
     region: initial and smallest side (fractions of the unit cube) and the experiments without
     improvement that halve it (see :meth:`SettlingTuner.search_model`).
+    model_restarts / model_restarts_per_level: trust regions that collapsed without reaching
+    ``e_b`` restart elsewhere this many times a job / a level; with restarts left, a failed
+    level below a converged interval is rerun once, starting with a restart.
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -130,6 +135,7 @@ class TunerConfig:
     direct_max_iters: int = 5000
     direct_eps: float = 1e-4
     tau_probe_ratio: float = math.inf
+    tau_probe_step: float = 0.0
     tau_hi_from_cache: bool = True
     retry_starved_tau: bool = True
     inner: str = "direct"
@@ -137,6 +143,8 @@ class TunerConfig:
     model_trust_region: float = 0.2
     model_trust_region_min: float = 0.01
     model_failures: int = 4
+    model_restarts: int = 0
+    model_restarts_per_level: int = 1
     tau_rel_tol: float = 0.0
     ff_gains: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     repetitions: int = 1
@@ -159,6 +167,8 @@ class TunerConfig:
                 raise ValueError(f"{name}: must be >= 1")
         if not self.max_wall_s > 0:
             raise ValueError(f"max_wall_s: must be > 0 s, got {self.max_wall_s}")
+        if not 0.0 <= self.tau_probe_step < 1.0:
+            raise ValueError(f"tau_probe_step: must be in [0, 1), got {self.tau_probe_step}")
         if not self.tau_probe_ratio >= 1.0:
             raise ValueError(f"tau_probe_ratio: must be >= 1, got {self.tau_probe_ratio}")
         if self.inner not in ("model", "direct"):
@@ -172,6 +182,9 @@ class TunerConfig:
             )
         if self.model_failures < 1:
             raise ValueError(f"model_failures: must be >= 1, got {self.model_failures}")
+        for name in ("model_restarts", "model_restarts_per_level"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.tau_rel_tol < 1.0:
             raise ValueError(f"tau_rel_tol: must be in [0, 1), got {self.tau_rel_tol}")
         if len(self.ff_gains) != 5:
@@ -330,6 +343,10 @@ class SettlingTuner:
         self._gp: Any = None
         self._gp_fitted_at = 0
         self._gp_tau = -1
+        # (centre in the unit cube, tau) of every model trust region that collapsed at tau
+        # without reaching e_b; restarts of search_model keep away from them
+        self.converged_regions: list[tuple[np.ndarray, int]] = []
+        self.restarts = 0
 
     # ------------------------------------------------------------------ evaluation
     @staticmethod
@@ -530,7 +547,7 @@ class SettlingTuner:
         return np.clip(np.concatenate([inside, box, near]), 0.0, 1.0)
 
     def search_model(
-        self, tau: int, budget: int | None = None
+        self, tau: int, budget: int | None = None, restart: bool = False
     ) -> tuple[float, np.ndarray | None, str]:
         """Minimise ``J(tau, .)`` by a surrogate in a trust region; returns ``(J*, theta*,
         stop reason)``.
@@ -543,8 +560,14 @@ class SettlingTuner:
         Candidates lie in a trust region around the level's best trace (TuRBO, Eriksson et al.
         2019): a box of side ``model_trust_region`` of the unit cube, doubled after 3 improving
         experiments in a row, halved after ``model_failures`` experiments without improvement.
-        The level ends: ``target`` once a trace reaches ``e_b``; ``converged`` when the region is
-        smaller than ``model_trust_region_min`` (the best basin found cannot reach ``e_b``);
+        When the region is smaller than ``model_trust_region_min`` its basin cannot reach
+        ``e_b``; while the job has restarts left (``model_restarts``, at most
+        ``model_restarts_per_level`` per level) a new region of the initial side starts at
+        :meth:`_restart_centre`, away from every region that collapsed at this ``tau`` or
+        above, and is centred on its own best trace. The level ends: ``target`` once a trace
+        reaches ``e_b``; ``converged`` when a region has collapsed and no restart is left;
+        ``restart``: the level's first region is taken as collapsed (a rerun of a level that
+        failed: it starts with a restart);
         ``max_experiments_per_tau`` when its budget is spent. Before the first fit,
         ``model_initial`` space-filling experiments (the certified Sobol pool in order)."""
         from scipy.stats import norm
@@ -555,8 +578,11 @@ class SettlingTuner:
         budget = cfg.max_experiments_per_tau if budget is None else int(budget)
         start = self.experiments
         log_eb = math.log(cfg.e_b_m)
-        side = cfg.model_trust_region
+        side = 0.0 if restart else cfg.model_trust_region
         wins = losses = 0
+        # the measurements of a restarted region (None: the first region, on the best trace)
+        region: list[bytes] | None = None
+        restarts = 0
         while True:
             x, y, keys = self._model_data(tau)
             best = (math.inf, None)
@@ -574,8 +600,6 @@ class SettlingTuner:
                     return best[0], best[1], "empty"
                 self._tell_level(tau, self.measure(pool[i]))
                 continue
-            if side < cfg.model_trust_region_min:
-                return best[0], best[1], "converged"
             yc = self._model_target(y)
             stale = self._gp_tau != tau or self._gp_fitted_at + _REFIT_EVERY <= y.size
             if self._gp is None or stale:
@@ -584,7 +608,28 @@ class SettlingTuner:
                 self._gp = fit_gp(x[sub], yc[sub], start_p)
                 self._gp_fitted_at, self._gp_tau = y.size, tau
             gp = _refit_posterior(self._gp, x, yc)
-            cand_u = self._trust_candidates(x[int(np.argmin(y))], side)
+            if region is None:
+                c_i = int(np.argmin(y))
+            else:
+                pos = {k: i for i, k in enumerate(keys)}
+                mine = [pos[k] for k in region if k in pos]
+                c_i = mine[int(np.argmin(y[mine]))] if mine else int(np.argmin(y))
+            centre, ref = x[c_i], float(np.exp(y[c_i]))
+            if side < cfg.model_trust_region_min:
+                self.converged_regions.append((centre.copy(), tau))
+                if restarts >= cfg.model_restarts_per_level or self.restarts >= cfg.model_restarts:
+                    return best[0], best[1], "converged"
+                u = self._restart_centre(tau, gp, x, log_eb)
+                if u is None:
+                    return best[0], best[1], "converged"
+                restarts += 1
+                self.restarts += 1
+                m = self.measure(self._theta(u))
+                self._tell_level(tau, m)
+                region = [self.key(m.theta)]
+                side, wins, losses = cfg.model_trust_region, 0, 0
+                continue
+            cand_u = self._trust_candidates(centre, side)
             mu, sd = gp.predict(cand_u)
             prob = norm.cdf((log_eb - mu) / sd)
             # ties (all far from the bound): the lower predicted J first
@@ -596,7 +641,9 @@ class SettlingTuner:
                 continue
             m = self.measure(cand[i])
             self._tell_level(tau, m)
-            if m.status == "ok" and m.j(tau) < best[0] * (1.0 - _IMPROVEMENT):
+            if region is not None:
+                region.append(self.key(m.theta))
+            if m.status == "ok" and m.j(tau) < ref * (1.0 - _IMPROVEMENT):
                 wins, losses = wins + 1, 0
             else:
                 wins, losses = 0, losses + 1
@@ -604,6 +651,28 @@ class SettlingTuner:
                 side, wins = min(2.0 * side, _TR_MAX), 0
             if losses >= cfg.model_failures:
                 side, losses = side / 2.0, 0
+
+    def _restart_centre(
+        self, tau: int, gp: Any, measured_u: np.ndarray, log_eb: float
+    ) -> np.ndarray | None:
+        """Where a restarted trust region starts (unit cube): of the certified pool and the
+        measured points farther than half the initial region side (max-norm) from the centre
+        of every region that collapsed at ``tau`` or above (a basin that cannot reach ``e_b``
+        at a tau cannot at a smaller one: ``J`` is non-increasing in tau), the one the model
+        gives the highest probability of ``J(tau) <= e_b`` (ties: the lower predicted
+        ``J``). None when every candidate is that close to one."""
+        from scipy.stats import norm
+
+        centres = [c for c, t in self.converged_regions if t >= tau]
+        cand = np.concatenate([self._pool(), measured_u])
+        if centres:
+            dist = np.max(np.abs(cand[:, None, :] - np.array(centres)[None, :, :]), axis=2)
+            cand = cand[np.all(dist > self.config.model_trust_region / 2.0, axis=1)]
+        if cand.shape[0] == 0:
+            return None
+        mu, sd = gp.predict(cand)
+        order = np.lexsort((mu, -norm.cdf((log_eb - mu) / sd)))
+        return cand[order[0]]
 
     def _tell_level(self, tau: int, m: Measurement) -> None:
         self.callbacks.on_iteration(
@@ -637,6 +706,11 @@ class SettlingTuner:
             return mid
         near = np.flatnonzero(self._best_profile()[:hi] <= ratio * self.config.e_b_m)
         if near.size == 0:
+            step = self.config.tau_probe_step
+            if step > 0.0:
+                # no trace is near the bound below tau_hi (its best profile steps down at tau_hi):
+                # a small step below it, not the midpoint, where a level would only fail
+                return int(max(mid, hi - max(self.config.tau_tol, math.ceil(step * hi))))
             return mid
         return int(min(max(mid, int(near[0])), hi - 1))
 
@@ -653,7 +727,9 @@ class SettlingTuner:
         lo, hi = cfg.tau_lo, self.tau_hi
         hi_ok: int | None = None
         stop = "tau_tol"
-        inner_search = self.search_model if cfg.inner == "model" else self.search
+        # taus rerun with a restart once the interval had converged onto them
+        rerun: set[int] = set()
+        restart_next = False
         # tau -> number of inner runs there that ran out of their per-tau budget
         starved: dict[int, int] = {}
         # every tau a level did not reach (none is a proof: a trace measured later may reach it)
@@ -667,7 +743,12 @@ class SettlingTuner:
                     j_star, source, inner = j_cached, "cache", "cache"
                 else:
                     runs = 1 + starved.get(tau, 0)
-                    j_star, _, inner = inner_search(tau, runs * cfg.max_experiments_per_tau)
+                    budget = runs * cfg.max_experiments_per_tau
+                    if cfg.inner == "model":
+                        j_star, _, inner = self.search_model(tau, budget, restart_next)
+                    else:
+                        j_star, _, inner = self.search(tau, budget)
+                    restart_next = False
                     source = cfg.inner
                     if inner in _STARVED:
                         starved[tau] = runs
@@ -677,6 +758,8 @@ class SettlingTuner:
                 if ok:
                     hi, hi_ok = tau, tau
                     failed.discard(tau)
+                    if tau <= lo:  # a rerun reached its failed level: open down to the next
+                        lo = max((t for t in failed if t < tau), default=cfg.tau_lo)
                 elif tau == self.tau_hi:
                     stop = "tau_hi_unreachable"
                 else:
@@ -702,6 +785,16 @@ class SettlingTuner:
                 gap = hi - lo
                 if gap <= max(cfg.tau_tol, cfg.tau_rel_tol * hi):
                     # within the tolerance a rerun of a starved lo gains at most the tolerance
+                    if (
+                        cfg.inner == "model" and lo in failed and lo not in rerun
+                        and lo not in starved and self.restarts < cfg.model_restarts
+                    ):  # fmt: skip
+                        # the failed level below the converged interval ended in a basin that
+                        # could not reach e_b: with restarts left, it is searched once more
+                        # away from every collapsed region before the job ends
+                        tau, restart_next = lo, True
+                        rerun.add(lo)
+                        continue
                     if gap > cfg.tau_tol or not (cfg.retry_starved_tau and lo in starved):
                         stop = "tau_tol" if gap <= cfg.tau_tol else "tau_rel_tol"
                         break
