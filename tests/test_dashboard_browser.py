@@ -4,7 +4,7 @@ against a real ``settle serve --embedded-axis wb-ref`` on a free port.
 Two jobs, both started from the page: one (the spec the page offers, the PID demo's) is paused,
 resumed and cancelled with the page's buttons; the other is the demo job of 800 experiments that
 issue 14's speed goal names, flat out: ``settle demo --controller higs`` (the PID demo stops on
-its own after ~250 since issue 18; a family without a ``demo_budget`` gets 800 and spends them
+its own after ~400 since issue 18; a family without a ``demo_budget`` gets 800 and spends them
 all), during which every main-thread task longer than 50 ms is recorded with a
 PerformanceObserver. A missing Chromium fails these tests (``tests/browser.py``); ``.ci/run``
 installs it.
