@@ -230,14 +230,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--pipeline", choices=["job", "first"], default="job",
         help="job (default): as a job tunes (two identifications, the robust certificate, the "
-        "pid plan's ESC, --max-experiments default 300, 200 per tau); first: this module's "
-        "issue-4 pipeline (one FRF, DIRECT inside every tau)",
+        "pid plan's ESC, --max-experiments default the pid demo's budget, 200 per tau); first: "
+        "this module's issue-4 pipeline (one FRF, DIRECT inside every tau)",
     )  # fmt: skip
     args = ap.parse_args(argv)
     if args.pipeline == "job":
         from optimizer.studies.tuning_problem import job_headline_row
+        from optimizer.tuning.pid import PidTuning
 
-        budget = 300 if args.max_experiments is None else args.max_experiments
+        budget = PidTuning.demo_budget if args.max_experiments is None else args.max_experiments
         per_tau = 200 if args.per_tau is None else args.per_tau
         for machine in args.machines:
             print(json.dumps(job_headline_row(machine, args.seed, budget, per_tau)), flush=True)
