@@ -9,7 +9,7 @@ from hal.backends.sim import SimAxis
 from optimizer.experiment_client import AxisClient
 from optimizer.families.higs import HigsFamily
 from optimizer.families.pid import PidFamily
-from optimizer.feasibility.checkers import Verdicts, higs_checker, lti_checker
+from optimizer.feasibility.checkers import FLOOR_MARK, Verdicts, higs_checker, lti_checker
 from optimizer.feasibility.circle import CERTIFIED, certify_family
 from optimizer.feasibility.low_frequency import low_grid
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
@@ -43,7 +43,7 @@ def test_lti_checker_is_check_lti(axis_plant) -> None:
     np.testing.assert_array_equal(v.feasible, rep.feasible)
     # the candidates the |S| floor at the lines rejects skip the full check and carry that
     # reason alone; the full check fails them on the modulus margin too; the rest carry its own
-    floor = np.array([any("at the lines" in r for r in rs) for rs in v.reasons])
+    floor = np.array([any(FLOOR_MARK in r for r in rs) for rs in v.reasons])
     assert 0 < floor.sum() < (~v.feasible).sum()
     for rs, full, screened in zip(v.reasons, rep.reasons, floor, strict=True):
         if screened:

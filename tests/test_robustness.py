@@ -254,7 +254,7 @@ def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None
     without the full check (``sensitivity_floor``): on a plant set with bias segments (a second
     FRF at another amplitude) its verdicts equal the full check's for candidates on both
     sides of the margin, and the floor never exceeds the full check's |S| peak."""
-    from optimizer.feasibility.checkers import check_family, lti_checker
+    from optimizer.feasibility.checkers import FLOOR_MARK, check_family, lti_checker
     from optimizer.feasibility.robustness import sensitivity_floor
     from optimizer.feasibility.uncertainty import plant_set
 
@@ -271,7 +271,7 @@ def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None
     np.testing.assert_array_equal(screened.feasible, full.feasible)
     floor = sensitivity_floor(pset, FAM.frequency_response(theta, f))
     assert np.all(floor <= 10.0 ** (full.s_peak_db / 20.0) * (1 + 1e-12))
-    by_floor = np.array(["at the lines" in " ".join(r) for r in screened.reasons])
+    by_floor = np.array([FLOOR_MARK in " ".join(r) for r in screened.reasons])
     # both kinds occurred: accepted ones, and rejections the screen decided alone
     assert 0 < np.count_nonzero(full.feasible) and 0 < np.count_nonzero(by_floor)
     assert not np.any(by_floor & full.feasible)

@@ -41,7 +41,11 @@ __all__ = [
     "higs_checker",
     "labelled_checker",
     "plant_sets",
+    "FLOOR_MARK",
 ]
+
+#: the words of :func:`lti_checker`'s reason for a candidate its ``|S|`` floor rejected
+FLOOR_MARK = "at the lines"
 
 
 class Verdicts(NamedTuple):
@@ -106,7 +110,7 @@ def lti_checker(
             out = floor_db >= spec.modulus_margin_db
             for i in np.flatnonzero(out):
                 reasons[i].append(
-                    f"modulus margin: |S| >= {floor_db[i]:.1f} dB at the lines > "
+                    f"modulus margin: |S| >= {floor_db[i]:.1f} dB {FLOOR_MARK} > "
                     f"{spec.modulus_margin_db:.1f} dB"
                 )
             todo = np.flatnonzero(~out)

@@ -150,7 +150,8 @@ def sensitivity_peak(
 
 def sensitivity_floor(plants: PlantSet, controller: np.ndarray) -> np.ndarray:
     """A lower bound of :func:`check_lti`'s ``max |S|`` over the set, from the lines alone
-    (linear, per candidate ``(n,)``), ~1 % of the check's cost.
+    (linear, per candidate ``(n,)``), ~4 % of the check's cost (1.6 vs 46 ms for 128 PID
+    candidates on wb-ref's plant set, the controller's response included).
 
     controller: ``C`` on the set's grid ``(n, n_freq)`` (N/m). At every line the check's
     distance of the set's loops to ``-1`` is at most ``max(|1 + L_k|, |1 + M_k|)``: the disk

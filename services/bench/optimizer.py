@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 from optimizer.families.pid import PidFamily
-from optimizer.feasibility.checkers import check_family, lti_checker
+from optimizer.feasibility.checkers import FLOOR_MARK, check_family, lti_checker
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
 from optimizer.feasibility.uncertainty import plant_set
 from optimizer.frf_data import Frd
@@ -83,7 +83,7 @@ def measure(batch: int = 2000, repeats: int = 3, seed: int = 0) -> dict[str, flo
     checker = lti_checker(spec, second, plants=pset)
     checker_s = _best_s(lambda: checker(plant, fam, theta), repeats)
     reasons = checker(plant, fam, theta).reasons
-    floor = np.mean([any("at the lines" in r for r in rs) for rs in reasons])
+    floor = np.mean([any(FLOOR_MARK in r for r in rs) for rs in reasons])
     set_s = _best_s(lambda: plant_set(plant, second), repeats)
     nominal_s = _best_s(nominal, repeats)
     return {
