@@ -11,7 +11,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from services.commands.demo import DEFAULT_BUDGET
+from services.commands.demo import demo_spec
 from tests.api_server import ServeProcess
 from tests.browser import chromium_page
 
@@ -30,8 +30,9 @@ def shoot(out: Path) -> list[Path]:
                 page.goto(srv.url + "/")
                 page.add_style_tag(content=_STATIC_HEADER)
                 page.click("#new-job-open")
+                budget = demo_spec().budget.max_experiments
                 page.wait_for_function(
-                    f"document.querySelector('#spec').value.includes('{DEFAULT_BUDGET}')"
+                    f"document.querySelector('#spec').value.includes('{budget}')"
                 )
                 shots.append(out / "dashboard-new-job.png")
                 page.screenshot(path=shots[-1])

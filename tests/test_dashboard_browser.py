@@ -25,7 +25,8 @@ import time
 
 import pytest
 
-from services.commands.demo import DEFAULT_BUDGET, OTHER_BUDGET, demo_spec
+from optimizer.tuning import registry
+from services.commands.demo import OTHER_BUDGET, demo_spec
 from tests.api_server import http_client, serving
 from tests.browser import chromium_page
 
@@ -146,7 +147,8 @@ def _enabled(page) -> set[str]:
 def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
     offered = api.get("/jobs/demo-spec").json()
     demo = demo_spec()
-    assert offered["budget"]["max_experiments"] == DEFAULT_BUDGET == demo.budget.max_experiments
+    pid_budget = registry.tuning_class("pid").demo_budget  # the plan's, the default family's
+    assert offered["budget"]["max_experiments"] == pid_budget == demo.budget.max_experiments
     assert offered["task"] == demo.task.model_dump(mode="json")
     assert offered["budget"] == demo.budget.model_dump(mode="json")
     page.click("#new-job-open")

@@ -101,12 +101,13 @@ def lti_checker(
         feasible = np.zeros(thetas.shape[0], dtype=bool)
         reasons: list[list[str]] = [[] for _ in range(thetas.shape[0])]
         todo = np.arange(thetas.shape[0])
+        response = None
         if spec.modulus_margin_db is not None and thetas.shape[0]:
             # most candidates a search proposes near the certified set's edge break the margin
             # already at the lines (~half of the rejected ones): they skip the full check,
             # whose verdict the floor decides (sensitivity_floor)
-            c = family.frequency_response(thetas, plant.frequencies_hz)
-            floor_db = 20.0 * np.log10(sensitivity_floor(pset, c))
+            response = family.frequency_response(thetas, plant.frequencies_hz)
+            floor_db = 20.0 * np.log10(sensitivity_floor(pset, response))
             out = floor_db >= spec.modulus_margin_db
             for i in np.flatnonzero(out):
                 reasons[i].append(
@@ -115,7 +116,8 @@ def lti_checker(
                 )
             todo = np.flatnonzero(~out)
         if todo.size:
-            rep = check_family(plant, family, thetas[todo], spec, pset)
+            rest = None if response is None else response[todo]
+            rep = check_family(plant, family, thetas[todo], spec, pset, rest)
             feasible[todo] = rep.feasible
             for j, i in enumerate(todo):
                 reasons[i] = list(rep.reasons[j])
@@ -130,13 +132,15 @@ def check_family(
     thetas: np.ndarray,
     spec: FeasibilitySpec,
     plants: PlantSet | None = None,
+    response: np.ndarray | None = None,
 ) -> FeasibilityReport:
     """:func:`check_lti` of ``family(thetas)`` with the controller also on the low grid (the
-    certificate; see :func:`check_lti`)."""
+    certificate; see :func:`check_lti`); ``response``: ``family.frequency_response(thetas)`` on
+    the plant's grid when the caller has it already (N/m, ``(n, n_freq)``)."""
     pset = plants if plants is not None else plant_set(plant)
     f = plant.frequencies_hz
     fl = low_grid(float(f[0]), pset.low.options)
-    ctrl = Frd(f, family.frequency_response(thetas, f))
+    ctrl = Frd(f, family.frequency_response(thetas, f) if response is None else response)
     ctrl_low = Frd(fl, family.frequency_response(thetas, fl))
     return check_lti(plant, ctrl, spec, family.integrators, plants=pset, controller_low=ctrl_low)
 

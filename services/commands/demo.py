@@ -38,14 +38,11 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from services.jobs.spec import JobSpec
 
-__all__ = ["register", "DEFAULT_BUDGET", "OTHER_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
+__all__ = ["register", "OTHER_BUDGET", "DEFAULT_PER_TAU", "demo_spec"]
 
-# The pid family's demo budget (its plan's ``demo_budget``): with the model-based levels and
-# their restarts (issue 18) the tuner ends on its own once the tau interval is within 1 %: after
-# 396 / 296 / 270 experiments on wb-ref (seeds 0 / 1 / 2) and 149-378 on wb-001..wb-004 (seeds
-# 0-2, README, issue 18); 400 lets it finish on all of them.
-# A family whose plan names none gets OTHER_BUDGET (its DIRECT levels spend the whole budget).
-DEFAULT_BUDGET = 400
+# A family's demo budget is its plan's ``demo_budget`` (the pid plan's model-based cascade ends
+# on its own: README, issue 18); a family whose plan names none gets OTHER_BUDGET (its DIRECT
+# levels spend the whole budget).
 OTHER_BUDGET = 800
 DEFAULT_PER_TAU = 200
 
@@ -82,8 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="end with the summary as one JSON line")
     p.add_argument("--machine", default="wb-ref", help="simulated machine id (wb-ref, wb-001..)")
     p.add_argument("--budget", type=int, default=None,
-                   help=f"max ESC experiments (default: {DEFAULT_BUDGET} for pid, the family "
-                        f"plan's demo budget or {OTHER_BUDGET})")  # fmt: skip
+                   help="max ESC experiments (default: the family plan's demo budget, else "
+                        f"{OTHER_BUDGET})")  # fmt: skip
     p.add_argument("--controller", default="pid", metavar="FAMILY",
                    help="controller family to tune: pid (PID + low-pass, default), higs (the "
                         "HIGS-based lead-lag), or any other registered family")  # fmt: skip
