@@ -338,7 +338,8 @@ class SettlingTuner:
         self.trips = 0
         self.cache_hits = 0
         self.history: list[dict] = []
-        self._t0 = 0.0
+        # measure() outside run() (a general-purpose tuner's objective) checks max_wall_s too
+        self._t0 = time.perf_counter()
         self._pool_unit: np.ndarray | None = None
         self._gp: Any = None
         self._gp_fitted_at = 0

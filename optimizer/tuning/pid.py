@@ -21,8 +21,15 @@ from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import estimate_search_box
 from optimizer.tuning.baselines import FbaMethod, LoopShapingMethod
+from optimizer.tuning.cmaes import CmaesMethod
 from optimizer.tuning.esc import MODEL_SEARCH, EscMethod
-from optimizer.tuning.method import ControllerSpecBase, FamilyTuning, TuningContext, TuningSetup
+from optimizer.tuning.method import (
+    ControllerSpecBase,
+    FamilyTuning,
+    TuningContext,
+    TuningMethod,
+    TuningSetup,
+)
 
 __all__ = ["PidSpec", "PidTuning", "pid_search_family"]
 
@@ -36,10 +43,14 @@ class PidSpec(ControllerSpecBase):
     Hz, integrator-zero ratio, derivative-zero ratio, low-pass ratio]`` anchored on the mass
     line, ``"pid"`` searches ``[kp, ki, kd, f]`` in N/m, N/(m s), N s/m, Hz. ``lower``/``upper``
     in the searched coordinates; the tuner aims for ``e_b`` itself by default (for 0.9 e_b it
-    must wait out the base-frame mode: 12.6 ms instead of 8.2 on wb-ref, README)."""
+    must wait out the base-frame mode: 12.6 ms instead of 8.2 on wb-ref, README). ``tuner``:
+    ``"esc"`` (default) the cascaded settling-time tuner, which ends on its own; ``"cmaes"``
+    CMA-ES on the settling time, which spends the whole experiment budget (README, issue 18:
+    where each is ahead)."""
 
     family: Literal["pid"] = "pid"
     search: Literal["shape", "pid"] = "shape"
+    tuner: Literal["esc", "cmaes"] = "esc"
 
     @model_validator(mode="before")
     @classmethod
@@ -113,9 +124,14 @@ class PidTuning(FamilyTuning):
             family = LoopShapePidFamily(ctx.fs, ctx.mass_kg, lower=box[0], upper=box[1])
         else:
             family = PidFamily(ctx.fs, lower=box[0], upper=box[1])
+        tuner: TuningMethod
+        if spec.tuner == "cmaes":
+            tuner = CmaesMethod(family, cert, spec.tuner_bound_ratio)
+        else:
+            tuner = EscMethod(family, cert, spec.tuner_bound_ratio, search=MODEL_SEARCH)
         return TuningSetup(
             search=family,
             certificate=cert,
-            tuner=EscMethod(family, cert, spec.tuner_bound_ratio, search=MODEL_SEARCH),
+            tuner=tuner,
             baselines={"fba": (FbaMethod(family, "FBA", "fba"),), "ls": (LoopShapingMethod(),)},
         )

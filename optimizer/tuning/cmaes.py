@@ -1,0 +1,95 @@
+"""CMA-ES as a job's tuner (``[controller] tuner = "cmaes"``; issue 18): the general-purpose
+tuner that beat the cascade at some budgets of the tuner comparison study (README).
+
+It minimises the tuning-window worst-case settling time of one experiment over the family's
+box (:class:`~optimizer.settling_objective.SettlingObjective`), every candidate through the
+family's certificate first (a rejected one is resampled, no experiment), with the experiments
+the cascade would send (:meth:`SettlingTuner.measure`: logged before they are counted, replayed
+on resume). It spends its whole ``max_experiments`` budget (``max_wall_s`` still ends it) and
+returns the experiment that settled soonest; the job then validates it like any other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from optimizer.cmaes_search import run_cmaes
+from optimizer.families.base import ControllerFamily
+from optimizer.feasibility.checkers import Checker
+from optimizer.settling_objective import SettlingObjective
+from optimizer.settling_tuner import SettlingTuner, TunerResult
+from optimizer.tuning.esc import tuner_summary
+from optimizer.tuning.method import Design, Lab, TuningContext, TuningMethod
+
+__all__ = ["CmaesMethod"]
+
+
+class CmaesMethod(TuningMethod):
+    """CMA-ES on ``family`` with ``certificate``; result ``name`` (the job's tuned controller)."""
+
+    asks_experiments = True
+
+    def __init__(
+        self,
+        family: ControllerFamily,
+        certificate: Checker,
+        bound_ratio: float = 1.0,
+        name: str = "CMA-ES",
+        key: str = "cmaes",
+        free_per_experiment: int = 50,
+    ) -> None:
+        self.family = family
+        self.certificate = certificate
+        self.bound_ratio = float(bound_ratio)
+        self.name = name
+        self.key = key
+        self.free_per_experiment = int(free_per_experiment)
+
+    def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
+        if lab is None:
+            raise ValueError(f"lab: {self.name} tunes on the axis and needs experiments")
+        cfg = dataclasses.replace(lab.config, e_b_m=lab.config.e_b_m * self.bound_ratio)
+        family = lab.observe(self.family)
+        tuner = SettlingTuner(
+            lab.client, family, ctx.plant, lab.trajectory, ctx.spec, cfg, lab.callbacks,
+            self.certificate,
+        )  # fmt: skip
+        obj = SettlingObjective(tuner, self.free_per_experiment)
+        t0 = time.perf_counter()
+
+        def settled_tau(theta: np.ndarray) -> int | None:
+            # the smallest tau (samples) at which the experiment of theta is inside the bound
+            inside = np.flatnonzero(tuner.measured[tuner.key(theta)].j_profile <= cfg.e_b_m)
+            return int(inside[0]) if inside.size else None
+
+        def progress(generation: int, o: SettlingObjective) -> None:
+            # the cascade's progress record, at the tau the best experiment so far settled at
+            best = o.best()
+            tau = None if best is None else settled_tau(best[1])
+            lab.callbacks.on_iteration({
+                "iteration": generation, "tau": tuner.tau_hi if tau is None else tau,
+                "j_best": None if tau is None else tuner.measured[tuner.key(best[1])].j(tau),
+                "evals": tuner.feasibility_checks, "experiments": tuner.experiments,
+                "feasible_in_batch": 0, "batch": 0,
+            })  # fmt: skip
+
+        stop = run_cmaes(obj, cfg.seed, progress)
+        best = obj.best()
+        tau = None if best is None else settled_tau(best[1])
+        res = TunerResult(
+            theta=None if best is None else np.array(best[1], float),
+            settling_time_s=math.inf if tau is None else best[0],
+            tau_samples=tau, tau_interval=(int(cfg.tau_lo), int(tuner.tau_hi)),
+            experiments=tuner.experiments, feasibility_checks=tuner.feasibility_checks,
+            infeasible=tuner.infeasible, rejections=tuner.rejections, trips=tuner.trips,
+            cache_hits=tuner.cache_hits, wall_s=time.perf_counter() - t0, stop_reason=stop,
+            history=[], status_counts=dict(tuner.status_counts),
+            settling_times_s=[t for t, _ in obj.trace],
+        )  # fmt: skip
+        summary = {"method": "cmaes", **tuner_summary(res, cfg.e_b_m)}
+        return Design(self.name, self.family, res.theta, experiments=res.experiments,
+                      summary=summary)  # fmt: skip

@@ -1,0 +1,128 @@
+"""CMA-ES as a job's tuner (``[controller] tuner = "cmaes"``, issue 18) on the in-process
+simulated wb-ref axis and in a real job against a HAL node process: only certified candidates
+reach the axis, the budget is spent exactly, the result is the best measured experiment, a
+resumed run (its log replayed) asks the same experiments, and a bad value names the field."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from optimizer.cmaes_search import run_cmaes
+from optimizer.experiment_client import ReplayingClient
+from optimizer.feasibility.checkers import check_family
+from optimizer.settling_objective import SettlingObjective
+from optimizer.tuning.cmaes import CmaesMethod
+from optimizer.tuning.esc import EscMethod
+from optimizer.tuning.method import Lab, TuningContext
+from optimizer.tuning.pid import PidSpec, PidTuning
+from services.embedded import EmbeddedAxis
+from services.jobs.connectors import HalConnector
+from services.jobs.manager import JobManager
+from services.jobs.spec import SpecError, parse_spec
+from services.mcap_log import read_log
+from tests.job_specs import fast_job
+from tests.recording_client import Recorder
+from tests.test_settling_tuner import _fresh_client, _theta_key, _tuner, setup  # noqa: F401
+
+
+def _objective(setup, client, budget):  # noqa: F811
+    return SettlingObjective(_tuner(setup, client, budget=budget), free_per_experiment=50)
+
+
+def test_only_certified_candidates_run_and_the_budget_is_spent(setup):  # noqa: F811
+    rec = Recorder(_fresh_client())
+    obj = _objective(setup, rec, 24)
+    assert run_cmaes(obj, seed=0) == "max_experiments"
+    assert rec.inner.executions == len(rec.requests) == len(obj.trace) == 24
+    thetas = np.array([t for _, t in obj.trace])
+    assert check_family(setup["plant"], setup["family"], thetas, setup["cfg"].spec).feasible.all()
+    # CMA-ES asked for points the certificate rejected: they cost checks, no experiment
+    assert obj.tuner.feasibility_checks > 24 and obj.tuner.infeasible > 0
+    ts, theta = obj.best()
+    assert ts == min(t for t, _ in obj.trace) and np.isfinite(ts)
+    assert obj.tuner.key(theta) in obj.tuner.measured
+
+
+def test_resume_replays_the_logged_experiments(setup):  # noqa: F811
+    first = Recorder(_fresh_client())
+    run_cmaes(_objective(setup, first, 12), seed=3)
+    full = Recorder(_fresh_client())
+    ref = _objective(setup, full, 20)
+    run_cmaes(ref, seed=3)
+    live = _fresh_client()
+    rec = Recorder(ReplayingClient(first.results, live))
+    resumed = _objective(setup, rec, 20)
+    run_cmaes(resumed, seed=3)
+    assert live.executions == 8
+    assert [_theta_key(r) for r in rec.requests] == [_theta_key(r) for r in full.requests]
+    assert resumed.best()[0] == ref.best()[0]
+    # another seed is another sequence (the seed reaches cma)
+    other = Recorder(_fresh_client())
+    run_cmaes(_objective(setup, other, 4), seed=4)
+    assert [_theta_key(r) for r in other.requests] != [_theta_key(r) for r in full.requests[:4]]
+
+
+def test_the_method_reports_its_best_experiment(setup):  # noqa: F811
+    from optimizer.settling_tuner import TunerCallbacks
+
+    plant, family = setup["plant"], setup["family"]
+    ctx = TuningContext(float(family.fs), plant, setup["ff"][2], np.array(setup["ff"]),
+                        setup["cfg"].spec, 0)  # fmt: skip
+    cert = ctx.lti_certificate()
+    iterations: list[dict] = []
+    cfg = _tuner(setup, None, budget=16).config
+    lab = Lab(_fresh_client(), setup["traj"], cfg, TunerCallbacks(on_iteration=iterations.append))
+    d = CmaesMethod(family, cert).design(ctx, lab)
+    s = d.summary
+    assert (d.name, d.experiments, s["experiments"], s["method"]) == ("CMA-ES", 16, 16, "cmaes")
+    assert s["stop_reason"] == "max_experiments" and s["history"] == []
+    assert 1 <= s["experiments_to_within_2pct"] <= 16
+    assert cert(plant, family, d.theta[None, :]).feasible.all()
+    # progress after every generation; its J is the best experiment's at the tau it settled
+    assert iterations and iterations[-1]["experiments"] == 16
+    last = iterations[-1]
+    if last["j_best"] is not None:
+        assert last["j_best"] <= cfg.e_b_m and last["tau"] == s["tau_samples"]
+    assert math.isfinite(s["feasibility_checks"])
+
+
+def test_spec_selects_the_tuner_and_names_a_bad_value():
+    assert PidSpec().tuner == "esc"
+    with pytest.raises(SpecError, match=r"controller\.tuner"):
+        parse_spec({"controller": {"family": "pid", "tuner": "tpe"}})
+
+
+def test_a_job_tunes_with_cmaes_and_logs_every_experiment(tmp_path):
+    n = 12
+    with EmbeddedAxis("wb-003") as node:
+        mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
+        try:
+            spec = fast_job("wb-003", n)
+            spec["controller"] = {**spec["controller"], "tuner": "cmaes"}
+            job_id = mgr.create(spec)
+            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
+            result = mgr.get(job_id)["result"]
+            log = read_log(mgr.log_path(job_id))
+        finally:
+            mgr.close()
+    tuning = [x for x in log.experiments if x.request.experiment_id.startswith(f"{job_id}-esc-")]
+    assert len(tuning) == n == result["tuner"]["experiments"]
+    assert result["tuner"]["method"] == "cmaes" and "CMA-ES" in result["controllers"]
+    # every tuning experiment's controller passed the certificate first (its record says so)
+    ok = {tuple(np.round(f.theta, 12)) for f in log.feasibility if f.accepted}
+    assert all(tuple(np.round(x.theta, 12)) in ok for x in tuning)
+    # the tuned controller is the tuning experiment that settled soonest
+    best = min(tuning, key=lambda x: x.metrics["worst_settling_time_s"])
+    assert result["controllers"]["CMA-ES"]["theta"] == pytest.approx(list(best.theta))
+
+
+def test_setup_builds_the_selected_method(setup):  # noqa: F811
+    plant, family = setup["plant"], setup["family"]
+    ctx = TuningContext(float(family.fs), plant, setup["ff"][2], np.array(setup["ff"]),
+                        setup["cfg"].spec, 0)  # fmt: skip
+    box = {"lower": list(family.lower), "upper": list(family.upper), "search": "pid"}
+    assert isinstance(PidTuning(PidSpec(**box)).setup(ctx).tuner, EscMethod)
+    assert isinstance(PidTuning(PidSpec(**box, tuner="cmaes")).setup(ctx).tuner, CmaesMethod)
