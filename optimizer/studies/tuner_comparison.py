@@ -7,7 +7,8 @@ on an in-process simulated axis, two identifications, the robust certificate):
   family sets it up: the cascaded settling-time tuner);
 - ``direct``: the project's modified DIRECT on the settling time itself, without the cascade;
 - ``tpe`` / ``gp``: Optuna's TPE and GP samplers (the certificate's verdict told as a constraint,
-  ``Trial.set_constraint``), ``cmaes``: ``cma``'s CMA-ES (a rejected sample is resampled).
+  ``Trial.set_constraint``), ``cmaes``: CMA-ES (:func:`~optimizer.cmaes_search.run_cmaes`, what
+  a job with ``tuner = "cmaes"`` runs; a rejected sample is resampled).
 
 The peers search the unit cube of the same box (log-scaled where the family is) and see the
 worst-case settling time (s) of the tuning window of each experiment (an unsettled move counts
@@ -41,15 +42,16 @@ from typing import Any
 
 import numpy as np
 
-from optimizer import unit_box
+from optimizer.cmaes_search import run_cmaes
 from optimizer.direct import ModifiedDirect
-from optimizer.settling_tuner import SettlingTuner, TunerCallbacks, _BudgetExhausted
+from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
+from optimizer.settling_tuner import SettlingTuner, TunerCallbacks
 from optimizer.studies.tuning_problem import TuningProblem, build_problem, validate, with_budget
 
 __all__ = [
     "METHODS",
     "PEER_MODULES",
-    "Objective",
+    "objective",
     "run_method",
     "compare",
     "summarise",
@@ -70,62 +72,17 @@ def missing_study_packages(methods: tuple[str, ...]) -> list[str]:
     return [m for m in need if importlib.util.find_spec(m) is None]
 
 
-class _Stop(Exception):
-    """The run's experiment budget (or its free-candidate allowance) is spent."""
-
-
-class Objective:
-    """The peers' black box on ``problem``: ``value(u)`` for a point ``u`` of the unit cube is
-    the tuning-window worst-case settling time (s) after one experiment, or ``None`` when the
-    certificate rejects it (no experiment). Records the best measured point after every
-    experiment; raises :class:`_Stop` once ``budget`` experiments are spent."""
-
-    def __init__(self, problem: TuningProblem, budget: int, name: str, free_per_experiment: int):
-        self.problem = problem
-        fam = problem.setup.search
-        cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-{name}")
-        self.tuner = SettlingTuner(
-            problem.client, fam, problem.ctx.plant, problem.trajectory, problem.ctx.spec, cfg,
-            TunerCallbacks(), problem.setup.certificate,
-        )  # fmt: skip
-        self.budget = int(budget)
-        self.free_cap = int(free_per_experiment) * self.budget
-        self.free = 0
-        self.window_s = self.tuner.window / float(fam.fs)
-        self.trace: list[tuple[float, np.ndarray]] = []  # (settling s, theta) per experiment
-        self._lower, self._upper = fam.lower, fam.upper
-        self._log = np.asarray(fam.log_scale, bool)
-
-    @property
-    def dim(self) -> int:
-        return int(self._lower.size)
-
-    def theta(self, u: np.ndarray) -> np.ndarray:
-        return unit_box.from_unit(np.asarray(u, float), self._lower, self._upper, self._log)
-
-    def feasible(self, u: np.ndarray) -> np.ndarray:
-        """Certificate verdicts of the unit-cube points ``u (n, d)`` (free)."""
-        return self.tuner.feasible(self.theta(np.atleast_2d(u)))
-
-    def value(self, u: np.ndarray) -> float | None:
-        if self.tuner.experiments >= self.budget:
-            raise _Stop()
-        theta = self.theta(u)
-        if not self.feasible(np.asarray(u, float)[None, :])[0]:
-            self.free += 1
-            if self.free > self.free_cap:
-                raise _Stop()
-            return None
-        key = self.tuner.key(theta)
-        fresh = key not in self.tuner.measured
-        try:
-            m = self.tuner.measure(theta)
-        except _BudgetExhausted:
-            raise _Stop() from None
-        ts = m.settling_time_s if math.isfinite(m.settling_time_s) else 2.0 * self.window_s
-        if fresh:
-            self.trace.append((ts, theta))
-        return float(ts)
+def objective(
+    problem: TuningProblem, budget: int, name: str, free_per_experiment: int
+) -> SettlingObjective:
+    """The peers' black box on ``problem`` (:class:`SettlingObjective`, what a job's ``cmaes``
+    tuner sees): ``budget`` experiments under the experiment ids ``<job>-<name>-e…``."""
+    cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-{name}")
+    tuner = SettlingTuner(
+        problem.client, problem.setup.search, problem.ctx.plant, problem.trajectory,
+        problem.ctx.spec, cfg, TunerCallbacks(), problem.setup.certificate,
+    )  # fmt: skip
+    return SettlingObjective(tuner, free_per_experiment)
 
 
 def _best_by_budget(trace: list[tuple[float, np.ndarray]], budgets: tuple[int, ...]) -> list[Any]:
@@ -152,7 +109,7 @@ def _esc(problem: TuningProblem, budget: int, seed: int) -> list[tuple[float, np
     return trace
 
 
-def _direct(obj: Objective, seed: int) -> None:
+def _direct(obj: SettlingObjective, seed: int) -> None:
     opt = ModifiedDirect(np.zeros(obj.dim), np.ones(obj.dim), max_evals=10**7, max_iters=10**6)
     while not opt.done:
         pts = opt.ask()
@@ -166,7 +123,7 @@ def _direct(obj: Objective, seed: int) -> None:
         opt.tell(vals, feas & np.isfinite(vals))
 
 
-def _optuna(obj: Objective, seed: int, kind: str) -> None:
+def _optuna(obj: SettlingObjective, seed: int, kind: str) -> None:
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -185,32 +142,11 @@ def _optuna(obj: Objective, seed: int, kind: str) -> None:
         study.tell(trial, obj.window_s if v is None else v)
 
 
-def _cmaes(obj: Objective, seed: int) -> None:
-    import cma
-
-    es = cma.CMAEvolutionStrategy(
-        np.full(obj.dim, 0.5), 0.25, {"bounds": [0.0, 1.0], "seed": seed + 1, "verbose": -9}
-    )
-
-    def f(x: np.ndarray) -> float:
-        v = obj.value(np.asarray(x, float))
-        return math.nan if v is None else v  # NaN: cma resamples the point (free)
-
-    while True:
-        xs, fs = es.ask_and_eval(f)
-        es.tell(xs, fs)
-        if es.stop():
-            # a converged CMA-ES restarts from its best point with the initial step
-            es = cma.CMAEvolutionStrategy(
-                es.result.xbest, 0.25, {"bounds": [0.0, 1.0], "seed": seed + 2, "verbose": -9}
-            )
-
-
-_PEERS: dict[str, Callable[[Objective, int], None]] = {
+_PEERS: dict[str, Callable[[SettlingObjective, int], object]] = {
     "direct": _direct,
     "tpe": lambda o, s: _optuna(o, s, "tpe"),
     "gp": lambda o, s: _optuna(o, s, "gp"),
-    "cmaes": _cmaes,
+    "cmaes": run_cmaes,
 }
 
 
@@ -222,10 +158,10 @@ def run_method(
     t0 = time.perf_counter()
     if method == "esc":
         return _esc(problem, budget, seed), time.perf_counter() - t0
-    obj = Objective(problem, budget, method, free_per_experiment)
+    obj = objective(problem, budget, method, free_per_experiment)
     try:
         _PEERS[method](obj, seed)
-    except _Stop:
+    except ObjectiveSpent:
         pass
     return obj.trace, time.perf_counter() - t0
 
