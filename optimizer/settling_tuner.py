@@ -230,6 +230,7 @@ class TunerResult:
     feasibility_checks: distinct candidates checked on the FRF; infeasible: of which rejected
     there (no experiment); rejections / trips: experiments the axis refused / that tripped;
     status_counts: distinct candidates per checker label (empty for the LTI check).
+    priors_measured: prior designs measured before the first level (each one experiment).
     """
 
     theta: np.ndarray | None
@@ -247,6 +248,7 @@ class TunerResult:
     history: list[dict]
     status_counts: dict[str, int] = field(default_factory=dict)
     settling_times_s: list[float] = field(default_factory=list)
+    priors_measured: int = 0
 
 
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
@@ -281,6 +283,17 @@ def _refit_posterior(gp: Any, x: np.ndarray, y: np.ndarray) -> Any:
     return condition(gp, x, y)
 
 
+def _prior_rows(priors: np.ndarray | None, d: int) -> np.ndarray:
+    """``priors`` as ``(k, d)`` finite rows (one vector: one row; None or empty: none)."""
+    p = np.empty((0, d)) if priors is None else np.asarray(priors, float)
+    if p.size == 0:
+        return np.empty((0, d))
+    p = p[None, :] if p.ndim == 1 else p
+    if p.ndim != 2 or p.shape[1] != d or not np.all(np.isfinite(p)):
+        raise ValueError(f"priors: expected finite rows of {d} parameters, got shape {p.shape}")
+    return p
+
+
 class _BudgetExhausted(Exception):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
@@ -295,6 +308,10 @@ class SettlingTuner:
     feasibility check runs. trajectory: the motion task of every experiment.
     checker: ``checker(plant, family, thetas) -> Verdicts`` (see
     :mod:`optimizer.feasibility.checkers`); default ``lti_checker(spec)``.
+    priors: designs already known for this axis, ``(k, d)`` in ``family``'s coordinates (e.g.
+    the FRF-only baselines' controllers): :meth:`run` measures each that lies in the box and
+    passes the certificate before the first level, so the cascade starts from them (they
+    are traces like any other: cache, ``tau_hi``, the model's data, a region's centre).
     """
 
     def __init__(
@@ -307,6 +324,7 @@ class SettlingTuner:
         config: TunerConfig | None = None,
         callbacks: TunerCallbacks | None = None,
         checker: Checker | None = None,
+        priors: np.ndarray | None = None,
     ) -> None:
         self.client = client
         self.family = family
@@ -326,6 +344,7 @@ class SettlingTuner:
             )
         if self.tau_hi <= self.config.tau_lo:
             raise ValueError(f"tau_hi: {self.tau_hi} must be > tau_lo = {self.config.tau_lo}")
+        self.priors = _prior_rows(priors, len(family.lower))
         self.measured: dict[bytes, Measurement] = {}
         self.order: list[bytes] = []
         self._feasible_cache: dict[bytes, bool] = {}
@@ -347,6 +366,7 @@ class SettlingTuner:
         # without reaching e_b; restarts of search_model keep away from them
         self.converged_regions: list[tuple[np.ndarray, int]] = []
         self.restarts = 0
+        self.priors_measured = 0
 
     # ------------------------------------------------------------------ evaluation
     @staticmethod
@@ -719,6 +739,22 @@ class SettlingTuner:
         ok = np.flatnonzero(self._best_profile() <= self.config.e_b_m)
         return int(ok[0]) if ok.size else None
 
+    def _measure_priors(self) -> None:
+        """One experiment of every prior design inside the box that passes the certificate,
+        in the given order (an earlier session's or a baseline's controller is a trace like
+        any other; one outside the box or uncertified is skipped, never run)."""
+        fam = self.family
+        if self.priors.shape[0] == 0:
+            return
+        inside = np.all((self.priors >= fam.lower) & (self.priors <= fam.upper), axis=1)
+        cand = self.priors[inside]
+        if cand.shape[0] == 0:
+            return
+        for theta, ok in zip(cand, self.feasible(cand), strict=True):
+            if ok and self.key(theta) not in self.measured:
+                self.measure(theta)
+                self.priors_measured += 1
+
     # ------------------------------------------------------------------ outer loop
     def run(self) -> TunerResult:
         """Bisection on tau with an inner search per tau; stops at the tolerance or a budget."""
@@ -735,6 +771,7 @@ class SettlingTuner:
         # every tau a level did not reach (none is a proof: a trace measured later may reach it)
         failed: set[int] = set()
         try:
+            self._measure_priors()
             # The interval's upper end is itself a hypothesis: certify it first.
             tau = hi
             while True:
@@ -826,6 +863,7 @@ class SettlingTuner:
             wall_s=time.perf_counter() - self._t0, stop_reason=stop, history=self.history,
             status_counts=dict(self.status_counts),
             settling_times_s=[self.measured[k].settling_time_s for k in self.order],
+            priors_measured=self.priors_measured,
         )  # fmt: skip
 
 

@@ -307,3 +307,42 @@ def test_a_converged_interval_reruns_its_failed_level_with_a_restart_left():
     for r in (r1, r3):
         assert r.tau_interval == (92, 93) and r.stop_reason == "tau_tol"
         assert r.settling_time_s == pytest.approx(0.0921, abs=2e-4)
+
+
+def test_prior_designs_are_measured_first_and_start_the_cascade():
+    """Priors (e.g. a baseline's design) are the first experiments, in order, skipping one
+    outside the box and one the certificate rejects; a prior in the narrow basin's optimum
+    (T = 10 samples: settles at 10 ln 100 = 46.1) proves tau_hi from the cache and sets the
+    interval's top, so without any restart the cascade ends there instead of in the broad basin
+    (92.1 samples, the test above)."""
+    from optimizer.feasibility.checkers import Verdicts
+    from optimizer.task import forward_back_moves
+
+    rejected = np.array([1.5, 1.5])
+
+    def certificate(plant, family, thetas):
+        ok = ~np.all(np.isclose(thetas, rejected), axis=1)
+        return Verdicts(ok, [[] if f else ["rejected"] for f in ok])
+
+    right, wrong = 1.0 + _RIGHT, 1.0 + _WRONG
+    priors = np.array([rejected, [2.5, 1.5], right, wrong, right])
+    seen: list[np.ndarray] = []
+    cfg = TunerConfig(inner="model", max_experiments=300, max_experiments_per_tau=200,
+                      model_restarts=0, tau_probe_ratio=1.1, tau_probe_step=0.05,
+                      tau_rel_tol=0.01, noise=False)  # fmt: skip
+    tuner = SettlingTuner(
+        _TwoBasinAxis(), _TwoBasinFamily(), None, forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+        callbacks=TunerCallbacks(on_experiment=lambda d: seen.append(d["measurement"].theta)),
+        checker=certificate, priors=priors,
+    )  # fmt: skip
+    res = tuner.run()
+    np.testing.assert_array_equal(np.array(seen[:2]), [right, wrong])
+    assert res.priors_measured == 2 and not any(np.allclose(t, rejected) for t in seen)
+    first = res.history[0]
+    assert first["tau"] == 199 and first["source"] == "cache" and first["tau_hi"] == 47
+    assert res.settling_time_s == pytest.approx(10 * np.log(100.0) / _FS, abs=1.5e-3)
+    assert res.tau_interval[1] <= 47
+    with pytest.raises(ValueError, match="^priors"):
+        SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
+                      forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+                      checker=certificate, priors=np.ones((1, 3)))  # fmt: skip

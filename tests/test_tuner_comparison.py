@@ -73,8 +73,9 @@ def test_peers_run_only_certified_candidates_and_rejections_are_free(problem):
 
 def test_model_levels_are_certified_and_replay_identically(problem):
     """The model-based cascade (GP fits, trust region, Sobol pool) asks the same experiments
-    again when its log is replayed: a resumed job continues instead of failing."""
-    results = []
+    again when its log is replayed: a resumed job continues instead of failing. Its first
+    experiment is the FBA design, handed over as a job does (LS is on another box)."""
+    results, requests = [], []
 
     class Recording:
         def __init__(self, inner):
@@ -84,6 +85,7 @@ def test_model_levels_are_certified_and_replay_identically(problem):
             return self.inner.info()
 
         def run_experiment(self, req):
+            requests.append(req)
             res = self.inner.run_experiment(req)
             results.append(res)
             return res
@@ -98,6 +100,13 @@ def test_model_levels_are_certified_and_replay_identically(problem):
     )
     assert first.experiments == 20 == len(results)
     assert first.summary["stop_reason"] == "max_experiments"
+    fba, ls = problem.baseline_designs()
+    assert (fba.name, ls.name) == ("FBA", "LS") and first.summary["priors_measured"] == 1
+    fam = problem.setup.search
+    np.testing.assert_array_equal(
+        requests[0].controller.c_pre, fam.to_description(np.asarray(fba.theta)).c_pre
+    )
+    assert problem.setup.tuner.prior_thetas((ls,)).shape == (0, 4)
     stops = {h["inner_stop"] for h in first.summary["history"]}
     assert stops <= {"target", "converged", "cache", "max_experiments_per_tau"}
     # replay without a live axis: any other request raises ReplayMismatch

@@ -9,7 +9,9 @@ needs no Zenoh and no job log:
 2. the mass from the first FRF's mass line and acceleration feedforward ``a3 = m``;
 3. :class:`~optimizer.tuning.pid.PidTuning`'s setup: the searched family and box, the robust
    certificate (every plant of the set of both FRFs) and the ESC tuner;
-4. the tuner's :class:`~optimizer.settling_tuner.TunerConfig` as a job's ``Lab`` builds it.
+4. the tuner's :class:`~optimizer.settling_tuner.TunerConfig` as a job's ``Lab`` builds it;
+5. the FRF-only baselines' designs (FBA, LS: :meth:`TuningProblem.baseline_designs`), which
+   a job hands to its tuner as starting points.
 
 :func:`validate` is the job's validation experiment (200 ms window, its own noise seed).
 """
@@ -31,7 +33,7 @@ from optimizer.frf_data import Frd
 from optimizer.identification import estimate_mass, identification_request
 from optimizer.settling_tuner import TunerCallbacks, TunerConfig
 from optimizer.task import VALIDATION_SEED_OFFSET, forward_back_moves
-from optimizer.tuning.method import Lab, TuningContext, TuningSetup
+from optimizer.tuning.method import Design, Lab, TuningContext, TuningSetup
 from optimizer.tuning.pid import PidSpec, PidTuning
 
 __all__ = ["JobDefaults", "TuningProblem", "build_problem", "sim_client", "validate"]
@@ -76,10 +78,28 @@ class TuningProblem:
     trajectory: TrajectoryMsg
     config: TunerConfig
     defaults: JobDefaults
+    _designs: tuple[Design, ...] | None = dataclasses.field(default=None, init=False, repr=False)
 
-    def lab(self, config: TunerConfig, callbacks: TunerCallbacks | None = None) -> Lab:
-        """The axis for an experiment-driven method, with ``config`` (budgets, ids)."""
-        return Lab(self.client, self.trajectory, config, callbacks or TunerCallbacks())
+    def baseline_designs(self) -> tuple[Design, ...]:
+        """The designs of the FRF-only baselines a job runs before its tuner (a job spec's
+        default baselines, in the setup's order), computed once."""
+        if self._designs is None:
+            self._designs = tuple(
+                m.design(self.ctx, None)
+                for ms in self.setup.baselines.values()
+                for m in ms
+                if not m.asks_experiments
+            )
+        return self._designs
+
+    def lab(
+        self, config: TunerConfig, callbacks: TunerCallbacks | None = None, priors: bool = True
+    ) -> Lab:
+        """The axis for an experiment-driven method, with ``config`` (budgets, ids) and, as a
+        job hands them over, the baselines' designs (``priors=False``: none)."""
+        designs = self.baseline_designs() if priors else ()
+        return Lab(self.client, self.trajectory, config, callbacks or TunerCallbacks(),
+                   priors=designs)  # fmt: skip
 
 
 def sim_client(machine: str) -> AxisClient:
@@ -176,8 +196,9 @@ def job_headline_row(machine: str, seed: int = 0, budget: int = 300, per_tau: in
     problem = build_problem(machine, seed, max_experiments=budget, max_experiments_per_tau=per_tau)
     ctx, setup = problem.ctx, problem.setup
     row: dict[str, Any] = {"machine": machine, "seed": seed, "budget": budget}
+    designs = {d.name.lower(): d for d in problem.baseline_designs()}
     for key in ("fba", "ls"):
-        d = setup.baselines[key][0].design(ctx, None)
+        d = designs[key]
         v = validate(problem, d.theta, f"{problem.config.job_id}-val-{key}", d.family)
         row[f"{key}_ms"] = round(1e3 * v, 3) if math.isfinite(v) else None
     t1 = time.perf_counter()

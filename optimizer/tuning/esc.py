@@ -61,13 +61,29 @@ class EscMethod(TuningMethod):
         family = lab.observe(self.family)
         tuner = SettlingTuner(
             lab.client, family, ctx.plant, lab.trajectory, ctx.spec, cfg, lab.callbacks,
-            self.certificate,
+            self.certificate, self.prior_thetas(lab.priors),
         )  # fmt: skip
         res = tuner.run()
         return Design(
             self.name, self.family, res.theta, experiments=res.experiments,
             summary=tuner_summary(res, cfg.e_b_m),
         )  # fmt: skip
+
+    def prior_thetas(self, designs: tuple[Design, ...]) -> np.ndarray:
+        """The parameter vectors of ``designs`` made in this method's search coordinates (the
+        same family class and box, e.g. FBA on the searched box; LS places its crossover on the
+        wide PID box and is left out), ``(k, d)``, in order; the tuner measures those in the
+        box that pass the certificate before its first level."""
+        fam = self.family
+        rows = [
+            np.asarray(d.theta, float)
+            for d in designs
+            if d.theta is not None
+            and type(d.family) is type(fam)
+            and np.array_equal(d.family.lower, fam.lower)
+            and np.array_equal(d.family.upper, fam.upper)
+        ]
+        return np.array(rows) if rows else np.empty((0, len(fam.lower)))
 
 
 def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
@@ -78,6 +94,7 @@ def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
     out: dict[str, Any] = {
         "e_b_m": e_b_m,
         "experiments": res.experiments, "stop_reason": res.stop_reason,
+        "priors_measured": res.priors_measured,
         "experiments_to_within_2pct": experiments_to_within(res.settling_times_s, 0.02),
         "tau_samples": res.tau_samples, "tau_interval": list(res.tau_interval),
         "feasibility_checks": res.feasibility_checks, "infeasible": res.infeasible,

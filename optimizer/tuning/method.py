@@ -92,13 +92,16 @@ class Lab:
     bound, budgets, bisection interval, feedforward, repetitions, seed, ids and trip limits (a
     method may tighten the bound), ``callbacks`` the runner's hooks (log, progress).
     ``observe(family)``: the method passes the family whose descriptions it sends and drives
-    what it returns, so the runner can log each experiment's parameters."""
+    what it returns, so the runner can log each experiment's parameters. ``priors``: the
+    designs the job already has (its FRF-only baselines, in the setup's order), which a method
+    may measure first as starting points."""
 
     client: ExperimentClient
     trajectory: TrajectoryMsg
     config: TunerConfig
     callbacks: TunerCallbacks
     observe: Callable[[ControllerFamily], ControllerFamily] = lambda family: family
+    priors: tuple[Design, ...] = ()
 
 
 @dataclass(frozen=True)

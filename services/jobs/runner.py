@@ -197,8 +197,9 @@ class JobRun(JobAxis):
         self.family = _ThetaRecorder(family)
         return self.family
 
-    def _lab(self, ctx: TuningContext) -> Lab:
-        """The axis for an experiment-driven method: the task, budgets and trip limits."""
+    def _lab(self, ctx: TuningContext, priors: tuple[Design, ...] = ()) -> Lab:
+        """The axis for an experiment-driven method: the task, budgets and trip limits, and
+        the designs the job already has (``priors``)."""
         spec = self.spec
         b, t = spec.budget, spec.tau
         cfg = TunerConfig(
@@ -208,7 +209,8 @@ class JobRun(JobAxis):
             ff_gains=tuple(float(x) for x in ctx.ff), repetitions=spec.task.repetitions,
             seed=spec.seed, job_id=f"{self.job.id}-esc", limits=self.limits(),
         )  # fmt: skip
-        return Lab(_TunerClient(self), self.trajectory(), cfg, self._callbacks(), self._observe)
+        return Lab(_TunerClient(self), self.trajectory(), cfg, self._callbacks(), self._observe,
+                   priors)  # fmt: skip
 
     def _callbacks(self) -> TunerCallbacks:
         def on_feasibility(d: dict) -> None:
@@ -261,16 +263,20 @@ class JobRun(JobAxis):
         setup = registry.tuning_for(spec.controller).setup(ctx)
         self._observe(setup.search)
         controllers: dict[str, dict[str, Any]] = {}
+        designs: list[Design] = []
         self._phase("baselines", baselines=list(spec.baselines))
         # in the setup's order, whatever the spec's (a job's experiment sequence is fixed)
         for name in (n for n in setup.baselines if n in spec.baselines):
             for method in setup.baselines[name]:
                 d = method.design(ctx, self._lab(ctx) if method.asks_experiments else None)
+                designs.append(d)
                 controllers[d.name] = {**self._validate_gated(d, ctx),
                                        "experiments": d.experiments, **d.report}  # fmt: skip
                 self.mgr.emit(job, "baseline", {"name": d.name, **controllers[d.name]})
         self._phase("esc")
-        tuned = setup.tuner.design(ctx, self._lab(ctx) if setup.tuner.asks_experiments else None)
+        # the baselines' designs are the tuner's starting points (ESC measures those in its box)
+        lab = self._lab(ctx, tuple(designs)) if setup.tuner.asks_experiments else None
+        tuned = setup.tuner.design(ctx, lab)
         self._phase("validation")
         controllers = {
             tuned.name: {**self._validate_gated(tuned, ctx), "experiments": tuned.experiments},
