@@ -95,8 +95,9 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
-    # the model-based cascade ends on its own before this (149-396 experiments in the study),
-    # and 400 is the smallest study budget within 2 % of the best known on wb-ref (README,
+    # the model-based cascade, started from the FBA design, ends on its own by this (105-400
+    # experiments in the study); no study budget up to 400 is within 2 % of the best known on
+    # wb-ref's median since the priors (12.71 vs 12.19 ms at 400; before them 400 was: README,
     # issue 18)
     demo_budget = 400
 
