@@ -95,10 +95,10 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
-    # the model-based cascade, started from the FBA design, ends on its own by this (105-400
-    # experiments in the study); no study budget up to 400 is within 2 % of the best known on
-    # wb-ref's median since the priors (12.71 vs 12.19 ms at 400; before them 400 was: README,
-    # issue 18)
+    # the model-based cascade, started from the FBA design, ends on its own by this in 14 of
+    # the study's 15 runs (105-369 experiments; wb-ref seed 0 at 434); since the priors the
+    # wb-ref median is within 2 % of the best known only at 800 (12.71 vs 12.19 ms at 400;
+    # README, issue 18)
     demo_budget = 400
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
