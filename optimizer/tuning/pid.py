@@ -106,9 +106,10 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
-    # the model-based cascade ends on its own before this (149-396 experiments in the study),
-    # and 400 is the smallest study budget within 2 % of the best known on wb-ref (README,
-    # issue 18)
+    # the model-based cascade, started from the FBA design, ends on its own by this in 14 of
+    # the study's 15 runs (105-369 experiments; wb-ref seed 0 at 434); since the priors the
+    # wb-ref median is within 2 % of the best known only at 800 (12.71 vs 12.19 ms at 400;
+    # README, issue 18)
     demo_budget = 400
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
