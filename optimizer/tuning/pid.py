@@ -106,11 +106,11 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
-    # the model-based cascade, started from the FBA design, ends on its own by this in 14 of
-    # the study's 15 runs (105-369 experiments; wb-ref seed 0 at 434); since the priors the
-    # wb-ref median is within 2 % of the best known only at 800 (12.71 vs 12.19 ms at 400;
-    # README, issue 18)
-    demo_budget = 400
+    # the model-based cascade, started from the FBA design, ends on its own before this in
+    # every run of the study (105-434 experiments; wb-ref seed 0 at 434), and 800 is the
+    # smallest study budget at which the wb-ref median is within 2 % of the best known (12.71
+    # vs 12.19 ms at 400; README, issue 18)
+    demo_budget = 800
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
         spec = self.spec
