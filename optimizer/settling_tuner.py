@@ -79,7 +79,7 @@ from hal.messages import ExperimentRequest, ExperimentResult, SafetyLimits, Traj
 from optimizer import metrics, unit_box
 from optimizer.direct import STOP_MAX_EVALS, STOP_MAX_ITERS, ModifiedDirect
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
-from optimizer.feasibility.checkers import Checker, lti_checker
+from optimizer.feasibility.checkers import Checker, Verdicts, lti_checker
 from optimizer.feasibility.nyquist import COARSE_GRID, grid_spacing
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
@@ -359,23 +359,46 @@ class SettlingTuner:
         keys = [self.key(t) for t in thetas]
         todo = [i for i, k in enumerate(keys) if k not in self._feasible_cache]
         if todo:
-            batch = thetas[todo]
-            v = self.checker(self.plant, self.family, batch)
-            feasible = np.asarray(v.feasible, dtype=bool)
-            if feasible.shape != (len(todo),):
-                raise ValueError(f"checker: expected {len(todo)} verdicts, got {feasible.shape}")
-            self.feasibility_checks += len(todo)
-            self.infeasible += int(np.count_nonzero(~feasible))
-            for j, i in enumerate(todo):
-                self._feasible_cache[keys[i]] = bool(feasible[j])
-                if v.status is not None:
-                    st = str(v.status[j])
-                    self.status_counts[st] = self.status_counts.get(st, 0) + 1
-            self.callbacks.on_feasibility(
-                {"theta": batch, "feasible": feasible.copy(), "reasons": v.reasons,
-                 "status": None if v.status is None else np.asarray(v.status).copy()}
-            )  # fmt: skip
+            v = self.checker(self.plant, self.family, thetas[todo])
+            self._record(thetas[todo], [keys[i] for i in todo], v)
         return np.array([self._feasible_cache[k] for k in keys], dtype=bool)
+
+    def _record(self, batch: np.ndarray, keys: list[bytes], v: Verdicts) -> None:
+        """Cache, count and report the checker's verdicts on ``batch``."""
+        feasible = np.asarray(v.feasible, dtype=bool)
+        if feasible.shape != (len(keys),):
+            raise ValueError(f"checker: expected {len(keys)} verdicts, got {feasible.shape}")
+        self.feasibility_checks += len(keys)
+        self.infeasible += int(np.count_nonzero(~feasible))
+        for j, k in enumerate(keys):
+            self._feasible_cache[k] = bool(feasible[j])
+            if v.status is not None:
+                st = str(v.status[j])
+                self.status_counts[st] = self.status_counts.get(st, 0) + 1
+        self.callbacks.on_feasibility(
+            {"theta": batch, "feasible": feasible.copy(), "reasons": v.reasons,
+             "status": None if v.status is None else np.asarray(v.status).copy()}
+        )  # fmt: skip
+
+    def _undecided(self, thetas: np.ndarray) -> np.ndarray:
+        """Rows of ``thetas`` not known to be infeasible, in order: the cached verdicts, and
+        for the others the checker's screen when it has one (:class:`~optimizer.feasibility.
+        checkers.ScreenedChecker`; its rejections are the checker's verdicts: cached, counted
+        and reported), else the checker itself."""
+        screen = getattr(self.checker, "screen", None)
+        if screen is None:
+            return np.flatnonzero(self.feasible(thetas))
+        keys = [self.key(t) for t in thetas]
+        todo = [i for i, k in enumerate(keys) if k not in self._feasible_cache]
+        if todo:
+            v = screen(self.plant, self.family, thetas[todo])
+            out = np.flatnonzero(~np.asarray(v.feasible, dtype=bool))
+            if out.size:
+                reasons = [v.reasons[j] for j in out]
+                status = None if v.status is None else np.asarray(v.status)[out]
+                rejected = Verdicts(np.zeros(out.size, dtype=bool), reasons, status)
+                self._record(thetas[todo][out], [keys[todo[j]] for j in out], rejected)
+        return np.array([i for i, k in enumerate(keys) if self._feasible_cache.get(k, True)], int)
 
     def _check_budget(self) -> None:
         if self.experiments >= self.config.max_experiments:
@@ -505,14 +528,16 @@ class SettlingTuner:
         return self._pool_unit
 
     def _first_feasible(self, thetas: np.ndarray, skip_measured: bool = True) -> int | None:
-        """Index of the first feasible, not yet measured row of ``thetas`` (certified in growing
-        chunks, in order, so only what is needed is checked and logged)."""
+        """Index of the first feasible, not yet measured row of ``thetas`` (screened in growing
+        chunks, in order, and the rows the screen leaves certified one by one in order, so only
+        what is needed is checked and logged; the same row whatever is checked on the way)."""
         s, size = 0, _CERTIFY_FIRST
         while s < thetas.shape[0]:
             chunk = thetas[s : s + size]
-            feas = self.feasible(chunk)
-            for i in np.flatnonzero(feas):
-                if not skip_measured or self.key(chunk[i]) not in self.measured:
+            for i in self._undecided(chunk):
+                if skip_measured and self.key(chunk[i]) in self.measured:
+                    continue
+                if self.feasible(chunk[i : i + 1])[0]:
                     return s + int(i)
             s, size = s + size, min(2 * size, _CERTIFY_MAX)
         return None

@@ -9,7 +9,13 @@ from hal.backends.sim import SimAxis
 from optimizer.experiment_client import AxisClient
 from optimizer.families.higs import HigsFamily
 from optimizer.families.pid import PidFamily
-from optimizer.feasibility.checkers import FLOOR_MARK, Verdicts, higs_checker, lti_checker
+from optimizer.feasibility.checkers import (
+    FLOOR_MARK,
+    SEGMENT_MARK,
+    Verdicts,
+    higs_checker,
+    lti_checker,
+)
 from optimizer.feasibility.circle import CERTIFIED, certify_family
 from optimizer.feasibility.low_frequency import low_grid
 from optimizer.feasibility.robustness import FeasibilitySpec, check_lti
@@ -41,11 +47,13 @@ def test_lti_checker_is_check_lti(axis_plant) -> None:
         plants=plant_set(plant), controller_low=Frd(fl, fam.frequency_response(theta, fl)),
     )  # fmt: skip
     np.testing.assert_array_equal(v.feasible, rep.feasible)
-    # the candidates the |S| floor at the lines rejects skip the full check and carry that
-    # reason alone; the full check fails them on the modulus margin too; the rest carry its own
+    # the candidates the |S| floor at the lines or the segments nearest -1 reject skip the full
+    # check and carry that reason alone; the full check fails them on the modulus margin too;
+    # the rest carry its own
     floor = np.array([any(FLOOR_MARK in r for r in rs) for rs in v.reasons])
-    assert 0 < floor.sum() < (~v.feasible).sum()
-    for rs, full, screened in zip(v.reasons, rep.reasons, floor, strict=True):
+    segments = np.array([any(SEGMENT_MARK in r for r in rs) for rs in v.reasons])
+    assert 0 < floor.sum() < (~v.feasible).sum() and 0 < segments.sum()
+    for rs, full, screened in zip(v.reasons, rep.reasons, floor | segments, strict=True):
         if screened:
             assert len(rs) == 1 and any(r.startswith("modulus margin") for r in full)
         else:
@@ -137,3 +145,41 @@ def test_a_job_builds_its_plant_set_once(axis_plant, monkeypatch) -> None:
     assert 0 < v.feasible.sum() < theta.shape[0]
     h = higs_checker(second=second, plants=ctx.plants)(plant, hfam, htheta)
     np.testing.assert_array_equal(h.feasible, hown.feasible)
+
+
+def test_the_tuner_finds_the_same_first_feasible_through_the_screen(axis_plant) -> None:
+    """With a screened checker the tuner screens a chunk and fully checks only what the screen
+    leaves, in order, until one passes: the row it finds is the one the full verdicts give,
+    for candidates ordered so that the first feasible lies deep in the list, and the full
+    check sees a few of them, not all."""
+    from optimizer.feasibility.checkers import ScreenedChecker, check_family
+
+    axis, plant = axis_plant
+    fam = PidFamily(FS)
+    rng = np.random.default_rng(4)
+    theta = fam.from_unit(rng.random((600, fam.dim)))
+    truth = check_family(plant, fam, theta, FeasibilitySpec(), plant_set(plant)).feasible
+    # the infeasible first (as a search at the certified set's edge proposes them), then a mix
+    head = np.flatnonzero(~truth)[:150]
+    order = np.r_[head, rng.permutation(np.setdiff1d(np.arange(600), head))]
+    cand = theta[order]
+    expected = int(np.flatnonzero(truth[order])[0])
+    assert expected >= 150
+    checker = lti_checker()
+    assert isinstance(checker, ScreenedChecker)
+    fully: list[int] = []
+    full = checker._full
+    checker._full = lambda *a: (fully.append(len(a[2])), full(*a))[1]
+    traj = forward_back(HeadlineConfig(dwell_s=0.03))
+    cfg = TunerConfig(max_experiments=5, job_id="first")
+    screened = SettlingTuner(AxisClient(axis), fam, plant, traj, config=cfg, checker=checker)
+    assert screened._first_feasible(cand, skip_measured=False) == expected
+    assert 0 < sum(fully) < expected / 3  # the rows the screen cannot decide (unstable ones)
+    # a checker without a screen: every chunk checked in full, the same row
+    plain = SettlingTuner(AxisClient(axis), fam, plant, traj, config=cfg,
+                          checker=lambda p, f, t: lti_checker()(p, f, t))  # fmt: skip
+    assert plain._first_feasible(cand, skip_measured=False) == expected
+    # every screened rejection is a verdict of the checker, cached and counted
+    assert screened.feasibility_checks == len(screened._feasible_cache) > expected
+    assert all(not ok for k, ok in screened._feasible_cache.items()
+               if k != SettlingTuner.key(cand[expected]))  # fmt: skip

@@ -275,3 +275,57 @@ def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None
     # both kinds occurred: accepted ones, and rejections the screen decided alone
     assert 0 < np.count_nonzero(full.feasible) and 0 < np.count_nonzero(by_floor)
     assert not np.any(by_floor & full.feasible)
+
+
+def test_arc_distance_at_equals_arc_distance_on_every_segment() -> None:
+    """The few-segment evaluation uses arc_distance's neighbours, also at both grid ends."""
+    from optimizer.feasibility.nyquist import arc_distance, arc_distance_at
+
+    rng = np.random.default_rng(2)
+    f = np.geomspace(10.0, 4000.0, 40)
+    theta = FAM.from_unit(rng.random((30, 4)))
+    loop = PLANT.frf(f)[None, :] * FAM.frequency_response(theta, f)
+    rows, k = np.meshgrid(np.arange(30), np.arange(39), indexing="ij")
+    np.testing.assert_allclose(arc_distance_at(loop, rows, k), arc_distance(loop), rtol=1e-12)
+
+
+@pytest.mark.parametrize("unc", [0.0, 0.5])
+def test_the_lti_checkers_segment_screen_keeps_every_verdict(unc: float) -> None:
+    """After the floor the checker rejects, without the full check, candidates whose |S| bound
+    on the segments nearest -1 breaks the margin (``sensitivity_screen``): its verdicts equal
+    the full check's on candidates on both sides of the margin (with and without the chord
+    allowance), the bound never exceeds the full check's peak, and it is exact on the segments
+    it evaluates (all of them: the full check's own peak)."""
+    from optimizer.feasibility.checkers import SEGMENT_MARK, check_family, lti_checker
+    from optimizer.feasibility.robustness import sensitivity_floor, sensitivity_screen
+    from optimizer.feasibility.uncertainty import plant_set
+
+    rng = np.random.default_rng(7)
+    f = np.geomspace(10.0, 4000.0, 300)
+    first = Frd(f, PLANT.frf(f))
+    second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
+    pset = plant_set(first, second)
+    base = np.array([textbook_theta(MASS, fc) for fc in rng.uniform(40.0, 400.0, 800)])
+    theta = np.clip(base * np.exp(rng.uniform(-1.0, 1.0, base.shape)), FAM.lower, FAM.upper)
+    spec = FeasibilitySpec(s_uncertainty_factor=unc)
+    checker = lti_checker(spec, second)
+    screened = checker(first, FAM, theta)
+    full = check_family(first, FAM, theta, spec, pset)
+    np.testing.assert_array_equal(screened.feasible, full.feasible)
+    c = FAM.frequency_response(theta, f)
+    bound = sensitivity_screen(pset, c, unc)
+    peak = 10.0 ** (full.s_peak_db / 20.0)
+    # compared as distances to -1 (1 / |S|), whose rounding is absolute (~1e-16)
+    assert np.all(1.0 / bound >= 1.0 / peak - 1e-12)
+    assert np.all(1.0 / bound <= 1.0 / sensitivity_floor(pset, c) + 1e-12)  # the floor's too
+    # with at_least, the bound is the same where it reaches it and 0 below
+    cut = sensitivity_screen(pset, c, unc, at_least=2.0)
+    np.testing.assert_array_equal(cut, np.where(bound >= 2.0, bound, 0.0))
+    by_segments = np.array([SEGMENT_MARK in " ".join(r) for r in screened.reasons])
+    # both kinds occurred: accepted ones, and rejections the segments decided after the floor
+    assert 0 < np.count_nonzero(full.feasible) and 20 < np.count_nonzero(by_segments)
+    assert not np.any(by_segments & full.feasible)
+    # the screen alone: every candidate it leaves undecided is checked in full, none is lost
+    undecided = checker.screen(first, FAM, theta).feasible
+    assert np.all(undecided[full.feasible])
+    assert np.count_nonzero(undecided & ~full.feasible) < 0.2 * np.count_nonzero(~full.feasible)

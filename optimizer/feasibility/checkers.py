@@ -29,6 +29,7 @@ from optimizer.feasibility.robustness import (
     FeasibilitySpec,
     check_lti,
     sensitivity_floor,
+    sensitivity_screen,
 )
 from optimizer.feasibility.uncertainty import PlantSet, UncertaintyOptions, plant_set
 from optimizer.frf_data import Frd
@@ -37,15 +38,22 @@ __all__ = [
     "Verdicts",
     "Checker",
     "lti_checker",
+    "ScreenedChecker",
     "check_family",
     "higs_checker",
     "labelled_checker",
     "plant_sets",
     "FLOOR_MARK",
+    "SEGMENT_MARK",
 ]
 
 #: the words of :func:`lti_checker`'s reason for a candidate its ``|S|`` floor rejected
 FLOOR_MARK = "at the lines"
+#: ... and for one its segment screen rejected (:func:`~.robustness.sensitivity_screen`)
+SEGMENT_MARK = "on the segments nearest -1"
+# the segment screen rejects only this far (dB) beyond the margin: its values are the check's
+# own, rounded in another array layout (a few ulps; 1e-6 dB is ~1e-7 relative)
+_SCREEN_TOL_DB = 1e-6
 
 
 class Verdicts(NamedTuple):
@@ -80,50 +88,102 @@ def plant_sets(
     return of
 
 
+class ScreenedChecker:
+    """A :data:`Checker` with a sound screen in front of its full check.
+
+    :meth:`screen` rejects, at a fraction of the full check's cost, candidates the full check
+    rejects too (the same verdict; the reason says what the screen found) and leaves the rest
+    undecided; calling the checker gives every verdict (the full check on what the screen
+    leaves). A caller that needs only the first feasible of ordered candidates (the settling
+    tuner) screens a batch and checks the undecided ones in order until one passes.
+
+    screen: ``(plant, family, thetas) -> (Verdicts, response)``, ``feasible`` = not rejected,
+    ``response`` the controller on the plant's grid when the screen computed it (else None);
+    full: ``(plant, family, thetas, response) -> Verdicts`` for undecided candidates.
+    """
+
+    def __init__(
+        self,
+        screen: Callable[[Frd, Any, np.ndarray], tuple[Verdicts, np.ndarray | None]],
+        full: Callable[[Frd, Any, np.ndarray, np.ndarray | None], Verdicts],
+    ) -> None:
+        self._screen, self._full = screen, full
+
+    def screen(self, plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
+        """Per candidate: ``feasible`` False = rejected (with its reasons), True = undecided."""
+        return self._screen(plant, family, np.asarray(thetas, float))[0]
+
+    def __call__(self, plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
+        thetas = np.asarray(thetas, float)
+        seen, response = self._screen(plant, family, thetas)
+        feasible = np.zeros(thetas.shape[0], dtype=bool)
+        reasons = [list(r) for r in seen.reasons]
+        todo = np.flatnonzero(seen.feasible)
+        if todo.size:
+            rest = None if response is None else response[todo]
+            v = self._full(plant, family, thetas[todo], rest)
+            feasible[todo] = v.feasible
+            for j, i in enumerate(todo):
+                reasons[i] = list(v.reasons[j])
+        return Verdicts(feasible, reasons)
+
+
 def lti_checker(
     spec: FeasibilitySpec | None = None,
     second: Frd | None = None,
     uncertainty: UncertaintyOptions | None = None,
     low: LowFrequencyOptions | None = None,
     plants: PlantSet | None = None,
-) -> Checker:
+) -> ScreenedChecker:
     """Nyquist + robustness of ``P C`` with ``C = family.frequency_response``, certified for
     every plant of :func:`~optimizer.feasibility.uncertainty.plant_set` (``second``: the axis
     identified at another amplitude, on the plant's grid; ``None``: the variance and a 10 %
     floor only), the controller evaluated below the lowest line too. ``plants``: the set of the
-    job's FRF, already built (then it is not built again for ``plants.plant``)."""
+    job's FRF, already built (then it is not built again for ``plants.plant``).
+
+    Its screen (:class:`ScreenedChecker`): the modulus margin's ``|S|`` floor at the lines
+    (:func:`~optimizer.feasibility.robustness.sensitivity_floor`), then, on what that leaves,
+    the check's own ``|S|`` bound on the few segments nearest ``-1``
+    (:func:`~optimizer.feasibility.robustness.sensitivity_screen`); both are lower bounds of
+    the check's ``|S|`` peak, so a candidate they put beyond the margin fails the check."""
     spec = spec or FeasibilitySpec()
     plants_of = plant_sets(second, uncertainty, low, plants)
 
-    def check(plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
+    def screen(plant: Frd, family: Any, thetas: np.ndarray) -> tuple[Verdicts, np.ndarray | None]:
         pset = plants_of(plant)
-        thetas = np.asarray(thetas, float)
-        feasible = np.zeros(thetas.shape[0], dtype=bool)
-        reasons: list[list[str]] = [[] for _ in range(thetas.shape[0])]
-        todo = np.arange(thetas.shape[0])
-        response = None
-        if spec.modulus_margin_db is not None and thetas.shape[0]:
-            # most candidates a search proposes near the certified set's edge break the margin
-            # already at the lines (~half of the rejected ones): they skip the full check,
-            # whose verdict the floor decides (sensitivity_floor)
-            response = family.frequency_response(thetas, plant.frequencies_hz)
-            floor_db = 20.0 * np.log10(sensitivity_floor(pset, response))
-            out = floor_db >= spec.modulus_margin_db
-            for i in np.flatnonzero(out):
-                reasons[i].append(
-                    f"modulus margin: |S| >= {floor_db[i]:.1f} dB {FLOOR_MARK} > "
-                    f"{spec.modulus_margin_db:.1f} dB"
-                )
-            todo = np.flatnonzero(~out)
-        if todo.size:
-            rest = None if response is None else response[todo]
-            rep = check_family(plant, family, thetas[todo], spec, pset, rest)
-            feasible[todo] = rep.feasible
-            for j, i in enumerate(todo):
-                reasons[i] = list(rep.reasons[j])
-        return Verdicts(feasible, reasons)
+        n = thetas.shape[0]
+        reasons: list[list[str]] = [[] for _ in range(n)]
+        if spec.modulus_margin_db is None or n == 0:
+            return Verdicts(np.ones(n, dtype=bool), reasons), None
+        margin = spec.modulus_margin_db
+        # most candidates a search proposes near the certified set's edge break the margin
+        # already at the lines (~half of the rejected ones)
+        response = family.frequency_response(thetas, plant.frequencies_hz)
+        floor_db = 20.0 * np.log10(sensitivity_floor(pset, response))
+        out = floor_db >= margin
+        for i in np.flatnonzero(out):
+            reasons[i].append(f"modulus margin: |S| >= {floor_db[i]:.1f} dB {FLOOR_MARK} > "
+                              f"{margin:.1f} dB")  # fmt: skip
+        todo = np.flatnonzero(~out)
+        if todo.size and spec.s_interpolation == "arc" and response.shape[1] >= 3:
+            # nearly all the others the check rejects break it on a few segments near -1;
+            # the tolerance covers the last bits of rounding
+            with np.errstate(divide="ignore"):
+                seg_db = 20.0 * np.log10(sensitivity_screen(
+                    pset, response[todo], spec.s_uncertainty_factor, 10.0 ** (margin / 20.0)
+                ))  # fmt: skip
+            cut = seg_db >= margin + _SCREEN_TOL_DB
+            for i, db in zip(todo[cut], seg_db[cut], strict=True):
+                reasons[i].append(f"modulus margin: |S| >= {db:.1f} dB {SEGMENT_MARK} > "
+                                  f"{margin:.1f} dB")  # fmt: skip
+            out[todo[cut]] = True
+        return Verdicts(~out, reasons), response
 
-    return check
+    def full(plant: Frd, family: Any, thetas: np.ndarray, response: np.ndarray | None) -> Verdicts:
+        rep = check_family(plant, family, thetas, spec, plants_of(plant), response)
+        return Verdicts(rep.feasible, [list(r) for r in rep.reasons])
+
+    return ScreenedChecker(screen, full)
 
 
 def check_family(

@@ -23,6 +23,7 @@ from optimizer.feasibility.nyquist import (
     NyquistOptions,
     NyquistResult,
     arc_distance,
+    arc_distance_at,
     interpolation_uncertainty,
     nyquist_test,
     segment_distance,
@@ -222,15 +223,8 @@ def _min_with_bias_hull(
     rho = np.broadcast_to(bias_radius, resp.shape)
 
     def seg_at(rows: np.ndarray, k: np.ndarray) -> np.ndarray:
-        lo, hi = m[rows, k], m[rows, k + 1]
-        blo, bhi = b[rows, k], b[rows, k + 1]
-        hull = hull_distance([lo - blo, lo + blo, hi - bhi, hi + bhi])
-        chord = segment_distance(np.stack([resp[rows, k], resp[rows, k + 1]], axis=-1))[..., 0]
-        sag = np.maximum(chord - arc[rows, k], 0.0)
-        seg = hull - sag - np.maximum(rho[rows, k], rho[rows, k + 1])
-        if unc is not None:
-            seg = seg - uncertainty_factor * unc[rows, k]
-        return seg
+        u = None if unc is None else uncertainty_factor * unc[rows, k]
+        return _hull_bound(resp, arc[rows, k], u, m, b, rho, rows, k)
 
     rows = np.arange(d.shape[0])
     k0 = np.argmin(d, axis=1)
@@ -239,6 +233,93 @@ def _min_with_bias_hull(
     out = tau.copy()
     np.minimum.at(out, r, np.maximum(d[r, k], seg_at(r, k)))
     return out
+
+
+def _hull_bound(
+    resp: np.ndarray,
+    arc: np.ndarray,
+    allowance: np.ndarray | None,
+    m: np.ndarray,
+    b: np.ndarray,
+    rho: np.ndarray,
+    rows: np.ndarray,
+    k: np.ndarray,
+) -> np.ndarray:
+    """The bias segments' hull bound of :func:`_arc_peak` on segments ``k`` of candidates
+    ``rows`` (index arrays of one shape): ``arc`` the nominal arc's distance there,
+    ``allowance`` the interpolation allowance (``None``: 0); ``m``, ``b``, ``rho`` the loops'
+    segment midpoints, halves and radii ``(n, n_freq)``."""
+    lo, hi = m[rows, k], m[rows, k + 1]
+    blo, bhi = b[rows, k], b[rows, k + 1]
+    hull = hull_distance([lo - blo, lo + blo, hi - bhi, hi + bhi])
+    chord = segment_distance(np.stack([resp[rows, k], resp[rows, k + 1]], axis=-1))[..., 0]
+    sag = np.maximum(chord - arc, 0.0)
+    seg = hull - sag - np.maximum(rho[rows, k], rho[rows, k + 1])
+    return seg if allowance is None else seg - allowance
+
+
+def sensitivity_screen(
+    plants: PlantSet,
+    controller: np.ndarray,
+    uncertainty_factor: float = 0.0,
+    at_least: float = 0.0,
+    minima: int = 4,
+) -> np.ndarray:
+    """A lower bound of :func:`check_lti`'s ``max |S|`` over the set's lines with arcs
+    (``s_interpolation="arc"``, the certificate: ``plants`` and the controller below the
+    lines given), from a few segments per candidate (linear, ``(n,)``): exact on those
+    segments where it is ``>= at_least``, 0 (not worked out) where it is below.
+
+    controller: ``C`` on the set's grid ``(n, n_freq)`` (N/m), ``n_freq >= 3``. The check
+    takes the least over every segment of ``max(disk bound, hull bound)`` as the set's
+    distance to ``-1``; the least over some segments is no smaller, so its inverse is no
+    larger than the check's peak. The segments: the four on either side of each of the
+    ``minima`` lines where the floor's distance (:func:`sensitivity_floor`) has its least
+    local minima, where the loops pass ``-1`` closest (on wb-ref's ESC run they held the
+    check's verdict for 99.97 % of the candidates it rejects for the margin, with 16 of 259
+    segments). The hull bound, the costly part, is needed only where the disk bound is
+    within ``1 / at_least``. The values are the check's own formulas on those segments;
+    rounding may differ in the last bits (another array layout), so a caller compares with
+    a small tolerance.
+    """
+    c = np.atleast_2d(controller)
+    n, nf = c.shape
+    loop = c * plants.nominal.response[None, :]
+    c_abs = np.abs(c)
+    rad = c_abs * plants.nominal_radius[None, :]
+    m = c * plants.bias_centre[None, :]
+    near = np.maximum(np.abs(1.0 + loop), np.abs(1.0 + m))
+    local = np.ones(near.shape, dtype=bool)
+    local[:, 1:] &= near[:, 1:] <= near[:, :-1]
+    local[:, :-1] &= near[:, :-1] <= near[:, 1:]
+    j = min(minima, nf)
+    lines = np.argpartition(np.where(local, near, np.inf), j - 1, axis=1)[:, :j]
+    k = np.clip(lines[:, :, None] + np.arange(-2, 2), 0, nf - 2).reshape(n, -1)
+    rows = np.broadcast_to(np.arange(n)[:, None], k.shape)
+    arc = arc_distance_at(loop, rows, k)
+    allowance = None
+    d = arc
+    if uncertainty_factor > 0.0:
+        allowance = uncertainty_factor * interpolation_uncertainty(loop)[rows, k]
+        d = d - allowance
+    d = d - np.maximum(rad[rows, k], rad[rows, k + 1])
+    # max(d, hull) > 1 / at_least wherever d is: the hull only where d is within it
+    limit = np.inf if at_least <= 0.0 else 1.0 / at_least
+    near_rows, near_k = np.nonzero(d <= limit)
+    dist = np.where(np.isnan(d), np.inf, d)  # a nan says nothing (the check decides it)
+    if near_rows.size:
+        pick = (rows[near_rows, near_k], k[near_rows, near_k])
+        seg = _hull_bound(
+            loop, arc[near_rows, near_k],
+            None if allowance is None else allowance[near_rows, near_k],
+            m, c * plants.bias[None, :], c_abs * plants.bias_radius[None, :], *pick,
+        )  # fmt: skip
+        both = np.maximum(d[near_rows, near_k], seg)
+        dist[near_rows, near_k] = np.where(np.isnan(both), np.inf, both)
+    dmin = np.min(dist, axis=1)
+    with np.errstate(divide="ignore"):
+        bound = np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+    return np.where(dmin <= limit, bound, 0.0)
 
 
 def loop_gain_peak(loop: Frd, f_from_hz: float, f_to_hz: float) -> np.ndarray:
