@@ -512,19 +512,16 @@ class SettlingTuner:
         return unit_box.from_unit(unit, fam.lower, fam.upper, np.asarray(fam.log_scale, bool))
 
     def _pool(self) -> np.ndarray:
-        """The global candidates (unit cube): the certified points of a scrambled Sobol
-        sequence over the box seeded by the job's seed, in sequence order (certified once, in
-        batches of ``_CERTIFY_MAX``)."""
+        """The global candidates (unit cube): the points of a scrambled Sobol sequence over the
+        box seeded by the job's seed, in sequence order. Not certified here: every use takes
+        the first certified point of an ordering (:meth:`_first_feasible`), which is the first
+        point of the certified pool in that ordering, so only the points a search reaches are
+        checked (certifying all 4096 was ~30 % of a 60-experiment job's CPU)."""
         if self._pool_unit is None:
             from scipy.stats import qmc
 
             d = len(self.family.lower)
-            u = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
-            th = self._theta(u)
-            ok = np.concatenate(
-                [self.feasible(th[i : i + _CERTIFY_MAX]) for i in range(0, len(th), _CERTIFY_MAX)]
-            )
-            self._pool_unit = u[ok]
+            self._pool_unit = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
         return self._pool_unit
 
     def _first_feasible(self, thetas: np.ndarray, skip_measured: bool = True) -> int | None:
@@ -697,7 +694,8 @@ class SettlingTuner:
             return None
         mu, sd = gp.predict(cand)
         order = np.lexsort((mu, -norm.cdf((log_eb - mu) / sd)))
-        return cand[order[0]]
+        i = self._first_feasible(self._theta(cand[order]), skip_measured=False)
+        return None if i is None else cand[order[i]]
 
     def _tell_level(self, tau: int, m: Measurement) -> None:
         self.callbacks.on_iteration(
