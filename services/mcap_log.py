@@ -614,6 +614,37 @@ class JobLog:
         self._write({ls.TOPIC_FEASIBILITY: body}, flush=False)
 
     @_timed
+    def write_feasibilities(
+        self,
+        thetas: Sequence[Sequence[float]] | np.ndarray,
+        accepted: Sequence[bool] | np.ndarray,
+        reasons: Sequence[Sequence[str]],
+        *,
+        theta_names: Sequence[str] | None = None,
+        details: Sequence[Mapping[str, Any] | None] | None = None,
+    ) -> None:
+        """:meth:`write_feasibility` of each candidate of a batch (the same records), in one
+        call: the tuner certifies ~150 candidates per experiment, and a call each cost ~30 us
+        of Python (the job's gate and its file-size check included)."""
+        n = len(accepted)
+        if len(thetas) != n or len(reasons) != n or (details is not None and len(details) != n):
+            raise ValueError(f"thetas, accepted, reasons, details: expected {n} of each")
+        payloads = [
+            _dumps({
+                "theta": _theta_json(thetas[i], theta_names, "theta"),
+                "accepted": bool(accepted[i]),
+                "reasons": [str(r) for r in reasons[i]],
+                "details": _jsonable(dict((details and details[i]) or {}), "details"),
+            })
+            for i in range(n)
+        ]  # fmt: skip
+        with self._lock:
+            self._check_open()
+            now = self._clock()
+            for payload in payloads:
+                self._sink.add(ls.TOPIC_FEASIBILITY, payload, now)
+
+    @_timed
     def write_iteration(
         self,
         iteration: int,

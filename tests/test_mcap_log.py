@@ -399,3 +399,31 @@ def test_not_an_mcap_file_is_a_clear_error(tmp_path):
         read_log(p)
     os.truncate(p, 0)
     assert read_log(p).experiments == []
+
+
+def test_a_batch_of_feasibility_verdicts_is_the_same_records_as_one_call_each(tmp_path):
+    """write_feasibilities (one call for a certified batch) writes what write_feasibility
+    writes for each candidate, in order; a batch whose lists disagree in length names them."""
+    rng = np.random.default_rng(3)
+    thetas = rng.random((5, 3))
+    thetas[2, 1] = np.nan
+    ok = [True, False, False, True, False]
+    why = [[], ["modulus margin: |S| >= 7.1 dB"], ["nyquist: unstable", "x"], [], ["y"]]
+    det = [None, {"certificate": "rejected"}, None, {"certificate": "certified"}, {}]
+    with JobLog(tmp_path / "one.mcap", "j") as log:
+        for t, a, r, d in zip(thetas, ok, why, det, strict=True):
+            log.write_feasibility(t, a, r, theta_names=THETA_NAMES, details=d)
+    with JobLog(tmp_path / "batch.mcap", "j") as log:
+        log.write_feasibilities(thetas, ok, why, theta_names=THETA_NAMES, details=det)
+        with pytest.raises(ValueError, match="expected 2 of each"):
+            log.write_feasibilities(thetas[:2], ok[:2], why[:1])
+    one, batch = read_log(tmp_path / "one.mcap"), read_log(tmp_path / "batch.mcap")
+    assert len(batch.feasibility) == 5
+    for a, b in zip(one.feasibility, batch.feasibility, strict=True):
+        np.testing.assert_array_equal(a.theta, b.theta)
+        assert (a.theta_names, a.accepted, a.reasons, a.details) == (
+            b.theta_names,
+            b.accepted,
+            b.reasons,
+            b.details,
+        )

@@ -215,13 +215,14 @@ class JobRun(JobAxis):
             if self.replaying:
                 return
             status, names = d.get("status"), list(self.family.names)
-            for i, (theta, ok, why) in enumerate(
-                zip(d["theta"], d["feasible"], d["reasons"], strict=False)
-            ):
-                reasons = [why] if isinstance(why, str) else list(why or [])
-                details = None if status is None else {"certificate": str(status[i])}
-                self.log.write_feasibility(theta, bool(ok), [r for r in reasons if r],
-                                           theta_names=names, details=details)  # fmt: skip
+            rows = list(zip(d["theta"], d["feasible"], d["reasons"], strict=False))
+            reasons = [[why] if isinstance(why, str) else list(why or []) for _, _, why in rows]
+            self.log.write_feasibilities(
+                [theta for theta, _, _ in rows], [bool(ok) for _, ok, _ in rows],
+                [[r for r in rs if r] for rs in reasons], theta_names=names,
+                details=None if status is None else
+                [{"certificate": str(status[i])} for i in range(len(rows))],
+            )  # fmt: skip
 
         def on_iteration(d: dict) -> None:
             with self.job.cond:
