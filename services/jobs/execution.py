@@ -89,15 +89,24 @@ class GatedLog:
         if not (name.startswith("write_") and callable(attr)):
             return attr
 
+        measure = name not in _BUFFERED
+
         def gated(*args: Any, **kwargs: Any) -> Any:
             with self._gate:
                 if not self._open:
                     return None
                 out = attr(*args, **kwargs)
-                self.last_size = _size(self._path)
+                if measure:
+                    self.last_size = _size(self._path)
                 return out
 
         return gated
+
+
+# writes the log buffers until its next flush: the file grows during one only when a chunk
+# fills, so the size taken after the last flushing write stays a prefix of whole records (a
+# file-size call each, ~4 per experiment for the certified batches, is saved)
+_BUFFERED = frozenset({"write_feasibility", "write_feasibilities", "write_event"})
 
 
 def _size(path: Path) -> int | None:

@@ -120,7 +120,9 @@ class WorkerHandle:
         """The worker's next message; :class:`EOFError` once it is gone."""
         try:
             return self.conn.recv()
-        except (OSError, ValueError):
+        except (OSError, ValueError, TypeError):
+            # TypeError: closed by another thread meanwhile (multiprocessing reads a None
+            # handle; seen when the pool closes a spare that is still starting)
             raise EOFError from None
 
     def alive(self) -> bool:
