@@ -84,15 +84,17 @@ def test_worker_runs_the_job_streams_its_events_and_matches_a_thread(node, tmp_p
         assert r.status_code == 201, r.text
         job_id = r.json()["id"]
         log_path = runs / job_id / "job.mcap"
-        events, holders = [], set()
+        events, holders, snapshot = [], set(), None
         with http.stream("GET", f"/jobs/{job_id}/events", timeout=120) as resp:
             for line in resp.iter_lines():
                 if not holders and log_path.exists():
                     holders = {p for p in _workers(svc.proc.pid) if _holds(p, log_path)}
                 if line.startswith("data:") and "kind" in (ev := json.loads(line[5:])):
-                    events.append(ev)  # (the first, a snapshot of the job, has no kind)
+                    events.append(ev)
                     if ev["kind"] == "state" and ev["data"]["state"] == "done":
                         break
+                elif line.startswith("data:") and snapshot is None:
+                    snapshot = ev  # the first, a snapshot of the job (no kind)
         assert len(holders) == 1 and not _holds(svc.proc.pid, log_path)  # the worker writes
         job = http.get(f"/jobs/{job_id}").json()
         assert job["state"] == "done", job["error"]
@@ -106,7 +108,10 @@ def test_worker_runs_the_job_streams_its_events_and_matches_a_thread(node, tmp_p
         for a, b in zip(streamed, streamed[1:], strict=False):
             assert b["index"] - a["index"] == b.get("coalesced", 1)
         assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
-        states = [e["data"]["state"] for e in events if e["kind"] == "state"]
+        # the snapshot's state first: a job the worker took before the stream opened is
+        # already running there (the stream subscribes, then snapshots: nothing in between)
+        assert snapshot is not None
+        states = [snapshot["state"]] + [e["data"]["state"] for e in events if e["kind"] == "state"]
         assert states[-2:] == ["running", "done"]
         assert job["progress"]["executed"] == len(ids)
     finally:
