@@ -273,11 +273,11 @@ def sensitivity_screen(
     controller: ``C`` on the set's grid ``(n, n_freq)`` (N/m), ``n_freq >= 3``. The check
     takes the least over every segment of ``max(disk bound, hull bound)`` as the set's
     distance to ``-1``; the least over some segments is no smaller, so its inverse is no
-    larger than the check's peak. The segments: the four on either side of each of the
+    larger than the check's peak. The segments: the two on either side of each of the
     ``minima`` lines where the floor's distance (:func:`sensitivity_floor`) has its least
-    local minima, where the loops pass ``-1`` closest (on wb-ref's ESC run they held the
-    check's verdict for 99.97 % of the candidates it rejects for the margin, with 16 of 259
-    segments). The hull bound, the costly part, is needed only where the disk bound is
+    local minima, where the loops pass ``-1`` closest (on wb-ref's ESC run they decided
+    99.9 % of the candidates the check rejects for the margin after the floor, with 16 of
+    259 segments). The hull bound, the costly part, is needed only where the disk bound is
     within ``1 / at_least``. The values are the check's own formulas on those segments;
     rounding may differ in the last bits (another array layout), so a caller compares with
     a small tolerance.
