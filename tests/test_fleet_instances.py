@@ -24,11 +24,13 @@ FLEET = {
     "name": "two instances", "machines": MACHINES, "max_concurrent": 2,
     # a given box and no baseline (the FBA design costs ~10 s of CPU per job; test_fleet_cli
     # checks the FBA column): the experiments, the kill and the resume are what is tested here.
-    # 60 experiments (~0.1 s each here, after ~9 s of FRF and set-up): both of A's jobs must be
-    # caught mid-run, and each starts in a worker process of its own, the second up to ~4 s
+    # 120 experiments (~0.1 s each here, after ~9 s of FRF and set-up): both of A's jobs must
+    # be caught mid-run, and each starts in a worker process of its own, the second up to ~4 s
     # after the first on a loaded machine (it waits for the pool's next spare); with 20 the
-    # first was done before the second had run 3
-    "job": {"budget": {"max_experiments": 60, "max_experiments_per_tau": 10}, "baselines": [],
+    # first was done before the second had run 3; with 60 the wait for both running timed out
+    # at load ~10 (twice, with the tuner's CPU per experiment both before and after session 7's
+    # cuts, which shorten a job)
+    "job": {"budget": {"max_experiments": 120, "max_experiments_per_tau": 10}, "baselines": [],
             "controller": {"lower": [50, 0.01, 0.1, 1], "upper": [300, 1, 1.7, 16]}},
     "common": {"subset": 2, "max_experiments": 4, "max_experiments_per_tau": 4},
 }  # fmt: skip
