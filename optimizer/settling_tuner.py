@@ -79,7 +79,7 @@ from hal.messages import ExperimentRequest, ExperimentResult, SafetyLimits, Traj
 from optimizer import metrics, unit_box
 from optimizer.direct import STOP_MAX_EVALS, STOP_MAX_ITERS, ModifiedDirect
 from optimizer.experiment_client import ExperimentClient, to_controller_msg
-from optimizer.feasibility.checkers import Checker, lti_checker
+from optimizer.feasibility.checkers import Checker, Verdicts, lti_checker
 from optimizer.feasibility.nyquist import COARSE_GRID, grid_spacing
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
@@ -380,23 +380,46 @@ class SettlingTuner:
         keys = [self.key(t) for t in thetas]
         todo = [i for i, k in enumerate(keys) if k not in self._feasible_cache]
         if todo:
-            batch = thetas[todo]
-            v = self.checker(self.plant, self.family, batch)
-            feasible = np.asarray(v.feasible, dtype=bool)
-            if feasible.shape != (len(todo),):
-                raise ValueError(f"checker: expected {len(todo)} verdicts, got {feasible.shape}")
-            self.feasibility_checks += len(todo)
-            self.infeasible += int(np.count_nonzero(~feasible))
-            for j, i in enumerate(todo):
-                self._feasible_cache[keys[i]] = bool(feasible[j])
-                if v.status is not None:
-                    st = str(v.status[j])
-                    self.status_counts[st] = self.status_counts.get(st, 0) + 1
-            self.callbacks.on_feasibility(
-                {"theta": batch, "feasible": feasible.copy(), "reasons": v.reasons,
-                 "status": None if v.status is None else np.asarray(v.status).copy()}
-            )  # fmt: skip
+            v = self.checker(self.plant, self.family, thetas[todo])
+            self._record(thetas[todo], [keys[i] for i in todo], v)
         return np.array([self._feasible_cache[k] for k in keys], dtype=bool)
+
+    def _record(self, batch: np.ndarray, keys: list[bytes], v: Verdicts) -> None:
+        """Cache, count and report the checker's verdicts on ``batch``."""
+        feasible = np.asarray(v.feasible, dtype=bool)
+        if feasible.shape != (len(keys),):
+            raise ValueError(f"checker: expected {len(keys)} verdicts, got {feasible.shape}")
+        self.feasibility_checks += len(keys)
+        self.infeasible += int(np.count_nonzero(~feasible))
+        for j, k in enumerate(keys):
+            self._feasible_cache[k] = bool(feasible[j])
+            if v.status is not None:
+                st = str(v.status[j])
+                self.status_counts[st] = self.status_counts.get(st, 0) + 1
+        self.callbacks.on_feasibility(
+            {"theta": batch, "feasible": feasible.copy(), "reasons": v.reasons,
+             "status": None if v.status is None else np.asarray(v.status).copy()}
+        )  # fmt: skip
+
+    def _undecided(self, thetas: np.ndarray) -> np.ndarray:
+        """Rows of ``thetas`` not known to be infeasible, in order: the cached verdicts, and
+        for the others the checker's screen when it has one (:class:`~optimizer.feasibility.
+        checkers.ScreenedChecker`; its rejections are the checker's verdicts: cached, counted
+        and reported), else the checker itself."""
+        screen = getattr(self.checker, "screen", None)
+        if screen is None:
+            return np.flatnonzero(self.feasible(thetas))
+        keys = [self.key(t) for t in thetas]
+        todo = [i for i, k in enumerate(keys) if k not in self._feasible_cache]
+        if todo:
+            v = screen(self.plant, self.family, thetas[todo])
+            out = np.flatnonzero(~np.asarray(v.feasible, dtype=bool))
+            if out.size:
+                reasons = [v.reasons[j] for j in out]
+                status = None if v.status is None else np.asarray(v.status)[out]
+                rejected = Verdicts(np.zeros(out.size, dtype=bool), reasons, status)
+                self._record(thetas[todo][out], [keys[todo[j]] for j in out], rejected)
+        return np.array([i for i, k in enumerate(keys) if self._feasible_cache.get(k, True)], int)
 
     def _check_budget(self) -> None:
         if self.experiments >= self.config.max_experiments:
@@ -510,30 +533,29 @@ class SettlingTuner:
         return unit_box.from_unit(unit, fam.lower, fam.upper, np.asarray(fam.log_scale, bool))
 
     def _pool(self) -> np.ndarray:
-        """The global candidates (unit cube): the certified points of a scrambled Sobol
-        sequence over the box seeded by the job's seed, in sequence order (certified once, in
-        batches of ``_CERTIFY_MAX``)."""
+        """The global candidates (unit cube): the points of a scrambled Sobol sequence over the
+        box seeded by the job's seed, in sequence order. Not certified here: every use takes
+        the first certified point of an ordering (:meth:`_first_feasible`), which is the first
+        point of the certified pool in that ordering, so only the points a search reaches are
+        checked (certifying all 4096 was ~30 % of a 60-experiment job's CPU)."""
         if self._pool_unit is None:
             from scipy.stats import qmc
 
             d = len(self.family.lower)
-            u = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
-            th = self._theta(u)
-            ok = np.concatenate(
-                [self.feasible(th[i : i + _CERTIFY_MAX]) for i in range(0, len(th), _CERTIFY_MAX)]
-            )
-            self._pool_unit = u[ok]
+            self._pool_unit = qmc.Sobol(d, scramble=True, seed=self.config.seed).random(_POOL_SIZE)
         return self._pool_unit
 
     def _first_feasible(self, thetas: np.ndarray, skip_measured: bool = True) -> int | None:
-        """Index of the first feasible, not yet measured row of ``thetas`` (certified in growing
-        chunks, in order, so only what is needed is checked and logged)."""
+        """Index of the first feasible, not yet measured row of ``thetas`` (screened in growing
+        chunks, in order, and the rows the screen leaves certified one by one in order, so only
+        what is needed is checked and logged; the same row whatever is checked on the way)."""
         s, size = 0, _CERTIFY_FIRST
         while s < thetas.shape[0]:
             chunk = thetas[s : s + size]
-            feas = self.feasible(chunk)
-            for i in np.flatnonzero(feas):
-                if not skip_measured or self.key(chunk[i]) not in self.measured:
+            for i in self._undecided(chunk):
+                if skip_measured and self.key(chunk[i]) in self.measured:
+                    continue
+                if self.feasible(chunk[i : i + 1])[0]:
                     return s + int(i)
             s, size = s + size, min(2 * size, _CERTIFY_MAX)
         return None
@@ -693,7 +715,8 @@ class SettlingTuner:
             return None
         mu, sd = gp.predict(cand)
         order = np.lexsort((mu, -norm.cdf((log_eb - mu) / sd)))
-        return cand[order[0]]
+        i = self._first_feasible(self._theta(cand[order]), skip_measured=False)
+        return None if i is None else cand[order[i]]
 
     def _tell_level(self, tau: int, m: Measurement) -> None:
         self.callbacks.on_iteration(
