@@ -254,12 +254,13 @@ class TunerResult:
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
 _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 
-# the model-based level search (search_model): global candidates and the candidates certified
+# the model-based level search (search_model): global candidates and the candidates screened
 # per call, points the hyperparameters are fitted to (the lowest J: the fit costs O(n^3 d)) and
-# how often they are refitted. A certificate call costs ~5 ms plus ~0.35 ms per candidate up to
-# ~128 of them (more per candidate beyond: cache), so ordered candidates are certified in calls
-# of 8, 16, 32, ... 128: the first feasible is usually among the first 8, and a trust region
-# with none costs a few large calls instead of many small ones (the same verdicts either way)
+# how often they are refitted. Ordered candidates are screened (the checker's cheap sound
+# rejections) in calls of 8, 16, 32, ... 128, since a call has a fixed cost: the first feasible
+# is usually among the first 8, and a trust region with none costs a few large calls instead
+# of many small ones; the rows the screen leaves get the full check one by one, in order, until
+# one passes (about one per experiment; the same verdicts either way)
 _POOL_SIZE = 4096
 _CERTIFY_FIRST = 8
 _CERTIFY_MAX = 128
