@@ -29,6 +29,7 @@ sensitivity in place of the pseudo-sensitivity).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -326,17 +327,32 @@ class GfaResult:
 GLOBAL_STAGES = ("de", "direct", "dual_annealing")
 
 
+#: searched parameters of a GFBI (``kp, fi, fd, ft, gamma``): the population of every family
+#: is sized for it, so the linear twin (4 parameters) gets the same budget
+GFBI_DIM = 5
+
+
+def population(popsize: int, dim: int) -> tuple[int, int]:
+    """``(members, scipy_popsize)`` of a DE generation for ``popsize`` per GFBI parameter:
+    ``popsize * GFBI_DIM`` members whatever ``dim``, rounded up to a power of two as scipy's
+    Sobol init does. Sized per family (scipy's ``popsize * dim``) the linear family had half
+    the GFBI's population at the jobs' former popsize 8 (32 vs 64 members)."""
+    per_dim = math.ceil(popsize * GFBI_DIM / dim)
+    return 1 << math.ceil(math.log2(per_dim * dim)), per_dim
+
+
 def _global_stage(
     problem: GfaProblem, stage: str, maxiter: int, popsize: int, seed: int
 ) -> tuple[np.ndarray, float]:
     """Best unit-cube point and cost of one global stage with the budget of ``maxiter + 1``
-    DE generations of ``popsize * dim`` candidates (DIRECT and dual annealing get as many
-    evaluations)."""
-    budget = (maxiter + 1) * popsize * problem.dim
+    DE generations of :func:`population` candidates (DIRECT and dual annealing get as many
+    evaluations), the same for every family."""
+    members, per_dim = population(popsize, problem.dim)
+    budget = (maxiter + 1) * members
     if stage == "de":
         de = differential_evolution(
             lambda x: problem.unit_cost(x.T), [(0.0, 1.0)] * problem.dim, maxiter=maxiter,
-            popsize=popsize, seed=seed, vectorized=True, updating="deferred", polish=False,
+            popsize=per_dim, seed=seed, vectorized=True, updating="deferred", polish=False,
             tol=1e-4, init="sobol",
         )  # fmt: skip
         return de.x, float(de.fun)
@@ -365,7 +381,7 @@ def run_gfa(
     seed: int = 0,
     global_stage: str = "de",
 ) -> GfaResult:
-    """A global stage (default differential evolution: population ``popsize * dim``,
+    """A global stage (default differential evolution: population :func:`population`,
     ``maxiter`` generations, whole generations per cost call; or ``"direct"`` / ``"dual_annealing"``
     with as many evaluations) then Nelder–Mead (``local_evals`` evaluations) from its best."""
     t0 = time.perf_counter()

@@ -44,3 +44,21 @@ def test_short_gfa_finds_a_certified_gfbi_meeting_every_constraint(plant: Frd) -
     assert res.cost <= res.global_cost + 1e-12  # the local step never loses
     assert certify_gfbi(fam, res.theta[None, :], plant).certified[0]
     assert res.evaluations >= 2 * 4 * prob.dim
+
+
+def test_the_linear_twin_gets_the_gfbi_population(plant: Frd) -> None:
+    """The same budget for both families (issue 11's "equally well tuned"): one DE generation
+    has ``popsize * 5`` members rounded to a power of two whatever the family's dimension;
+    sized per family, the linear one (4 parameters) had 32 members against the GFBI's 64 at
+    popsize 8."""
+    from optimizer.gfa import _global_stage, population
+
+    ref = reference_linear(1.5, 150.0, 0.1)
+    gfbi = GfaProblem(GfbiFamily(10_000.0, "parallel"), plant, ref)
+    _global_stage(gfbi, "de", 0, 8, 0)  # maxiter 0: the initial generation only
+    assert gfbi.evaluations == 64 == population(8, gfbi.dim)[0]
+    for popsize, members in ((8, 64), (12, 64), (20, 128)):
+        lin = GfaProblem(IndustrialFamily(10_000.0, 2), plant, ref)
+        assert lin.dim == 4
+        _global_stage(lin, "de", 0, popsize, 0)
+        assert lin.evaluations == members == population(popsize, gfbi.dim)[0]

@@ -279,8 +279,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--machines", nargs="+", default=list(MACHINES))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--gfa-maxiter", type=int, default=10)
-    ap.add_argument("--gfa-popsize", type=int, default=8)
+    # the job's GFA budget (GfbiSpec's defaults) unless given
+    budget = GfbiSpec.model_fields
+    ap.add_argument("--gfa-maxiter", type=int, default=budget["gfa_maxiter"].default)
+    ap.add_argument("--gfa-popsize", type=int, default=budget["gfa_popsize"].default)
+    ap.add_argument("--gfa-local-evals", type=int, default=budget["gfa_local_evals"].default)
     ap.add_argument("--out", default="runs/gfbi_population")
     ap.add_argument("--rescore", action="store_true",
                     help="validate the designs of <out>/rows.jsonl again, adding seed 002's "
@@ -299,7 +302,11 @@ def main(argv: list[str] | None = None) -> None:
                 print(json.dumps({"use_case": use_case, "sequence": seq, "metric": "rmse_settled",
                                   "reductions": v, "median": float(np.median(v))}))  # fmt: skip
         return
-    spec = {"gfa_maxiter": args.gfa_maxiter, "gfa_popsize": args.gfa_popsize}
+    spec = {
+        "gfa_maxiter": args.gfa_maxiter,
+        "gfa_popsize": args.gfa_popsize,
+        "gfa_local_evals": args.gfa_local_evals,
+    }
     rows = []
     t0 = time.perf_counter()
     with (out / "rows.jsonl").open("w") as fh:

@@ -85,8 +85,12 @@ class GfbiSpec(ControllerSpecBase):
     s_skip_db: float = -26.0
     tracking_band_hz: BandHz = (2.0, 10.0)
     reference_bandwidth_hz: float = Field(default=150.0, gt=0.0)
-    gfa_maxiter: int = Field(default=10, ge=1, le=200)
-    gfa_popsize: int = Field(default=8, ge=4, le=50)
+    # 20 x 12 (was 10 x 8, where the DE had not converged: the job's seed, which seeds it,
+    # picked the design); the use-case-1 target is nearly flat along the integrator/reset
+    # trade, so near-equal designs are still picked by the seed at this budget (README,
+    # issue 11). Every family's generation has popsize * 5 members (optimizer.gfa.population)
+    gfa_maxiter: int = Field(default=20, ge=1, le=200)
+    gfa_popsize: int = Field(default=12, ge=4, le=50)
     gfa_local_evals: int = Field(default=60, ge=0, le=2000)
     esc_box_factor: float = Field(default=1.5, gt=1.0, le=10.0)
 
