@@ -337,7 +337,12 @@ def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Pat
         ax.set_xlabel("experiments")
         ax.grid(True, alpha=0.3)
     axes[0][0].set_ylabel("validated worst settling time (ms)")
-    axes[0][-1].legend(fontsize=8)
+    # one legend for every method drawn on any machine (a capped peer may miss the last one)
+    labels: dict[str, Any] = {}
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            labels.setdefault(lab, h)
+    axes[0][-1].legend(list(labels.values()), list(labels), fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
