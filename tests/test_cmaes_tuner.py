@@ -18,11 +18,8 @@ from optimizer.tuning.cmaes import CmaesMethod
 from optimizer.tuning.esc import EscMethod
 from optimizer.tuning.method import Lab, TuningContext
 from optimizer.tuning.pid import PidSpec, PidTuning
-from services.embedded import EmbeddedAxis
-from services.jobs.connectors import HalConnector
-from services.jobs.manager import JobManager
 from services.jobs.spec import SpecError, parse_spec
-from services.mcap_log import read_log
+from tests.embedded_job import run_job
 from tests.job_specs import fast_job
 from tests.recording_client import Recorder
 from tests.test_settling_tuner import _fresh_client, _theta_key, _tuner, setup  # noqa: F401
@@ -97,17 +94,9 @@ def test_spec_selects_the_tuner_and_names_a_bad_value():
 
 def test_a_job_tunes_with_cmaes_and_logs_every_experiment(tmp_path):
     n = 12
-    with EmbeddedAxis("wb-003") as node:
-        mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
-        try:
-            spec = fast_job("wb-003", n)
-            spec["controller"] = {**spec["controller"], "tuner": "cmaes"}
-            job_id = mgr.create(spec)
-            assert mgr.wait(job_id, 120) == "done", mgr.get(job_id)["error"]
-            result = mgr.get(job_id)["result"]
-            log = read_log(mgr.log_path(job_id))
-        finally:
-            mgr.close()
+    spec = fast_job("wb-003", n)
+    spec["controller"] = {**spec["controller"], "tuner": "cmaes"}
+    job_id, result, log = run_job(tmp_path, "wb-003", spec)
     tuning = [x for x in log.experiments if x.request.experiment_id.startswith(f"{job_id}-esc-")]
     assert len(tuning) == n == result["tuner"]["experiments"]
     assert result["tuner"]["method"] == "cmaes" and "CMA-ES" in result["controllers"]

@@ -249,6 +249,22 @@ def test_bias_hull_bound_evaluated_near_the_peak_only_equals_the_dense_bound() -
     assert kinds == {True, False}  # finite peaks and sets that reach -1 both occurred
 
 
+def _two_frfs_and_candidates(seed: int, n: int):
+    """A measured FRF of PLANT, a second one 6 % off in phase-random directions, their plant
+    set, and ``n`` PID candidates scattered around textbook designs (both sides of the
+    margin)."""
+    from optimizer.feasibility.uncertainty import plant_set
+
+    rng = np.random.default_rng(seed)
+    f = np.geomspace(10.0, 4000.0, 300)
+    first = Frd(f, PLANT.frf(f))
+    second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
+    pset = plant_set(first, second)
+    base = np.array([textbook_theta(MASS, fc) for fc in rng.uniform(40.0, 400.0, n)])
+    theta = np.clip(base * np.exp(rng.uniform(-1.0, 1.0, base.shape)), FAM.lower, FAM.upper)
+    return f, first, second, pset, theta
+
+
 def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None:
     """The checker rejects candidates whose |S| floor at the lines breaks the modulus margin
     without the full check (``sensitivity_floor``): on a plant set with bias segments (a second
@@ -256,15 +272,8 @@ def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None
     sides of the margin, and the floor never exceeds the full check's |S| peak."""
     from optimizer.feasibility.checkers import FLOOR_MARK, check_family, lti_checker
     from optimizer.feasibility.robustness import sensitivity_floor
-    from optimizer.feasibility.uncertainty import plant_set
 
-    rng = np.random.default_rng(5)
-    f = np.geomspace(10.0, 4000.0, 300)
-    first = Frd(f, PLANT.frf(f))
-    second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
-    pset = plant_set(first, second)
-    base = np.array([textbook_theta(MASS, fc) for fc in rng.uniform(40.0, 400.0, 600)])
-    theta = np.clip(base * np.exp(rng.uniform(-1.0, 1.0, base.shape)), FAM.lower, FAM.upper)
+    f, first, second, pset, theta = _two_frfs_and_candidates(5, 600)
     spec = FeasibilitySpec()
     screened = lti_checker(spec, second)(first, FAM, theta)
     full = check_family(first, FAM, theta, spec, pset)
@@ -298,15 +307,8 @@ def test_the_lti_checkers_segment_screen_keeps_every_verdict(unc: float) -> None
     it evaluates (all of them: the full check's own peak)."""
     from optimizer.feasibility.checkers import SEGMENT_MARK, check_family, lti_checker
     from optimizer.feasibility.robustness import sensitivity_floor, sensitivity_screen
-    from optimizer.feasibility.uncertainty import plant_set
 
-    rng = np.random.default_rng(7)
-    f = np.geomspace(10.0, 4000.0, 300)
-    first = Frd(f, PLANT.frf(f))
-    second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
-    pset = plant_set(first, second)
-    base = np.array([textbook_theta(MASS, fc) for fc in rng.uniform(40.0, 400.0, 800)])
-    theta = np.clip(base * np.exp(rng.uniform(-1.0, 1.0, base.shape)), FAM.lower, FAM.upper)
+    f, first, second, pset, theta = _two_frfs_and_candidates(7, 800)
     spec = FeasibilitySpec(s_uncertainty_factor=unc)
     checker = lti_checker(spec, second)
     screened = checker(first, FAM, theta)

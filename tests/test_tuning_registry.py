@@ -21,6 +21,7 @@ from services.jobs.manager import JobManager
 from services.jobs.spec import JobSpec, SpecError, parse_logged_spec, parse_spec
 from services.mcap_log import read_log
 from tests.discrete_pid_family import DiscretePidFamily, DiscretePidTuning
+from tests.embedded_job import run_job
 from tests.process_helpers import executions
 
 REPO = Path(__file__).resolve().parents[1]
@@ -66,15 +67,7 @@ def test_a_new_family_runs_a_real_job_over_the_hal(tmp_path) -> None:
         "task": {"dwell_s": 0.03, "validation_dwell_s": 0.06},
         "budget": {"max_experiments": n, "max_experiments_per_tau": n},
     }
-    with EmbeddedAxis("wb-002") as node:
-        mgr = JobManager(tmp_path, HalConnector(endpoint=node.endpoint))
-        try:
-            job_id = mgr.create(spec)
-            assert mgr.wait(job_id, 180) == "done", mgr.get(job_id)["error"]
-            result = mgr.get(job_id)["result"]
-            log = read_log(mgr.log_path(job_id))
-        finally:
-            mgr.close()
+    job_id, result, log = run_job(tmp_path, "wb-002", spec)
     assert list(result["controllers"]) == ["ESC", "FBA"]
     assert result["theta_names"] == ["kp", "ki", "kd"]
     esc = result["controllers"]["ESC"]

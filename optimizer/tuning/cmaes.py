@@ -11,7 +11,6 @@ returns the experiment that settled soonest; the job then validates it like any 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 
@@ -21,17 +20,15 @@ from optimizer.cmaes_search import run_cmaes
 from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker
 from optimizer.settling_objective import SettlingObjective
-from optimizer.settling_tuner import SettlingTuner, TunerResult
-from optimizer.tuning.esc import tuner_summary
-from optimizer.tuning.method import Design, Lab, TuningContext, TuningMethod
+from optimizer.settling_tuner import TunerResult
+from optimizer.tuning.esc import AxisSearch, tuner_summary
+from optimizer.tuning.method import Design, Lab, TuningContext
 
 __all__ = ["CmaesMethod"]
 
 
-class CmaesMethod(TuningMethod):
+class CmaesMethod(AxisSearch):
     """CMA-ES on ``family`` with ``certificate``; result ``name`` (the job's tuned controller)."""
-
-    asks_experiments = True
 
     def __init__(
         self,
@@ -42,22 +39,13 @@ class CmaesMethod(TuningMethod):
         key: str = "cmaes",
         free_per_experiment: int = 50,
     ) -> None:
-        self.family = family
-        self.certificate = certificate
-        self.bound_ratio = float(bound_ratio)
-        self.name = name
-        self.key = key
+        super().__init__(family, certificate, bound_ratio, name, key)
         self.free_per_experiment = int(free_per_experiment)
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
-        if lab is None:
-            raise ValueError(f"lab: {self.name} tunes on the axis and needs experiments")
-        cfg = dataclasses.replace(lab.config, e_b_m=lab.config.e_b_m * self.bound_ratio)
-        family = lab.observe(self.family)
-        tuner = SettlingTuner(
-            lab.client, family, ctx.plant, lab.trajectory, ctx.spec, cfg, lab.callbacks,
-            self.certificate,
-        )  # fmt: skip
+        tuner = self.tuner(ctx, lab)
+        assert lab is not None  # self.tuner raised otherwise
+        cfg = tuner.config
         obj = SettlingObjective(tuner, self.free_per_experiment)
         t0 = time.perf_counter()
 

@@ -20,7 +20,7 @@ from optimizer.feasibility.checkers import Checker
 from optimizer.settling_tuner import SettlingTuner, TunerResult
 from optimizer.tuning.method import Design, Lab, TuningContext, TuningMethod
 
-__all__ = ["EscMethod", "tuner_summary", "MODEL_SEARCH", "experiments_to_within"]
+__all__ = ["AxisSearch", "EscMethod", "tuner_summary", "MODEL_SEARCH", "experiments_to_within"]
 
 #: the cascade of issue 18: model-based tau levels (a Gaussian process of ``log J`` fitted to
 #: every trace, in a trust region) whose collapsed regions restart elsewhere up to 3 times a
@@ -33,10 +33,42 @@ MODEL_SEARCH: dict[str, Any] = {
 }  # fmt: skip
 
 
-class EscMethod(TuningMethod):
-    """The cascaded settling-time tuner on ``family`` with ``certificate``, result ``name``."""
+class AxisSearch(TuningMethod):
+    """A method that searches ``family``'s box on the axis, every candidate through
+    ``certificate`` and every experiment a :class:`SettlingTuner` request (logged before it is
+    counted, replayed on resume), aiming for ``bound_ratio x e_b``; result ``name``."""
 
     asks_experiments = True
+
+    def __init__(
+        self, family: ControllerFamily, certificate: Checker, bound_ratio: float, name: str,
+        key: str,
+    ) -> None:  # fmt: skip
+        self.family = family
+        self.certificate = certificate
+        self.bound_ratio = float(bound_ratio)
+        self.name = name
+        self.key = key
+
+    def tuner(
+        self, ctx: TuningContext, lab: Lab | None, priors: np.ndarray | None = None,
+        **overrides: Any,
+    ) -> SettlingTuner:  # fmt: skip
+        """The tuner on ``lab``'s axis with the lab's config, the bound scaled and
+        ``overrides`` applied; ``ValueError`` without a lab."""
+        if lab is None:
+            raise ValueError(f"lab: {self.name} tunes on the axis and needs experiments")
+        cfg = dataclasses.replace(
+            lab.config, e_b_m=lab.config.e_b_m * self.bound_ratio, **overrides
+        )
+        return SettlingTuner(
+            lab.client, lab.observe(self.family), ctx.plant, lab.trajectory, ctx.spec, cfg,
+            lab.callbacks, self.certificate, priors,
+        )  # fmt: skip
+
+
+class EscMethod(AxisSearch):
+    """The cascaded settling-time tuner on ``family`` with ``certificate``, result ``name``."""
 
     def __init__(
         self,
@@ -47,28 +79,16 @@ class EscMethod(TuningMethod):
         key: str = "esc",
         search: dict[str, Any] | None = None,
     ) -> None:
-        self.family = family
-        self.certificate = certificate
-        self.bound_ratio = float(bound_ratio)
-        self.name = name
-        self.key = key
+        super().__init__(family, certificate, bound_ratio, name, key)
         self.search = dict(search or {})
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
-        if lab is None:
-            raise ValueError(f"lab: {self.name} tunes on the axis and needs experiments")
-        cfg = dataclasses.replace(
-            lab.config, e_b_m=lab.config.e_b_m * self.bound_ratio, **self.search
-        )
-        family = lab.observe(self.family)
-        tuner = SettlingTuner(
-            lab.client, family, ctx.plant, lab.trajectory, ctx.spec, cfg, lab.callbacks,
-            self.certificate, self.prior_thetas(lab.priors),
-        )  # fmt: skip
+        priors = None if lab is None else self.prior_thetas(lab.priors)
+        tuner = self.tuner(ctx, lab, priors, **self.search)
         res = tuner.run()
         return Design(
             self.name, self.family, res.theta, experiments=res.experiments,
-            summary=tuner_summary(res, cfg.e_b_m),
+            summary=tuner_summary(res, tuner.config.e_b_m),
         )  # fmt: skip
 
     def prior_thetas(self, designs: tuple[Design, ...]) -> np.ndarray:
