@@ -4,10 +4,12 @@ What a general-purpose optimiser sees of an axis (CMA-ES as a job's tuner, and t
 tuner comparison study): ``value(u)`` for a point ``u`` of ``[0, 1]^d`` (the family's box,
 log10-scaled where the family is) is the tuning-window worst-case settling time (s) after one
 experiment through :meth:`SettlingTuner.measure`, the request the job's cascade sends (so the
-experiment is logged, cached and replayed on resume exactly as the cascade's are). A move that
-does not settle in the window counts as twice the window. A point the certificate rejects gets
-no experiment: ``value`` returns None and counts it as free, at most ``free_per_experiment``
-free points per experiment of the budget, so no optimiser loops for ever on rejected points.
+experiment is logged, cached and replayed on resume exactly as the cascade's are). A move still
+outside the bound at the end of the window counts as the window (as the metrics give it), an
+experiment that tripped or that the axis refused as twice the window. A point the certificate
+rejects gets no experiment: ``value`` returns None and counts it as free, at most
+``free_per_experiment`` free points per experiment of the budget, so no optimiser loops for ever
+on rejected points.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ class SettlingObjective:
         if self.tuner.experiments >= self.budget:
             raise ObjectiveSpent("max_experiments")
         theta = self.theta(u)
-        if not self.feasible(np.asarray(u, float)[None, :])[0]:
+        if not self.tuner.feasible(theta[None, :])[0]:
             self.free += 1
             if self.free > self.free_cap:
                 raise ObjectiveSpent("free_candidates")

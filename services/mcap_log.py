@@ -605,12 +605,7 @@ class JobLog:
         details: Mapping[str, Any] | None = None,
     ) -> None:
         """The feasibility verdict on a candidate; buffered until the next flush."""
-        body = {
-            "theta": _theta_json(theta, theta_names, "theta"),
-            "accepted": bool(accepted),
-            "reasons": [str(r) for r in reasons],
-            "details": _jsonable(dict(details or {}), "details"),
-        }
+        body = _feasibility_body(theta, accepted, reasons, theta_names, details)
         self._write({ls.TOPIC_FEASIBILITY: body}, flush=False)
 
     @_timed
@@ -630,12 +625,8 @@ class JobLog:
         if len(thetas) != n or len(reasons) != n or (details is not None and len(details) != n):
             raise ValueError(f"thetas, accepted, reasons, details: expected {n} of each")
         payloads = [
-            _dumps({
-                "theta": _theta_json(thetas[i], theta_names, "theta"),
-                "accepted": bool(accepted[i]),
-                "reasons": [str(r) for r in reasons[i]],
-                "details": _jsonable(dict((details and details[i]) or {}), "details"),
-            })
+            _dumps(_feasibility_body(thetas[i], accepted[i], reasons[i], theta_names,
+                                     None if details is None else details[i]))
             for i in range(n)
         ]  # fmt: skip
         with self._lock:
@@ -710,6 +701,22 @@ class JobLog:
             self._sink.add(topic, payload, now)
         if flush:
             self._flush_locked()
+
+
+def _feasibility_body(
+    theta: Sequence[float] | np.ndarray,
+    accepted: bool,
+    reasons: Sequence[str],
+    theta_names: Sequence[str] | None,
+    details: Mapping[str, Any] | None,
+) -> dict[str, Any]:
+    """One ``/feasibility`` record: a candidate's verdict and why."""
+    return {
+        "theta": _theta_json(theta, theta_names, "theta"),
+        "accepted": bool(accepted),
+        "reasons": [str(r) for r in reasons],
+        "details": _jsonable(dict(details or {}), "details"),
+    }
 
 
 def _result_body(

@@ -5,8 +5,6 @@ resumed run (its log replayed) asks the same experiments, and a bad value names 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -81,9 +79,11 @@ def test_the_method_reports_its_best_experiment(setup):  # noqa: F811
     # progress after every generation; its J is the best experiment's at the tau it settled
     assert iterations and iterations[-1]["experiments"] == 16
     last = iterations[-1]
-    if last["j_best"] is not None:
+    if s["tau_samples"] is None:  # nothing settled in the window: no J to report
+        assert last["j_best"] is None
+    else:
         assert last["j_best"] <= cfg.e_b_m and last["tau"] == s["tau_samples"]
-    assert math.isfinite(s["feasibility_checks"])
+    assert s["feasibility_checks"] >= 16  # every experiment's controller was checked first
 
 
 def test_spec_selects_the_tuner_and_names_a_bad_value():

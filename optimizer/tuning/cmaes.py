@@ -1,5 +1,6 @@
 """CMA-ES as a job's tuner (``[controller] tuner = "cmaes"``; issue 18): the general-purpose
-tuner that beat the cascade at some budgets of the tuner comparison study (README).
+tuner whose validated figures led the cascade's at 400–800 experiments on two machines of the
+tuner comparison study (README; in the tuning window it did not).
 
 It minimises the tuning-window worst-case settling time of one experiment over the family's
 box (:class:`~optimizer.settling_objective.SettlingObjective`), every candidate through the
