@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg import cho_solve, lapack, solve_triangular
 from scipy.optimize import minimize
 
 __all__ = ["GaussianProcess", "fit_gp"]
@@ -63,25 +63,33 @@ class GaussianProcess:
 
 
 def _nll(p: np.ndarray, x: np.ndarray, y: np.ndarray, sq: np.ndarray) -> tuple[float, np.ndarray]:
-    """Negative log marginal likelihood and its gradient in the log hyperparameters ``p``."""
-    d = x.shape[1]
+    """Negative log marginal likelihood and its gradient in the log hyperparameters ``p``.
+
+    sq: ``(n*n, d)`` squared coordinate differences of ``x`` (rows ``i*n + j``)."""
+    n, d = x.shape
     ell, s2, noise = np.exp(p[:d]), np.exp(p[d]), np.exp(p[d + 1])
-    scaled = sq / (ell * ell)  # (n, n, d): (x_d - x'_d)^2 / l_d^2
-    r = np.sqrt(np.maximum(np.sum(scaled, axis=2), 0.0))
+    inv_l2 = 1.0 / (ell * ell)
+    # r^2 and the lengthscale gradient as products with sq: no (n, n, d) temporaries (a fit
+    # evaluates this ~40 times, once per refit of the tuner's model)
+    r = np.sqrt(np.maximum(sq @ inv_l2, 0.0)).reshape(n, n)
     ex = np.exp(-_SQRT5 * r)
     kf = s2 * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r * r) * ex
-    k = kf + noise * np.eye(x.shape[0])
-    try:
-        c, low = cho_factor(k, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    k = kf + noise * np.eye(n)
+    c, info = lapack.dpotrf(k, lower=1, clean=0)
+    if info != 0:
         return 1e10, np.zeros_like(p)
-    alpha = cho_solve((c, low), y, check_finite=False)
-    nll = 0.5 * y @ alpha + np.sum(np.log(np.diag(c))) + 0.5 * y.size * np.log(2 * np.pi)
-    w = np.outer(alpha, alpha) - cho_solve((c, low), np.eye(y.size), check_finite=False)
+    alpha = cho_solve((c, True), y, check_finite=False)
+    nll = 0.5 * y @ alpha + np.sum(np.log(np.diag(c))) + 0.5 * n * np.log(2 * np.pi)
+    kinv, info = lapack.dpotri(c, lower=1)
+    if info != 0:
+        return 1e10, np.zeros_like(p)
+    kinv = np.tril(kinv)
+    kinv += np.tril(kinv, -1).T
+    w = np.outer(alpha, alpha) - kinv
     # dK/dlog l_d = s2 5/3 (1 + sqrt5 r) exp(-sqrt5 r) (x_d - x'_d)^2 / l_d^2
     base = s2 * (5.0 / 3.0) * (1.0 + _SQRT5 * r) * ex
     g = np.empty_like(p)
-    g[:d] = -0.5 * np.einsum("ij,ij,ijd->d", w, base, scaled)
+    g[:d] = -0.5 * ((w * base).reshape(-1) @ sq) * inv_l2
     g[d] = -0.5 * np.sum(w * kf)
     g[d + 1] = -0.5 * noise * np.trace(w)
     return float(nll), g
@@ -101,7 +109,7 @@ def fit_gp(x: np.ndarray, y: np.ndarray, start: np.ndarray | None = None) -> Gau
     mean, std = float(np.mean(y)), float(np.std(y))
     std = std if std > 0 else 1.0
     yn = (y - mean) / std
-    sq = (x[:, None, :] - x[None, :, :]) ** 2
+    sq = ((x[:, None, :] - x[None, :, :]) ** 2).reshape(-1, d)
     bounds = [_LOG_L] * d + [_LOG_S2, _LOG_NOISE]
     starts = [np.r_[np.full(d, np.log(0.3)), 0.0, np.log(1e-2)]]
     if start is not None and np.asarray(start).shape == (d + 2,):

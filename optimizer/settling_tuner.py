@@ -74,6 +74,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.special import ndtr
 
 from hal.messages import ExperimentRequest, ExperimentResult, SafetyLimits, TrajectoryMsg
 from optimizer import metrics, unit_box
@@ -258,9 +259,10 @@ _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 # per call, points the hyperparameters are fitted to (the lowest J: the fit costs O(n^3 d)) and
 # how often they are refitted. Ordered candidates are screened (the checker's cheap sound
 # rejections) in calls of 8, 16, 32, ... 128, since a call has a fixed cost: the first feasible
-# is usually among the first 8, and a trust region with none costs a few large calls instead
-# of many small ones; the rows the screen leaves get the full check one by one, in order, until
-# one passes (about one per experiment; the same verdicts either way)
+# is often among the first 8 (it lay anywhere from 0 to ~250, median 40-130, on the fleet
+# bench's box), and a trust region with none costs a few large calls instead of many small
+# ones; the rows the screen leaves get the full check one by one, in order, until one passes
+# (about one per experiment; the same verdicts either way)
 _POOL_SIZE = 4096
 _CERTIFY_FIRST = 8
 _CERTIFY_MAX = 128
@@ -376,12 +378,15 @@ class SettlingTuner:
         """Cache key: the exact bytes of the float64 parameter vector."""
         return np.ascontiguousarray(theta, dtype=np.float64).tobytes()
 
-    def feasible(self, thetas: np.ndarray) -> np.ndarray:
-        """FRF feasibility of a batch ``(n, d)``; verdicts cached by :meth:`key`."""
+    def feasible(self, thetas: np.ndarray, screened: bool = False) -> np.ndarray:
+        """FRF feasibility of a batch ``(n, d)``; verdicts cached by :meth:`key`. screened: the
+        rows passed the checker's screen already (:meth:`_undecided`), so only its full check
+        runs on them."""
         keys = [self.key(t) for t in thetas]
         todo = [i for i, k in enumerate(keys) if k not in self._feasible_cache]
         if todo:
-            v = self.checker(self.plant, self.family, thetas[todo])
+            check = getattr(self.checker, "screened", self.checker) if screened else self.checker
+            v = check(self.plant, self.family, thetas[todo])
             self._record(thetas[todo], [keys[i] for i in todo], v)
         return np.array([self._feasible_cache[k] for k in keys], dtype=bool)
 
@@ -556,7 +561,7 @@ class SettlingTuner:
             for i in self._undecided(chunk):
                 if skip_measured and self.key(chunk[i]) in self.measured:
                     continue
-                if self.feasible(chunk[i : i + 1])[0]:
+                if self.feasible(chunk[i : i + 1], screened=True)[0]:
                     return s + int(i)
             s, size = s + size, min(2 * size, _CERTIFY_MAX)
         return None
@@ -614,8 +619,6 @@ class SettlingTuner:
         failed: it starts with a restart);
         ``max_experiments_per_tau`` when its budget is spent. Before the first fit,
         ``model_initial`` space-filling experiments (the certified Sobol pool in order)."""
-        from scipy.stats import norm
-
         from optimizer.gaussian_process import fit_gp, log_hyperparameters
 
         cfg = self.config
@@ -675,7 +678,7 @@ class SettlingTuner:
                 continue
             cand_u = self._trust_candidates(centre, side)
             mu, sd = gp.predict(cand_u)
-            prob = norm.cdf((log_eb - mu) / sd)
+            prob = ndtr((log_eb - mu) / sd)
             # ties (all far from the bound): the lower predicted J first
             order = np.lexsort((mu, -prob))
             cand = self._theta(cand_u[order])
@@ -705,8 +708,6 @@ class SettlingTuner:
         at a tau cannot at a smaller one: ``J`` is non-increasing in tau), the one the model
         gives the highest probability of ``J(tau) <= e_b`` (ties: the lower predicted
         ``J``). None when every candidate is that close to one."""
-        from scipy.stats import norm
-
         centres = [c for c, t in self.converged_regions if t >= tau]
         cand = np.concatenate([self._pool(), measured_u])
         if centres:
@@ -715,7 +716,7 @@ class SettlingTuner:
         if cand.shape[0] == 0:
             return None
         mu, sd = gp.predict(cand)
-        order = np.lexsort((mu, -norm.cdf((log_eb - mu) / sd)))
+        order = np.lexsort((mu, -ndtr((log_eb - mu) / sd)))
         i = self._first_feasible(self._theta(cand[order]), skip_measured=False)
         return None if i is None else cand[order[i]]
 

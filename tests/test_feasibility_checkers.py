@@ -170,11 +170,18 @@ def test_the_tuner_finds_the_same_first_feasible_through_the_screen(axis_plant) 
     fully: list[int] = []
     full = checker._full
     checker._full = lambda *a: (fully.append(len(a[2])), full(*a))[1]
+    seen: list[int] = []
+    scr = checker._screen
+    checker._screen = lambda *a: (seen.append(len(a[2])), scr(*a))[1]
     traj = forward_back(HeadlineConfig(dwell_s=0.03))
     cfg = TunerConfig(max_experiments=5, job_id="first")
     screened = SettlingTuner(AxisClient(axis), fam, plant, traj, config=cfg, checker=checker)
     assert screened._first_feasible(cand, skip_measured=False) == expected
     assert 0 < sum(fully) < expected / 3  # the rows the screen cannot decide (unstable ones)
+    # each row screened once, in the growing chunks up to the one holding the answer (the full
+    # check of an undecided row does not screen it again)
+    ends = np.cumsum([min(8 * 2**i, 128) for i in range(20)])
+    assert sum(seen) == int(ends[np.searchsorted(ends, expected + 1)])
     # a checker without a screen: every chunk checked in full, the same row
     plain = SettlingTuner(AxisClient(axis), fam, plant, traj, config=cfg,
                           checker=lambda p, f, t: lti_checker()(p, f, t))  # fmt: skip

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.optimize import approx_fprime
 from scipy.spatial.distance import cdist
+from scipy.stats import multivariate_normal
 
 from optimizer.gaussian_process import _nll, condition, fit_gp
 
@@ -19,9 +21,12 @@ def test_marginal_likelihood_gradient_matches_finite_differences():
     x = rng.random((40, 3))
     y = np.sin(5 * x[:, 0]) + x[:, 1] ** 2
     y = (y - y.mean()) / y.std()
-    sq = (x[:, None, :] - x[None, :, :]) ** 2
+    sq = ((x[:, None, :] - x[None, :, :]) ** 2).reshape(-1, 3)
     p = np.log([0.3, 0.5, 0.8, 1.2, 1e-2])
-    _, g = _nll(p, x, y, sq)
+    nll, g = _nll(p, x, y, sq)
+    # the value: scipy's Gaussian log density of y under the kernel's covariance
+    k = _matern52(x, x, np.exp(p[:3]), np.exp(p[3])) + np.exp(p[4]) * np.eye(40)
+    assert nll == pytest.approx(-multivariate_normal(np.zeros(40), k).logpdf(y), rel=1e-9)
     fd = approx_fprime(p, lambda q: _nll(q, x, y, sq)[0], 1e-6)
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-4)
 

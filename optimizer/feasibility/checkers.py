@@ -113,6 +113,12 @@ class ScreenedChecker:
         """Per candidate: ``feasible`` False = rejected (with its reasons), True = undecided."""
         return self._screen(plant, family, np.asarray(thetas, float))[0]
 
+    def screened(self, plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
+        """The verdicts of candidates :meth:`screen` left undecided: the full check alone (the
+        screen is not run again; on such candidates its verdict is the checker's)."""
+        v = self._full(plant, family, np.asarray(thetas, float), None)
+        return Verdicts(np.asarray(v.feasible, dtype=bool), [list(r) for r in v.reasons])
+
     def __call__(self, plant: Frd, family: Any, thetas: np.ndarray) -> Verdicts:
         thetas = np.asarray(thetas, float)
         seen, response = self._screen(plant, family, thetas)

@@ -224,6 +224,14 @@ def nominal_response(model: LowFrequencyModel, f_hz: np.ndarray) -> np.ndarray:
     return 1.0 / (k + 1j * c * w - m * w**2)
 
 
+def _edges(re_lo: np.ndarray, re_hi: np.ndarray, im_lo: np.ndarray, im_hi: np.ndarray):
+    """The rectangle's four edges at each frequency as ``start + t * direction``, ``t in [0,
+    1]``: ``(start, direction)``, each ``(4, 1, n_f)`` (to broadcast over candidates)."""
+    corners = np.stack([re_lo + 1j * im_lo, re_hi + 1j * im_lo, re_hi + 1j * im_hi,
+                        re_lo + 1j * im_hi])  # fmt: skip
+    return corners[:, None, :], (np.roll(corners, -1, axis=0) - corners)[:, None, :]
+
+
 def _edge_max_ratio(a: np.ndarray, d: np.ndarray, cc: np.ndarray) -> np.ndarray:
     """``max_{t in [0, 1]} |a + t d| / |a + t d + cc|`` elementwise (``inf`` on a zero of the
     denominator)."""
@@ -259,11 +267,10 @@ def low_end_sensitivity(model: LowFrequencyModel, f_hz: np.ndarray, controller: 
     if not model.consistent:
         return np.full(cc.shape, np.inf)
     re_lo, re_hi, im_lo, im_hi = _box(model, 2 * np.pi * np.asarray(f_hz, float))
-    corners = [re_lo + 1j * im_lo, re_hi + 1j * im_lo, re_hi + 1j * im_hi, re_lo + 1j * im_hi]
-    worst = np.zeros(cc.shape)
-    for i in range(4):
-        a, b = corners[i], corners[(i + 1) % 4]
-        worst = np.maximum(worst, _edge_max_ratio(a[None, :], (b - a)[None, :], cc))
+    a, d = _edges(re_lo, re_hi, im_lo, im_hi)
+    # the four edges at once (one set of array operations, not four: the tuner checks one
+    # candidate at a time, where numpy's per-call cost is most of the work)
+    worst = np.max(_edge_max_ratio(a, d, cc[None]), axis=0)
     inside = (-cc.real >= re_lo) & (-cc.real <= re_hi) & (-cc.imag >= im_lo) & (-cc.imag <= im_hi)
     return np.where(inside, np.inf, worst)
 
@@ -316,11 +323,8 @@ def low_end_min_real(
     lows = [np.minimum(b * scales[0], b * scales[1]) for b in bounds[::2]]
     highs = [np.maximum(b * scales[0], b * scales[1]) for b in bounds[1::2]]
     re_lo, re_hi, im_lo, im_hi = lows[0], highs[0], lows[1], highs[1]
-    corners = [re_lo + 1j * im_lo, re_hi + 1j * im_lo, re_hi + 1j * im_hi, re_lo + 1j * im_hi]
-    worst = np.full(cc.shape, np.inf)
-    for i in range(4):
-        x0, x1 = corners[i], corners[(i + 1) % 4]
-        worst = np.minimum(worst, _edge_min_real(a, x0[None, :] + cc, (x1 - x0)[None, :]))
+    x0, d = _edges(re_lo, re_hi, im_lo, im_hi)
+    worst = np.min(_edge_min_real(a[None], x0 + cc[None], d), axis=0)
     inside = (-cc.real >= re_lo) & (-cc.real <= re_hi) & (-cc.imag >= im_lo) & (-cc.imag <= im_hi)
     return np.where(inside, -np.inf, worst)
 
