@@ -15,7 +15,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
-LOG_FORMAT_VERSION = 1
+# 2: the /feasibility/batch channel (a batch of verdicts in one message)
+LOG_FORMAT_VERSION = 2
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 
@@ -162,6 +163,32 @@ FEASIBILITY = _message(
     ["theta", "accepted", "reasons"],
 )
 
+FEASIBILITY_BATCH = _message(
+    "settle.FeasibilityBatch",
+    "The feasibility verdicts on candidates checked together, as columns of one length (row i "
+    "is one candidate's /feasibility record: read back as one record each). The tuner screens "
+    "~100 candidates per experiment; a message each cost ~10 us of the MCAP writer's Python.",
+    {
+        "theta_names": {"type": "array", "items": {"type": "string"}},
+        "theta": {
+            "type": "array",
+            "items": _array("one candidate's parameter values, units as the family defines"),
+        },
+        "accepted": {"type": "array", "items": {"type": "boolean"}},
+        "reasons": {
+            "type": "array",
+            "items": {"type": "array", "items": {"type": "string"}},
+            "description": "per candidate: why it was rejected (or notes when accepted)",
+        },
+        "details": {
+            "type": ["array", "null"],
+            "items": _free_object("margins and check values, e.g. the certificate's label"),
+            "description": "per candidate; null = none for the whole batch",
+        },
+    },
+    ["theta_names", "theta", "accepted", "reasons", "details"],
+)
+
 OPTIMIZER_ITERATION = _message(
     "settle.OptimizerIteration",
     "Progress of the cascaded tuner after one iteration.",
@@ -204,6 +231,7 @@ TOPIC_FRF = "/frf"
 TOPIC_REQUEST = "/experiment/request"
 TOPIC_RESULT = "/experiment/result"
 TOPIC_FEASIBILITY = "/feasibility"
+TOPIC_FEASIBILITY_BATCH = "/feasibility/batch"
 TOPIC_ITERATION = "/optimizer/iteration"
 TOPIC_JOB_RESULT = "/result"
 TOPIC_EVENT = "/event"
@@ -214,6 +242,7 @@ CHANNEL_SCHEMAS: dict[str, dict[str, Any]] = {
     TOPIC_REQUEST: EXPERIMENT_REQUEST,
     TOPIC_RESULT: EXPERIMENT_RESULT,
     TOPIC_FEASIBILITY: FEASIBILITY,
+    TOPIC_FEASIBILITY_BATCH: FEASIBILITY_BATCH,
     TOPIC_ITERATION: OPTIMIZER_ITERATION,
     TOPIC_JOB_RESULT: JOB_RESULT,
     TOPIC_EVENT: EVENT,

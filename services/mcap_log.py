@@ -618,22 +618,28 @@ class JobLog:
         theta_names: Sequence[str] | None = None,
         details: Sequence[Mapping[str, Any] | None] | None = None,
     ) -> None:
-        """:meth:`write_feasibility` of each candidate of a batch (the same records), in one
-        call: the tuner certifies ~150 candidates per experiment, and a call each cost ~30 us
-        of Python (the job's gate and its file-size check included)."""
+        """:meth:`write_feasibility` of each candidate of a batch, as one ``/feasibility/batch``
+        message (read back as the same records, in order): the tuner screens ~100 candidates
+        per experiment, and a message each cost ~16 us of Python (the record's body and the
+        MCAP writer), ~2 ms per experiment."""
         n = len(accepted)
         if len(thetas) != n or len(reasons) != n or (details is not None and len(details) != n):
             raise ValueError(f"thetas, accepted, reasons, details: expected {n} of each")
-        payloads = [
-            _dumps(_feasibility_body(thetas[i], accepted[i], reasons[i], theta_names,
-                                     None if details is None else details[i]))
-            for i in range(n)
-        ]  # fmt: skip
-        with self._lock:
-            self._check_open()
-            now = self._clock()
-            for payload in payloads:
-                self._sink.add(ls.TOPIC_FEASIBILITY, payload, now)
+        if n == 0:
+            return
+        values = np.asarray(thetas, dtype=np.float64).reshape(n, -1)
+        names = [str(x) for x in theta_names] if theta_names is not None else []
+        if theta_names is not None and len(names) != values.shape[1]:
+            raise ValueError(f"theta_names: {len(names)} names for {values.shape[1]} values")
+        body = {
+            "theta_names": names,
+            "theta": _float_list(values),
+            "accepted": [bool(a) for a in accepted],
+            "reasons": [[str(r) for r in rs] for rs in reasons],
+            "details": None if details is None
+            else [_jsonable(dict(d or {}), f"details[{i}]") for i, d in enumerate(details)],
+        }  # fmt: skip
+        self._write({ls.TOPIC_FEASIBILITY_BATCH: body}, flush=False)
 
     @_timed
     def write_iteration(
@@ -701,6 +707,18 @@ class JobLog:
             self._sink.add(topic, payload, now)
         if flush:
             self._flush_locked()
+
+
+def _feasibility_rows(body: Mapping[str, Any], log_time: int) -> list[FeasibilityRecord]:
+    """The records of one ``/feasibility/batch`` message, in order."""
+    names = list(body.get("theta_names") or [])
+    details = body.get("details") or [None] * len(body["accepted"])
+    return [
+        FeasibilityRecord(_nan_array(theta), list(names), bool(ok), list(why or []),
+                          dict(det or {}), log_time)
+        for theta, ok, why, det in zip(body["theta"], body["accepted"], body["reasons"], details,
+                                       strict=True)
+    ]  # fmt: skip
 
 
 def _feasibility_body(
@@ -848,6 +866,8 @@ def _dispatch(
                 dict(body.get("details") or {}), log_time,
             )
         )  # fmt: skip
+    elif topic == ls.TOPIC_FEASIBILITY_BATCH:
+        out.feasibility.extend(_feasibility_rows(body, log_time))
     elif topic == ls.TOPIC_ITERATION:
         theta, names = _theta_back(body.get("best_theta"))
         out.iterations.append(

@@ -64,6 +64,11 @@ def test_tail_reads_only_what_was_appended_and_matches_read_log(tmp_path: Path):
     log.write_feasibility([1.0, 2.0], True, theta_names=["fc", "ri"])
     log.write_feasibility([9.0, 2.0], False, ["|S| > bound"], theta_names=["fc", "ri"],
                           details={"certificate": "rejected"})  # fmt: skip
+    # a batch (one /feasibility/batch message) counts as its records
+    log.write_feasibilities([[3.0, 1.0], [4.0, 1.0], [5.0, 1.0]], [True, False, False],
+                            [[], ["a"], ["b"]], theta_names=["fc", "ri"],
+                            details=[{"certificate": "certified"}, {"certificate": "rejected"},
+                                     {"certificate": "rejected"}])  # fmt: skip
     _write(log, 2, 0.0)
     tail.update()
     # the new row, and the two the caller has whose J arrived since
@@ -80,8 +85,9 @@ def test_tail_reads_only_what_was_appended_and_matches_read_log(tmp_path: Path):
         assert row.theta == x.theta.tolist()
     j0 = metrics.peak_after(ref.experiments[1].result.e, ref.experiments[1].result.segments, [30])
     assert tail.rows[1].j_m == float(j0[0]) and tail.rows[1].tau_samples == 30
-    assert (tail.counts.accepted, tail.counts.rejected) == (1, 1)
-    assert tail.counts.by_status == {"rejected": 1}
+    assert (tail.counts.accepted, tail.counts.rejected) == (2, 3)
+    assert tail.counts.by_status == {"rejected": 3, "certified": 1}
+    assert tail.contents.feasibility == [] and len(ref.feasibility) == 5
     log.close()
 
     # JobLog.resume rewrites the file (a new inode): the tail starts over and agrees

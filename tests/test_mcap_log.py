@@ -91,6 +91,9 @@ def _full_log(path: Path, n_exp: int = 3) -> None:
         log.write_feasibility(
             [9.0, 9.0, 9.0], False, ["nyquist: 2 unstable closed-loop poles"], details={"n": 2}
         )
+        log.write_feasibilities([[8.0, np.nan, 1.0], [7.0, 1.0, 1.0]], [False, True],
+                                [["modulus margin"], []], theta_names=THETA_NAMES,
+                                details=[{"certificate": "rejected"}, None])  # fmt: skip
         log.write_iteration(0, 0.008, 0.024, 3.2e-6, {"experiments": n_exp, "infeasible": 1})
         log.write_iteration(1, 0.008, 0.016, None, {"experiments": n_exp}, extra={"dir": "up"})
         log.write_event("started", "tuning", {"tau_samples": 80})
@@ -134,9 +137,14 @@ def test_every_channel_round_trips(tmp_path):
         assert np.isnan(x.metrics["J_m"])  # inf is logged as null
         np.testing.assert_allclose(x.t, np.arange(520) / FS, atol=1e-12)
 
-    assert [f.accepted for f in log.feasibility] == [True, True, True, False]
-    assert log.feasibility[-1].reasons == ["nyquist: 2 unstable closed-loop poles"]
-    assert log.feasibility[-1].details == {"n": 2} and log.feasibility[-1].theta_names == []
+    assert [f.accepted for f in log.feasibility] == [True, True, True, False, False, True]
+    single, batch = log.feasibility[3], log.feasibility[4:]
+    assert single.reasons == ["nyquist: 2 unstable closed-loop poles"]
+    assert single.details == {"n": 2} and single.theta_names == []
+    np.testing.assert_array_equal(batch[0].theta, [8.0, np.nan, 1.0])  # NaN kept as NaN
+    assert [(b.reasons, b.details, b.theta_names) for b in batch] == [
+        (["modulus margin"], {"certificate": "rejected"}, THETA_NAMES), ([], {}, THETA_NAMES)
+    ]
     it0, it1 = log.iterations
     assert (it0.tau_lo_s, it0.tau_hi_s, it0.best_j_m) == (0.008, 0.024, 3.2e-6)
     assert it0.counts == {"experiments": 3, "infeasible": 1}
@@ -239,6 +247,7 @@ def test_seeking_reader_sees_jsonschema_channels_and_messages_match_them(tmp_pat
         counts = summary.statistics.channel_message_counts
         assert counts[topics[ls.TOPIC_RESULT]] == counts[topics[ls.TOPIC_REQUEST]] == 3
         assert counts[topics[ls.TOPIC_FEASIBILITY]] == 4
+        assert counts[topics[ls.TOPIC_FEASIBILITY_BATCH]] == 1
         assert all(c.compression == "zstd" for c in summary.chunk_indexes)
         n = 0
         for _, ch, msg in reader.iter_messages():
@@ -415,10 +424,16 @@ def test_a_batch_of_feasibility_verdicts_is_the_same_records_as_one_call_each(tm
             log.write_feasibility(t, a, r, theta_names=THETA_NAMES, details=d)
     with JobLog(tmp_path / "batch.mcap", "j") as log:
         log.write_feasibilities(thetas, ok, why, theta_names=THETA_NAMES, details=det)
+        log.write_feasibilities(thetas[:0], [], [], theta_names=THETA_NAMES)  # nothing written
         with pytest.raises(ValueError, match="expected 2 of each"):
             log.write_feasibilities(thetas[:2], ok[:2], why[:1])
+        with pytest.raises(ValueError, match="theta_names: 3 names for 2 values"):
+            log.write_feasibilities(thetas[:2, :2], ok[:2], why[:2], theta_names=THETA_NAMES)
     one, batch = read_log(tmp_path / "one.mcap"), read_log(tmp_path / "batch.mcap")
     assert len(batch.feasibility) == 5
+    # one message for the batch (its records share their log time)
+    assert one.n_messages - batch.n_messages == 4
+    assert len({v.log_time_ns for v in batch.feasibility}) == 1
     for a, b in zip(one.feasibility, batch.feasibility, strict=True):
         np.testing.assert_array_equal(a.theta, b.theta)
         assert (a.theta_names, a.accepted, a.reasons, a.details) == (

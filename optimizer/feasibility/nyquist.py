@@ -240,7 +240,16 @@ def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
     a, b = L[..., :-1], L[..., 1:]
     prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)  # L[k-1]; for k = 0: L[2]
     nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)  # L[k+2]; for the last: L[m-3]
-    return np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
+    return _nearer_arc(a, b, prev, nxt, target)
+
+
+def _nearer_arc(
+    a: np.ndarray, b: np.ndarray, prev: np.ndarray, nxt: np.ndarray, target: complex
+) -> np.ndarray:
+    """The smaller :func:`_arc_distance` of the arcs through ``prev`` and through ``nxt``, both
+    in one set of array operations (numpy's per-call cost is most of the work on the few
+    segments per candidate the certificate's screen looks at)."""
+    return np.min(_arc_distance(a[None], b[None], np.stack([prev, nxt]), target), axis=0)
 
 
 def arc_distance_at(
@@ -253,7 +262,7 @@ def arc_distance_at(
     a, b = L[rows, k], L[rows, k + 1]
     prev = L[rows, np.where(k > 0, k - 1, 2)]
     nxt = L[rows, np.where(k + 2 < m, k + 2, m - 3)]
-    return np.minimum(_arc_distance(a, b, prev, target), _arc_distance(a, b, nxt, target))
+    return _nearer_arc(a, b, prev, nxt, target)
 
 
 def arc_resolves(

@@ -85,13 +85,13 @@ def hull_distance(points: list[np.ndarray], target: complex = -1.0) -> np.ndarra
     same shape; 0 inside): the least distance to the six segments joining them, unless
     ``target`` lies in one of the four triangles they span."""
     p = np.stack(points, axis=-1)
-    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
-    d = np.min(
-        np.stack([segment_distance(p[..., [i, j]], target)[..., 0] for i, j in pairs], -1), -1
-    )
-    inside = np.zeros(d.shape, dtype=bool)
-    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
-        inside |= _triangle_contains(p[..., i], p[..., j], p[..., k], target)
+    # the six segments and the four triangles each in one set of array operations (the
+    # certificate calls this on a few segments per candidate, where numpy's per-call cost
+    # is most of the work)
+    ends = np.stack([p[..., [0, 0, 0, 1, 1, 2]], p[..., [1, 2, 3, 2, 3, 3]]], axis=-1)
+    d = np.min(segment_distance(ends, target)[..., 0], axis=-1)
+    corners = [p[..., [0, 0, 0, 1]], p[..., [1, 1, 2, 2]], p[..., [2, 3, 3, 3]]]
+    inside = np.any(_triangle_contains(*corners, target), axis=-1)
     return np.where(inside, 0.0, d)
 
 

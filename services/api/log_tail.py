@@ -154,16 +154,20 @@ class LogTail:
         if topic not in ls.CHANNEL_SCHEMAS:
             return
         out = self.contents
+        seen = len(out.feasibility)
         _dispatch(out, topic, _decode(rec, topic), rec.log_time, self._requests)
         if topic == ls.TOPIC_RESULT:
             self._add_row(out.experiments[-1])
-        elif topic == ls.TOPIC_FEASIBILITY:
-            v = out.feasibility.pop()
-            self.counts.accepted += v.accepted
-            self.counts.rejected += not v.accepted
-            status = v.details.get("certificate")
-            if status is not None:
-                self.counts.by_status[str(status)] = self.counts.by_status.get(str(status), 0) + 1
+        elif topic in (ls.TOPIC_FEASIBILITY, ls.TOPIC_FEASIBILITY_BATCH):
+            # counted, not kept: a long job checks hundreds of thousands of candidates
+            for v in out.feasibility[seen:]:
+                self.counts.accepted += v.accepted
+                self.counts.rejected += not v.accepted
+                status = v.details.get("certificate")
+                if status is not None:
+                    by = self.counts.by_status
+                    by[str(status)] = by.get(str(status), 0) + 1
+            del out.feasibility[seen:]
         elif topic == ls.TOPIC_ITERATION:
             self._assign_tau(out.iterations[-1])
 

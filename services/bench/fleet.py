@@ -12,9 +12,12 @@ it to the first to leave it):
   tuner, feasibility checks, logging, Zenoh) per experiment; ``router_cpu_ms_per_experiment``
   the router process's, ``nodes_cpu_ms_per_experiment`` all the nodes' together.
 
-``workers=True`` runs each job in a worker process of its own, as ``settle serve`` does
-(:mod:`services.jobs.worker`; in threads of one process the jobs' Python work shares one GIL):
-``cpu_ms_per_experiment`` then adds the workers' CPU (``workers_cpu_ms_per_experiment``).
+``workers=True`` (the default) runs each job in a worker process of its own, as ``settle
+serve`` does (:mod:`services.jobs.worker`; ``False``: in threads of one process, where the jobs'
+Python work shares one GIL): ``cpu_ms_per_experiment`` then adds the workers' CPU
+(``workers_cpu_ms_per_experiment``). 200 experiments a job by default: the workers start, and
+so reach their ESC phase, over several seconds, and with fewer the 16-axis window is too short
+to measure (60: 0.15 s).
 
 ``ratio_per_axis_vs_1`` is the issue's goal (within 10 %: >= 0.9 at 16 axes) and
 ``axes_per_core`` = 1 / (CPU per experiment x experiments per second of one axis): how many paced
@@ -167,8 +170,8 @@ def _run_fleet(
 
 
 def measure(
-    scales: tuple[int, ...] = (1, 4, 8, 16), pace: float = 1.0, experiments: int = 60,
-    outage_after: float = 0.3, outage_s: float = 3.0, workers: bool = False,
+    scales: tuple[int, ...] = (1, 4, 8, 16), pace: float = 1.0, experiments: int = 200,
+    outage_after: float = 0.3, outage_s: float = 3.0, workers: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
     from hal.client import HalClient
     from services.fleet.embedded import EmbeddedFleet
