@@ -143,7 +143,8 @@ def test_every_channel_round_trips(tmp_path):
     assert single.details == {"n": 2} and single.theta_names == []
     np.testing.assert_array_equal(batch[0].theta, [8.0, np.nan, 1.0])  # NaN kept as NaN
     assert [(b.reasons, b.details, b.theta_names) for b in batch] == [
-        (["modulus margin"], {"certificate": "rejected"}, THETA_NAMES), ([], {}, THETA_NAMES)
+        (["modulus margin"], {"certificate": "rejected"}, THETA_NAMES),
+        ([], {}, THETA_NAMES),
     ]
     it0, it1 = log.iterations
     assert (it0.tau_lo_s, it0.tau_hi_s, it0.best_j_m) == (0.008, 0.024, 3.2e-6)
