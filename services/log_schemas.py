@@ -17,6 +17,9 @@ from typing import Any
 
 # 2: the /feasibility/batch channel (a batch of verdicts in one message)
 LOG_FORMAT_VERSION = 2
+# the versions JobLog.resume continues (1 is 2 without the batch channel; a continued log of an
+# earlier version says so in a metadata record of the current version)
+CONTINUED_VERSIONS = (1, 2)
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 

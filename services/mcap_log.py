@@ -456,10 +456,10 @@ class JobLog:
         previous = _contents(scan)
         if previous.job_id is None:
             raise ValueError(f"path: {os.fspath(path)!r} has no {METADATA_NAME} metadata or spec")
-        if previous.log_format_version != ls.LOG_FORMAT_VERSION:
+        if previous.log_format_version not in ls.CONTINUED_VERSIONS:
             raise ValueError(
                 f"path: log format version {previous.log_format_version}, this writer continues "
-                f"only version {ls.LOG_FORMAT_VERSION}"
+                f"only versions {', '.join(map(str, ls.CONTINUED_VERSIONS))}"
             )
         tmp = Path(f"{os.fspath(path)}.resume.tmp")
         tmp.unlink(missing_ok=True)
@@ -467,6 +467,13 @@ class JobLog:
         log._init_state(path, previous.job_id, fsync, clock)
         log._sink = _Sink(_open_exclusive(tmp), chunk_size)
         log._sink.copy(scan.records)
+        if previous.log_format_version != ls.LOG_FORMAT_VERSION:
+            # an earlier version this one continues: the file is now of this version (the
+            # reader takes the last metadata record)
+            log._sink.writer.add_metadata(METADATA_NAME, {
+                "job_id": previous.job_id, "log_format_version": str(ls.LOG_FORMAT_VERSION),
+                "continued_from_version": str(previous.log_format_version),
+            })  # fmt: skip
         log._sink.settle_channels()
         log._spec_written = previous.spec is not None
         log._result_written = previous.result is not None

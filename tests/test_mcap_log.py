@@ -443,3 +443,40 @@ def test_a_batch_of_feasibility_verdicts_is_the_same_records_as_one_call_each(tm
             b.reasons,
             b.details,
         )
+
+
+def test_a_log_of_format_1_is_continued_as_format_2_and_others_are_refused(tmp_path):
+    """JobLog.resume continues a version-1 log (2 adds only the batch channel): the old records
+    stay, new batches join them, and the file then says version 2; a version it does not
+    know is refused with the versions it continues, the file untouched."""
+    import shutil
+
+    from mcap.writer import Writer
+
+    old = tmp_path / "old.mcap"
+    shutil.copy(REPO / "tests" / "data" / "pre_interface_job.mcap", old)
+    before = read_log(old)
+    assert before.log_format_version == 1 and before.feasibility
+    log = JobLog.resume(old)
+    assert log.previous.log_format_version == 1
+    log.write_feasibilities([[1.0, 2.0, 3.0, 4.0]], [False], [["modulus margin"]])
+    log.close()
+    after = read_log(old)
+    assert after.log_format_version == ls.LOG_FORMAT_VERSION == 2
+    assert len(after.feasibility) == len(before.feasibility) + 1
+    assert after.feasibility[-1].reasons == ["modulus margin"]
+    assert [x.request.experiment_id for x in after.experiments] == [
+        x.request.experiment_id for x in before.experiments
+    ]
+
+    odd = tmp_path / "odd.mcap"
+    with open(odd, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("settle.job", {"job_id": "j", "log_format_version": "0"})
+        w.finish()
+    data = odd.read_bytes()
+    with pytest.raises(ValueError, match="log format version 0, this writer continues only "
+                                         "versions 1, 2"):  # fmt: skip
+        JobLog.resume(odd)
+    assert odd.read_bytes() == data
