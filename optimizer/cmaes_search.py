@@ -29,15 +29,18 @@ def run_cmaes(
     obj: SettlingObjective,
     seed: int,
     on_generation: Callable[[int, SettlingObjective], None] = lambda g, o: None,
+    x0: np.ndarray | None = None,
 ) -> str:
     """Minimise ``obj`` until one of its budgets is spent; returns the reason
-    (:class:`ObjectiveSpent`'s). ``on_generation(g, obj)`` after each told generation."""
+    (:class:`ObjectiveSpent`'s). ``on_generation(g, obj)`` after each told generation. ``x0``:
+    the first mean (unit cube; None: the box's centre)."""
     import cma
 
     def options(k: int) -> dict:
         return {"bounds": [0.0, 1.0], "seed": seed + k, "verbose": -9}
 
-    es = cma.CMAEvolutionStrategy(np.full(obj.dim, 0.5), SIGMA0, options(1))
+    mean = np.full(obj.dim, 0.5) if x0 is None else np.clip(np.asarray(x0, float), 0.0, 1.0)
+    es = cma.CMAEvolutionStrategy(mean, SIGMA0, options(1))
 
     def f(x: np.ndarray) -> float:
         v = obj.value(np.asarray(x, float))

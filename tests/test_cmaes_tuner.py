@@ -115,3 +115,35 @@ def test_setup_builds_the_selected_method(setup):  # noqa: F811
     box = {"lower": list(family.lower), "upper": list(family.upper), "search": "pid"}
     assert isinstance(PidTuning(PidSpec(**box)).setup(ctx).tuner, EscMethod)
     assert isinstance(PidTuning(PidSpec(**box, tuner="cmaes")).setup(ctx).tuner, CmaesMethod)
+
+
+def test_the_job_s_baseline_designs_are_measured_first_and_start_the_search(setup):  # noqa: F811
+    """Like the cascade, CMA-ES measures the job's prior designs in its box that pass the
+    certificate first (one outside the box is skipped) and starts from the best of them: its
+    result is no worse than that design's experiment."""
+    from optimizer.settling_tuner import TunerCallbacks
+    from optimizer.tuning.method import Design
+
+    plant, family = setup["plant"], setup["family"]
+    ctx = TuningContext(float(family.fs), plant, setup["ff"][2], np.array(setup["ff"]),
+                        setup["cfg"].spec, 0)  # fmt: skip
+    cert = ctx.lti_certificate()
+    first = CmaesMethod(family, cert).design(
+        ctx, Lab(_fresh_client(), setup["traj"], _tuner(setup, None, budget=24).config,
+                 TunerCallbacks()),
+    )  # fmt: skip
+    prior = first.theta
+    outside = np.asarray(family.upper, float) * 2.0
+    seen: list = []
+    calls = TunerCallbacks(on_experiment=lambda d: seen.append(d["measurement"]))
+    priors = (Design("FBA", family, outside), Design("FBA", family, prior))
+    d = CmaesMethod(family, cert).design(
+        ctx, Lab(_fresh_client(), setup["traj"], _tuner(setup, None, budget=10).config, calls,
+                 priors=priors),
+    )  # fmt: skip
+    np.testing.assert_allclose(seen[0].theta, prior, rtol=1e-12)
+    assert d.summary["priors_measured"] == 1 and d.experiments == 10 == len(seen)
+    # the result is the experiment that settled soonest, so none later than the prior's
+    assert np.isfinite(seen[0].settling_time_s)
+    ts = {m.theta.tobytes(): m.settling_time_s for m in seen}
+    assert ts[d.theta.tobytes()] == min(ts.values()) <= seen[0].settling_time_s

@@ -4,7 +4,9 @@ tuner comparison study (README; in the tuning window it did not).
 
 It minimises the tuning-window worst-case settling time of one experiment over the family's
 box (:class:`~optimizer.settling_objective.SettlingObjective`), every candidate through the
-family's certificate first (a rejected one is resampled, no experiment), with the experiments
+family's certificate first (a rejected one is resampled, no experiment), starting from the job's
+baseline designs as the cascade does (those in its box that pass the certificate are measured
+first and the best is CMA-ES's first mean; else the box's centre), with the experiments
 the cascade would send (:meth:`SettlingTuner.measure`: logged before they are counted, replayed
 on resume). It spends its whole ``max_experiments`` budget (``max_wall_s`` still ends it) and
 returns the experiment that settled soonest; the job then validates it like any other.
@@ -17,10 +19,11 @@ import time
 
 import numpy as np
 
+from optimizer import unit_box
 from optimizer.cmaes_search import run_cmaes
 from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker
-from optimizer.settling_objective import SettlingObjective
+from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
 from optimizer.settling_tuner import TunerResult
 from optimizer.tuning.esc import AxisSearch, tuner_summary
 from optimizer.tuning.method import Design, Lab, TuningContext
@@ -66,7 +69,9 @@ class CmaesMethod(AxisSearch):
                 "feasible_in_batch": 0, "batch": 0,
             })  # fmt: skip
 
-        stop = run_cmaes(obj, cfg.seed, progress)
+        x0, n_priors, stop = self._start(obj, lab)
+        if stop is None:
+            stop = run_cmaes(obj, cfg.seed, progress, x0)
         best = obj.best()
         tau = None if best is None else settled_tau(best[1])
         res = TunerResult(
@@ -76,9 +81,31 @@ class CmaesMethod(AxisSearch):
             experiments=tuner.experiments, feasibility_checks=tuner.feasibility_checks,
             infeasible=tuner.infeasible, rejections=tuner.rejections, trips=tuner.trips,
             cache_hits=tuner.cache_hits, wall_s=time.perf_counter() - t0, stop_reason=stop,
-            history=[], status_counts=dict(tuner.status_counts),
+            history=[], status_counts=dict(tuner.status_counts), priors_measured=n_priors,
             settling_times_s=[t for t, _ in obj.trace],
         )  # fmt: skip
         summary = {"method": "cmaes", **tuner_summary(res, cfg.e_b_m)}
         return Design(self.name, self.family, res.theta, experiments=res.experiments,
                       summary=summary)  # fmt: skip
+
+    def _start(self, obj: SettlingObjective, lab: Lab) -> tuple[np.ndarray | None, int, str | None]:
+        """Measure the lab's prior designs in this method's box that pass the certificate, in
+        order: ``(the best one's unit-cube point or None, how many were measured, the reason
+        a budget ran out meanwhile or None)``."""
+        fam = self.family
+        best: tuple[float, np.ndarray] | None = None
+        n = 0
+        for theta in self.prior_thetas(lab.priors):
+            u = unit_box.to_unit(theta, fam.lower, fam.upper, np.asarray(fam.log_scale, bool))
+            if not np.all((u >= 0.0) & (u <= 1.0)):
+                continue
+            try:
+                v = obj.value(u)
+            except ObjectiveSpent as spent:
+                return (None if best is None else best[1]), n, spent.reason
+            if v is None:
+                continue
+            n += 1
+            if best is None or v < best[0]:
+                best = (v, u)
+        return (None if best is None else best[1]), n, None

@@ -66,6 +66,22 @@ class AxisSearch(TuningMethod):
             lab.callbacks, self.certificate, priors,
         )  # fmt: skip
 
+    def prior_thetas(self, designs: tuple[Design, ...]) -> np.ndarray:
+        """The parameter vectors of ``designs`` made in this method's search coordinates (the
+        same family class and box, e.g. FBA on the searched box; LS places its crossover on the
+        wide PID box and is left out), ``(k, d)``, in order; the method measures those in the
+        box that pass the certificate before it searches."""
+        fam = self.family
+        rows = [
+            np.asarray(d.theta, float)
+            for d in designs
+            if d.theta is not None
+            and type(d.family) is type(fam)
+            and np.array_equal(d.family.lower, fam.lower)
+            and np.array_equal(d.family.upper, fam.upper)
+        ]
+        return np.array(rows) if rows else np.empty((0, len(fam.lower)))
+
 
 class EscMethod(AxisSearch):
     """The cascaded settling-time tuner on ``family`` with ``certificate``, result ``name``."""
@@ -90,22 +106,6 @@ class EscMethod(AxisSearch):
             self.name, self.family, res.theta, experiments=res.experiments,
             summary=tuner_summary(res, tuner.config.e_b_m),
         )  # fmt: skip
-
-    def prior_thetas(self, designs: tuple[Design, ...]) -> np.ndarray:
-        """The parameter vectors of ``designs`` made in this method's search coordinates (the
-        same family class and box, e.g. FBA on the searched box; LS places its crossover on the
-        wide PID box and is left out), ``(k, d)``, in order; the tuner measures those in the
-        box that pass the certificate before its first level."""
-        fam = self.family
-        rows = [
-            np.asarray(d.theta, float)
-            for d in designs
-            if d.theta is not None
-            and type(d.family) is type(fam)
-            and np.array_equal(d.family.lower, fam.lower)
-            and np.array_equal(d.family.upper, fam.upper)
-        ]
-        return np.array(rows) if rows else np.empty((0, len(fam.lower)))
 
 
 def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
