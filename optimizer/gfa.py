@@ -17,7 +17,9 @@ the reference; the seed's weighting by the linear sensitivity). Constraints (see
 * control sensitivity ``|C_1 S_1| <= max_db`` (dB re 1 N/m) near Nyquist;
 * pseudo-sensitivity bound ``S_inf <= 6 dB`` where the prediction is valid (``f >= f_skip``);
 * resets per period: the number of grid frequencies ``>= f_skip`` with ``N_r != 2``;
-* tracking: ``S_inf <= |S_lin|`` in the tracking band (low frequencies).
+* tracking (seed §4-2-5, eq. 4-21): ``S_inf <= |S_lin|`` from ``f_skip`` to ``f_track``, the
+  lowest frequency where the reference's ``|S_lin|`` reaches 0 dB — the band of the move's
+  tracking error, which the settling and bonding stages inherit.
 
 ``f_skip`` follows seed eq. 4-6 from ``S_skip``; ``fc`` is set inside every candidate by the
 bisection (:func:`optimizer.describing.gfbi_loop.tune_fc`). Search: scipy's
@@ -80,7 +82,9 @@ class GfaSpec:
     25 Hz base-frame vibration). open_loop_limits_db: ``(f_from, f_to, max_db)`` on ``|L_1|``.
     control_sensitivity_limit_db: ``(f_from, f_to, max_db)`` on ``|C_1 S_1|`` (dB re 1 N/m),
     ``None`` = the reference linear controller's peak there + 3 dB. s_skip_db: seed eq. 4-6.
-    tracking_band_hz: ``S_inf <= |S_lin|`` there. search_factor: the box of the linear
+    tracking_band_hz: ``S_inf <= |S_lin|`` there (``None``: seed eq. 4-21, ``f_skip`` to the
+    reference's first 0 dB crossing of ``|S_lin|``; a given band is also cut at ``f_skip``,
+    below which the pseudo-sensitivity is not valid). search_factor: the box of the linear
     parameters ``kp, fi, fd, ft`` is the reference's value ``/ f .. x f``.
     """
 
@@ -89,7 +93,7 @@ class GfaSpec:
     open_loop_limits_db: tuple[Limit, ...] = ((800.0, 3000.0, -12.0), (3000.0, 4900.0, -25.0))
     control_sensitivity_limit_db: Limit | None = None
     s_skip_db: float = -26.0
-    tracking_band_hz: Band = (2.0, 10.0)
+    tracking_band_hz: Band | None = None
     search_factor: float = 2.0
     gamma_box: tuple[float, float] = (-0.6, 0.9)
     n_freq: int = 100
@@ -127,6 +131,9 @@ class GfaProblem:
         below = np.flatnonzero(20 * np.log10(self.s_ref) > self.spec.s_skip_db)
         self.f_skip = float(self.f_hz[below[0]]) if below.size else float(self.f_hz[-1])
         self.valid = self.f_hz >= self.f_skip
+        self.tracking_band = self.spec.tracking_band_hz or (self.f_skip, _first_0db(self))
+        lo, hi = self.tracking_band
+        self.in_tracking = self.valid & (self.f_hz >= lo) & (self.f_hz <= hi)
         self.in_target = np.zeros(self.f_hz.size, bool)
         for lo, hi in self.spec.target_bands_hz:
             self.in_target |= (self.f_hz >= lo) & (self.f_hz <= hi)
@@ -247,11 +254,8 @@ class GfaProblem:
         ex["control_sensitivity"] = _band_excess(
             db(c1 * s1), (self.f_hz >= lo) & (self.f_hz <= hi), mx
         )
-        tb = (self.f_hz >= self.spec.tracking_band_hz[0]) & (
-            self.f_hz <= self.spec.tracking_band_hz[1]
-        )
         ex["tracking"] = np.max(
-            np.where(tb & self.valid, np.maximum(s_db - db(self.s_ref), 0.0), 0.0), axis=1
+            np.where(self.in_tracking, np.maximum(s_db - db(self.s_ref), 0.0), 0.0), axis=1
         )
         target = np.mean((s_inf / self.s_ref)[:, self.in_target], axis=1)
         return {"target": target, "s_inf": s_inf, **{f"excess_{k}": v for k, v in ex.items()}}
@@ -298,6 +302,13 @@ class GfaProblem:
     def unit_cost(self, u: np.ndarray) -> np.ndarray:
         """Cost of unit-cube points ``(n, dim)``."""
         return self.cost(self.designs(u))[0]
+
+
+def _first_0db(problem: GfaProblem) -> float:
+    """``f_track`` (Hz, seed eq. 4-20): the lowest grid frequency at or above ``f_skip`` where
+    the reference's ``|S_lin|`` reaches 0 dB (the grid's top if it never does)."""
+    up = np.flatnonzero(problem.valid & (problem.s_ref >= 1.0))
+    return float(problem.f_hz[up[0]]) if up.size else float(problem.f_hz[-1])
 
 
 def _band_excess(level_db: np.ndarray, mask: np.ndarray, max_db: float) -> np.ndarray:

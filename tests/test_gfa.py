@@ -10,7 +10,7 @@ from optimizer.families.gfbi import GfbiFamily
 from optimizer.families.industrial import IndustrialFamily
 from optimizer.feasibility.reset_angle import certify_gfbi
 from optimizer.frf_data import Frd
-from optimizer.gfa import VIOLATION, GfaProblem, reference_linear, run_gfa
+from optimizer.gfa import VIOLATION, GfaProblem, GfaSpec, reference_linear, run_gfa
 
 
 @pytest.fixture(scope="module")
@@ -62,3 +62,30 @@ def test_the_linear_twin_gets_the_gfbi_population(plant: Frd) -> None:
         assert lin.dim == 4
         _global_stage(lin, "de", 0, popsize, 0)
         assert lin.evaluations == members == population(popsize, gfbi.dim)[0]
+
+
+def test_tracking_runs_from_f_skip_to_the_reference_0db_crossing(plant: Frd) -> None:
+    """Seed eq. 4-21: ``S_inf <= |S_lin|`` on ``[f_skip, f_track]``, ``f_track`` the reference's
+    first 0 dB crossing. A fixed low band below ``f_skip`` (the former default 2-10 Hz) is cut
+    away whole: it never constrained anything."""
+    fam = IndustrialFamily(10_000.0, 2)
+    ref = reference_linear(1.5, 150.0, 0.1)
+    prob = GfaProblem(fam, plant, ref)
+    f = prob.f_hz
+    s = np.abs(1.0 / (1.0 + np.interp(f, plant.frequencies_hz, plant.response)
+                       * fam.frequency_response(ref, f)[0]))  # fmt: skip
+    skip = f[np.flatnonzero(20 * np.log10(s) > -26.0)[0]]
+    track = f[np.flatnonzero((f >= skip) & (s >= 1.0))[0]]
+    assert prob.tracking_band == (pytest.approx(skip), pytest.approx(track))
+    assert 15.0 < skip < 30.0 and 80.0 < track < 150.0  # wb-ref at the 150 Hz reference
+    soft = ref.copy()
+    soft[0] /= 1.5  # less gain: |S| above the reference's in the whole tracking band
+    _, ev = prob.cost(np.stack([ref, soft]))
+    s_soft = np.abs(1.0 / (1.0 + np.interp(f, plant.frequencies_hz, plant.response)
+                            * fam.frequency_response(soft, f)[0]))  # fmt: skip
+    band = (f >= skip) & (f <= track)
+    want = np.max(20 * np.log10(s_soft[band] / s[band]))
+    assert ev["excess_tracking"][0] == 0.0
+    assert ev["excess_tracking"][1] == pytest.approx(want, rel=0.02) and want > 1.0
+    old = GfaProblem(fam, plant, ref, GfaSpec(tracking_band_hz=(2.0, 10.0)))
+    assert not np.any(old.in_tracking) and old.cost(soft[None, :])[1]["excess_tracking"][0] == 0

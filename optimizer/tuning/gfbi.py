@@ -83,7 +83,7 @@ class GfbiSpec(ControllerSpecBase):
     )
     pseudo_sensitivity_max_db: float = 6.0
     s_skip_db: float = -26.0
-    tracking_band_hz: BandHz = (2.0, 10.0)
+    tracking_band_hz: BandHz | None = None
     reference_bandwidth_hz: float = Field(default=150.0, gt=0.0)
     # 20 x 12 (was 10 x 8, where the DE had not converged: the job's seed, which seeds it,
     # picked the design); the use-case-1 target is nearly flat along the integrator/reset
@@ -102,8 +102,8 @@ class GfbiSpec(ControllerSpecBase):
     def _bands(self) -> GfbiSpec:
         if self.lower is not None:
             raise ValueError("lower/upper: the gfbi ESC box is set around the GFA design")
-        for name, bands in (("target_bands_hz", self.bands_hz()),
-                            ("tracking_band_hz", [self.tracking_band_hz])):  # fmt: skip
+        track = [] if self.tracking_band_hz is None else [self.tracking_band_hz]
+        for name, bands in (("target_bands_hz", self.bands_hz()), ("tracking_band_hz", track)):
             for lo, hi in bands:
                 if not (0 < lo < hi):
                     raise ValueError(f"{name}: every band needs 0 < f_from < f_to Hz")
@@ -116,12 +116,13 @@ class GfbiSpec(ControllerSpecBase):
         return USE_CASE_BANDS_HZ[self.use_case]
 
     def gfa_spec(self) -> GfaSpec:
+        track = self.tracking_band_hz
         return GfaSpec(
             target_bands_hz=self.bands_hz(),
             pseudo_sensitivity_max_db=self.pseudo_sensitivity_max_db,
             open_loop_limits_db=tuple(tuple(b) for b in self.open_loop_limits_hz_db),
             s_skip_db=self.s_skip_db,
-            tracking_band_hz=tuple(self.tracking_band_hz),
+            tracking_band_hz=None if track is None else (float(track[0]), float(track[1])),
         )
 
 
