@@ -133,12 +133,13 @@ def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None)
             d = method.design(ctx, None)
             entry: dict[str, Any] = {
                 "gfa_cost": d.report["gfa_cost"], "gfa_wall_s": d.report["gfa_wall_s"],
-                "target": d.report["gfa_prediction"]["target"], "theta": d.report["theta"],
+                "gfa_feasible": d.report["gfa_feasible"], "theta": d.report["theta"],
+                "target": d.report["gfa_prediction"]["target"],
             }  # fmt: skip
-            if d.theta is None:
-                out[d.name] = {**entry, "certified": False}
-                continue
-            th = np.asarray(d.theta, float)
+            # a design that misses a performance constraint (the GFA's best, cost >= 1e6) is
+            # still validated when it passes the gate: where one family cannot meet the
+            # constraints, the comparison is with the best design the same search found
+            th = np.asarray(d.report["theta"], float)
             entry["certified"] = bool(d.gate(ctx.plant, d.family, th[None, :]).feasible[0])
             if entry["certified"]:
                 eid = f"{machine}-{use_case}-{d.name}"
@@ -226,6 +227,9 @@ def summarise(rows: list[dict]) -> dict:
             v = [x for x in v if x is not None]
             med[seq] = {"median": float(np.median(v)) if v else None, "machines": len(v),
                         "better_than_linear": int(sum(x > 0 for x in v))}  # fmt: skip
+        for name in CONTROLLERS:  # designs that met every GFA constraint (cost < 1e6)
+            med[f"gfa_feasible_{name}"] = int(sum(bool(r[use_case][name].get("gfa_feasible"))
+                                                  for r in rows))  # fmt: skip
         extra = {}
         for k in [f"reduction_rmse_settled_nm_{q}" for q in ("serial", "parallel")] + [
             f"reduction_vs_reference_{m}_{n}" for m in ("rmse_nm", "rmse_settled_nm")
@@ -235,8 +239,7 @@ def summarise(rows: list[dict]) -> dict:
             v = [x for x in v if x is not None]
             extra[k] = float(np.median(v)) if v else None
         med["other_medians"] = extra  # type: ignore[assignment]
-        ok = {s: m["median"] for s, m in med.items() if s in ("serial", "parallel")
-              and m["median"] is not None}  # fmt: skip
+        ok = {s: med[s]["median"] for s in ("serial", "parallel") if med[s]["median"] is not None}
         best = max(ok, key=ok.get) if ok else None
         out[use_case] = {
             **med, "better_sequence": best,
