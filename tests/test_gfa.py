@@ -38,9 +38,13 @@ def test_cost_of_the_reference_and_of_violations(plant: Frd) -> None:
 def test_short_gfa_finds_a_certified_gfbi_meeting_every_constraint(plant: Frd) -> None:
     ref = reference_linear(1.5, 150.0, 0.1)
     fam = GfbiFamily(10_000.0, "serial")
-    prob = GfaProblem(fam, plant, ref)
+    # the reference's own |S| peak is ~6.9 dB: under the seed's 6 dB and the tracking
+    # constraint (no worse than the reference on [f_skip, f_track]) the feasible set is too
+    # small for two generations of 32; with a peak limit the reference meets it is not
+    prob = GfaProblem(fam, plant, ref, GfaSpec(pseudo_sensitivity_max_db=7.5))
     res = run_gfa(prob, maxiter=2, popsize=4, local_evals=6, seed=1)
-    assert res.feasible and res.cost < 1.2  # target only (~1): every constraint met
+    assert res.feasible and res.cost < 1.0  # target only, below the reference's 1
+    assert res.evaluation["excess_tracking"] == 0.0 and np.count_nonzero(prob.in_tracking) > 10
     assert res.cost <= res.global_cost + 1e-12  # the local step never loses
     assert certify_gfbi(fam, res.theta[None, :], plant).certified[0]
     assert res.evaluations >= 2 * 4 * prob.dim

@@ -110,3 +110,25 @@ def test_a_coarse_frf_grid_fails_the_setup_naming_frf_lines() -> None:
         want = r"^frf\.lines: 116 lines over 10-4000 Hz .* allows max\(5 % of f, 2 Hz\)"
         with pytest.raises(ValueError, match=want):
             registry.tuning_for(spec).setup(ctx)
+
+
+def test_a_certified_design_missing_a_constraint_still_centres_the_esc_box() -> None:
+    """Under the seed's tracking constraint a one-generation GFA on wb-ref's true FRF ends at a
+    certified parallel design that is worse than the reference somewhere in [f_skip, f_track]:
+    the ESC box is centred on it (the certificate, not the GFA cost, gates the axis) and its
+    report says it missed a constraint."""
+    axis = SimAxis("wb-ref")
+    axis.configure()
+    f = np.geomspace(0.5, 4900.0, 1500)
+    plant = Frd(f, axis.stage.true_frf(f))
+    ctx = TuningContext(10_000.0, plant, 1.5, np.array([0, 0, 1.5, 0, 0.0]), FeasibilitySpec(), 0)
+    spec = registry.parse_controller(
+        {"family": "gfbi", "gfa_maxiter": 1, "gfa_popsize": 4, "gfa_local_evals": 0}
+    )
+    setup = registry.tuning_for(spec).setup(ctx)
+    par = setup.baselines["gfa"][2]
+    d = par.design(ctx, None)
+    assert d.name == "GFBI-parallel" and d.theta is not None
+    assert not d.report["gfa_feasible"] and d.report["gfa_prediction"]["excess_tracking"] > 0.1
+    np.testing.assert_array_equal(setup.search.design, d.theta)
+    assert d.gate(plant, d.family, d.theta[None, :]).feasible[0]

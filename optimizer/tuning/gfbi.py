@@ -226,6 +226,12 @@ class GfaMethod(TuningMethod):
                                   seed=ctx.seed)  # fmt: skip
         return self.result
 
+    def passes_gate(self, ctx: TuningContext) -> bool:
+        """Whether the GFA's best design passes :attr:`gate` (the certificate for the plant
+        set): what an ESC box may be centred on, whether or not it met every GFA constraint."""
+        res = self.run(ctx)
+        return bool(self.gate(ctx.plant, self.family, res.theta[None, :]).feasible[0])
+
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         res = self.run(ctx)
         report = {
@@ -238,8 +244,10 @@ class GfaMethod(TuningMethod):
         }
         if self.problem is not None:  # the seed's figures of the design (plots, dB)
             report["describing"] = self.problem.curves(res.theta)
-        return Design(self.name, self.family, res.theta if res.feasible else None,
-                      gate=self.gate, report=report)  # fmt: skip
+        # the best design even where it misses a performance constraint (``gfa_feasible``
+        # false; under the seed's tracking constraint the linear twin cannot meet them all on
+        # some machines): the gate, not the GFA cost, decides whether it reaches the axis
+        return Design(self.name, self.family, res.theta, gate=self.gate, report=report)
 
 
 class GfbiTuning(FamilyTuning):
@@ -265,7 +273,7 @@ class GfbiTuning(FamilyTuning):
         linear = GfaMethod(IndustrialFamily(ctx.fs, 2), spec, "linear", "linear", stable)
         chosen = methods[spec.sequence]
         res = chosen.run(ctx)
-        if not res.feasible:
+        if not chosen.passes_gate(ctx):
             raise no_design_error(chosen, ctx)
         box = GfbiBoxFamily(chosen.family, res.theta, spec.esc_box_factor)
         esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi")
@@ -315,7 +323,7 @@ class _EscAround(_GatedEsc):
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         res = self.gfa.run(ctx)
-        if not res.feasible:
+        if not self.gfa.passes_gate(ctx):
             return Design(self.name, self.gfa.family, None)
         fam = self.gfa.family
         assert isinstance(fam, IndustrialFamily)
