@@ -69,7 +69,8 @@ class GfbiSpec(ControllerSpecBase):
     (:data:`USE_CASE_BANDS_HZ`), where the GFA minimises the pseudo-sensitivity relative to the
     reference; ``open_loop_limits_hz_db``
     ``[f_from, f_to, max_dB]`` on the SIDF loop; ``pseudo_sensitivity_max_db``; ``s_skip_db``
-    (seed eq. 4-6); ``tracking_band_hz``; ``reference_bandwidth_hz`` of the reference linear
+    (seed eq. 4-6); ``tracking_band_hz`` (``None``: seed eq. 4-21, ``f_skip`` to the reference's
+    first 0 dB crossing of ``|S_lin|``); ``reference_bandwidth_hz`` of the reference linear
     controller; GFA budget ``gfa_maxiter`` x ``gfa_popsize`` (+ ``gfa_local_evals``
     Nelder–Mead evaluations); ``esc_box_factor``. The ESC box
     is set around the GFA design, so ``lower``/``upper`` are refused."""
