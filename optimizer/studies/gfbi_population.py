@@ -264,8 +264,9 @@ def plot(rows: list[dict], summary: dict, path: Path) -> Path:
         for k, (seq, colour) in enumerate((("serial", "tab:blue"), ("parallel", "tab:orange"))):
             v = [r[use_case][f"reduction_{seq}"] for r in rows]
             med = summary[use_case][seq]["median"]
+            label = f"{seq} (median {'-' if med is None else f'{med:.2f}'} %)"
             ax.bar(x + (k - 0.5) * 0.38, [np.nan if a is None else a for a in v], 0.38,
-                   color=colour, label=f"{seq} (median {med})")  # fmt: skip
+                   color=colour, label=label)  # fmt: skip
         ax.axhline(summary[use_case]["goal_pct"], color="k", ls=":", lw=1, label="goal")
         ax.axhline(0, color="k", lw=0.6)
         ax.set_xticks(x, names, rotation=45, fontsize=8)
