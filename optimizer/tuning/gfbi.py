@@ -69,7 +69,8 @@ class GfbiSpec(ControllerSpecBase):
     (:data:`USE_CASE_BANDS_HZ`), where the GFA minimises the pseudo-sensitivity relative to the
     reference; ``open_loop_limits_hz_db``
     ``[f_from, f_to, max_dB]`` on the SIDF loop; ``pseudo_sensitivity_max_db``; ``s_skip_db``
-    (seed eq. 4-6); ``tracking_band_hz``; ``reference_bandwidth_hz`` of the reference linear
+    (seed eq. 4-6); ``tracking_band_hz`` (``None``: seed eq. 4-21, ``f_skip`` to the reference's
+    first 0 dB crossing of ``|S_lin|``); ``reference_bandwidth_hz`` of the reference linear
     controller; GFA budget ``gfa_maxiter`` x ``gfa_popsize`` (+ ``gfa_local_evals``
     Nelder–Mead evaluations); ``esc_box_factor``. The ESC box
     is set around the GFA design, so ``lower``/``upper`` are refused."""
@@ -83,7 +84,7 @@ class GfbiSpec(ControllerSpecBase):
     )
     pseudo_sensitivity_max_db: float = 6.0
     s_skip_db: float = -26.0
-    tracking_band_hz: BandHz = (2.0, 10.0)
+    tracking_band_hz: BandHz | None = None
     reference_bandwidth_hz: float = Field(default=150.0, gt=0.0)
     # 20 x 12 (was 10 x 8, where the DE had not converged: the job's seed, which seeds it,
     # picked the design); the use-case-1 target is nearly flat along the integrator/reset
@@ -102,8 +103,8 @@ class GfbiSpec(ControllerSpecBase):
     def _bands(self) -> GfbiSpec:
         if self.lower is not None:
             raise ValueError("lower/upper: the gfbi ESC box is set around the GFA design")
-        for name, bands in (("target_bands_hz", self.bands_hz()),
-                            ("tracking_band_hz", [self.tracking_band_hz])):  # fmt: skip
+        track = [] if self.tracking_band_hz is None else [self.tracking_band_hz]
+        for name, bands in (("target_bands_hz", self.bands_hz()), ("tracking_band_hz", track)):
             for lo, hi in bands:
                 if not (0 < lo < hi):
                     raise ValueError(f"{name}: every band needs 0 < f_from < f_to Hz")
@@ -116,12 +117,13 @@ class GfbiSpec(ControllerSpecBase):
         return USE_CASE_BANDS_HZ[self.use_case]
 
     def gfa_spec(self) -> GfaSpec:
+        track = self.tracking_band_hz
         return GfaSpec(
             target_bands_hz=self.bands_hz(),
             pseudo_sensitivity_max_db=self.pseudo_sensitivity_max_db,
             open_loop_limits_db=tuple(tuple(b) for b in self.open_loop_limits_hz_db),
             s_skip_db=self.s_skip_db,
-            tracking_band_hz=tuple(self.tracking_band_hz),
+            tracking_band_hz=None if track is None else (float(track[0]), float(track[1])),
         )
 
 
@@ -225,6 +227,12 @@ class GfaMethod(TuningMethod):
                                   seed=ctx.seed)  # fmt: skip
         return self.result
 
+    def passes_gate(self, ctx: TuningContext) -> bool:
+        """Whether the GFA's best design passes :attr:`gate` (the certificate for the plant
+        set): what an ESC box may be centred on, whether or not it met every GFA constraint."""
+        res = self.run(ctx)
+        return bool(self.gate(ctx.plant, self.family, res.theta[None, :]).feasible[0])
+
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         res = self.run(ctx)
         report = {
@@ -237,8 +245,10 @@ class GfaMethod(TuningMethod):
         }
         if self.problem is not None:  # the seed's figures of the design (plots, dB)
             report["describing"] = self.problem.curves(res.theta)
-        return Design(self.name, self.family, res.theta if res.feasible else None,
-                      gate=self.gate, report=report)  # fmt: skip
+        # the best design even where it misses a performance constraint (``gfa_feasible``
+        # false; under the seed's tracking constraint the linear twin cannot meet them all on
+        # some machines): the gate, not the GFA cost, decides whether it reaches the axis
+        return Design(self.name, self.family, res.theta, gate=self.gate, report=report)
 
 
 class GfbiTuning(FamilyTuning):
@@ -264,7 +274,7 @@ class GfbiTuning(FamilyTuning):
         linear = GfaMethod(IndustrialFamily(ctx.fs, 2), spec, "linear", "linear", stable)
         chosen = methods[spec.sequence]
         res = chosen.run(ctx)
-        if not res.feasible:
+        if not chosen.passes_gate(ctx):
             raise no_design_error(chosen, ctx)
         box = GfbiBoxFamily(chosen.family, res.theta, spec.esc_box_factor)
         esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi")
@@ -314,7 +324,7 @@ class _EscAround(_GatedEsc):
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         res = self.gfa.run(ctx)
-        if not res.feasible:
+        if not self.gfa.passes_gate(ctx):
             return Design(self.name, self.gfa.family, None)
         fam = self.gfa.family
         assert isinstance(fam, IndustrialFamily)
