@@ -60,16 +60,19 @@ def test_box_family_is_the_gfbi_at_the_design() -> None:
     assert box.from_unit(box.to_unit(centre)) == pytest.approx(centre)
 
 
-def test_setup_centres_the_esc_box_on_a_certified_gfa_design() -> None:
+def _wb_ref_setup(gfa: dict) -> tuple[Frd, TuningContext, object]:
+    """wb-ref's true FRF, a job's context on it and the gfbi setup of a GFA of budget ``gfa``."""
     axis = SimAxis("wb-ref")
     axis.configure()
     f = np.geomspace(0.5, 4900.0, 1500)
     plant = Frd(f, axis.stage.true_frf(f))
     ctx = TuningContext(10_000.0, plant, 1.5, np.array([0, 0, 1.5, 0, 0.0]), FeasibilitySpec(), 0)
-    spec = registry.parse_controller(
-        {"family": "gfbi", "gfa_maxiter": 2, "gfa_popsize": 4, "gfa_local_evals": 4}
-    )
-    setup = registry.tuning_for(spec).setup(ctx)
+    spec = registry.parse_controller({"family": "gfbi", **gfa})
+    return plant, ctx, registry.tuning_for(spec).setup(ctx)
+
+
+def test_setup_centres_the_esc_box_on_a_certified_gfa_design() -> None:
+    plant, ctx, setup = _wb_ref_setup({"gfa_maxiter": 2, "gfa_popsize": 4, "gfa_local_evals": 4})
     box = setup.search
     names = [m.name for m in setup.baseline_methods()]
     assert names == ["linear", "GFBI-serial", "GFBI-parallel", "ESC-linear"]
@@ -117,15 +120,7 @@ def test_a_certified_design_missing_a_constraint_still_centres_the_esc_box() -> 
     certified parallel design that is worse than the reference somewhere in [f_skip, f_track]:
     the ESC box is centred on it (the certificate, not the GFA cost, gates the axis) and its
     report says it missed a constraint."""
-    axis = SimAxis("wb-ref")
-    axis.configure()
-    f = np.geomspace(0.5, 4900.0, 1500)
-    plant = Frd(f, axis.stage.true_frf(f))
-    ctx = TuningContext(10_000.0, plant, 1.5, np.array([0, 0, 1.5, 0, 0.0]), FeasibilitySpec(), 0)
-    spec = registry.parse_controller(
-        {"family": "gfbi", "gfa_maxiter": 1, "gfa_popsize": 4, "gfa_local_evals": 0}
-    )
-    setup = registry.tuning_for(spec).setup(ctx)
+    plant, ctx, setup = _wb_ref_setup({"gfa_maxiter": 1, "gfa_popsize": 4, "gfa_local_evals": 0})
     par = setup.baselines["gfa"][2]
     d = par.design(ctx, None)
     assert d.name == "GFBI-parallel" and d.theta is not None
