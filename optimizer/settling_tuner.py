@@ -259,10 +259,11 @@ _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 # per call, points the hyperparameters are fitted to (the lowest J: the fit costs O(n^3 d)) and
 # how often they are refitted. Ordered candidates are screened (the checker's cheap sound
 # rejections) in calls of 8, 16, 32, ... 128, since a call has a fixed cost: the first feasible
-# is often among the first 8 (it lay anywhere from 0 to ~250, median 40-130, on the fleet
-# bench's box), and a trust region with none costs a few large calls instead of many small
-# ones; the rows the screen leaves get the full check one by one, in order, until one passes
-# (about one per experiment; the same verdicts either way)
+# lies anywhere from the first few to ~250 deep (median 40-130 on the fleet bench's box: the
+# model's favourites lie past the certified set's edge), and a trust region with none costs a
+# few large calls instead of many small ones; the rows the screen leaves get the full check
+# one by one, in order, until one passes (about one per experiment; the same verdicts either
+# way)
 _POOL_SIZE = 4096
 _CERTIFY_FIRST = 8
 _CERTIFY_MAX = 128
