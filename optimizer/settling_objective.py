@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from optimizer import unit_box
-from optimizer.settling_tuner import SettlingTuner, _BudgetExhausted
+from optimizer.settling_tuner import Measurement, SettlingTuner, _BudgetExhausted
 
 __all__ = ["SettlingObjective", "ObjectiveSpent"]
 
@@ -79,10 +79,33 @@ class SettlingObjective:
             m = self.tuner.measure(theta)
         except _BudgetExhausted as exc:
             raise ObjectiveSpent(exc.reason) from None
-        ts = m.settling_time_s if math.isfinite(m.settling_time_s) else 2.0 * self.window_s
         if fresh:
-            self.trace.append((ts, theta))
-        return float(ts)
+            self.trace.append((self._seconds(m), theta))
+        return self._seconds(m)
+
+    def start(self) -> np.ndarray | None:
+        """The tuner's prior designs measured first (:meth:`SettlingTuner.measure_priors`; call
+        it before any other experiment) and traced like every experiment: the unit-cube point
+        of the one that settled soonest, None without one; raises :class:`ObjectiveSpent` when
+        a budget ran out meanwhile (what was measured is traced)."""
+        spent = None
+        try:
+            self.tuner.measure_priors()
+        except _BudgetExhausted as exc:
+            spent = exc.reason
+        ms = [self.tuner.measured[k] for k in self.tuner.order]
+        self.trace.extend((self._seconds(m), m.theta) for m in ms)
+        if spent is not None:
+            raise ObjectiveSpent(spent)
+        if not ms:
+            return None
+        best = min(ms, key=self._seconds)
+        return unit_box.to_unit(best.theta, self._lower, self._upper, self._log)
+
+    def _seconds(self, m: Measurement) -> float:
+        # an experiment that tripped or that the axis refused has no settling time
+        ts = m.settling_time_s
+        return float(ts) if math.isfinite(ts) else 2.0 * self.window_s
 
     def best(self) -> tuple[float, np.ndarray] | None:
         """The traced experiment with the smallest settling time (s), or None."""

@@ -766,10 +766,11 @@ class SettlingTuner:
         ok = np.flatnonzero(self._best_profile() <= self.config.e_b_m)
         return int(ok[0]) if ok.size else None
 
-    def _measure_priors(self) -> None:
+    def measure_priors(self) -> None:
         """One experiment of every prior design inside the box that passes the certificate,
         in the given order (an earlier session's or a baseline's controller is a trace like
-        any other; one outside the box or uncertified is skipped, never run)."""
+        any other; one outside the box or uncertified is skipped, never run). :meth:`run`
+        starts with it; a general-purpose tuner's objective may too."""
         fam = self.family
         if self.priors.shape[0] == 0:
             return
@@ -798,7 +799,7 @@ class SettlingTuner:
         # every tau a level did not reach (none is a proof: a trace measured later may reach it)
         failed: set[int] = set()
         try:
-            self._measure_priors()
+            self.measure_priors()
             # The interval's upper end is itself a hypothesis: certify it first.
             tau = hi
             while True:

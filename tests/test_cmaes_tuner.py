@@ -141,7 +141,7 @@ def test_the_job_s_baseline_designs_are_measured_first_and_start_the_search(setu
         ctx, Lab(_fresh_client(), setup["traj"], _tuner(setup, None, budget=10).config, calls,
                  priors=priors),
     )  # fmt: skip
-    np.testing.assert_allclose(seen[0].theta, prior, rtol=1e-12)
+    np.testing.assert_array_equal(seen[0].theta, prior)  # the design itself, not a round trip
     assert d.summary["priors_measured"] == 1 and d.experiments == 10 == len(seen)
     # the result is the experiment that settled soonest, so none later than the prior's
     assert np.isfinite(seen[0].settling_time_s)

@@ -115,3 +115,14 @@ def test_model_levels_are_certified_and_replay_identically(problem):
     )
     np.testing.assert_array_equal(again.theta, first.theta)
     assert again.summary["history"] == first.summary["history"]
+
+
+def test_the_job_s_cmaes_starts_at_fba_and_the_peer_at_the_centre(problem):
+    """``cmaes-job`` runs a job's ``tuner = "cmaes"`` (from the baselines' designs: its first
+    experiment is FBA's design), the ``cmaes`` peer the same loop from the box's centre."""
+    fba = problem.baseline_designs()[0]
+    job, _ = tc.run_method(problem, "cmaes-job", 3, seed=0)
+    peer, _ = tc.run_method(problem, "cmaes", 3, seed=0)
+    assert len(job) == len(peer) == 3
+    np.testing.assert_array_equal(job[0][1], fba.theta)
+    assert not any(np.array_equal(t, fba.theta) for _, t in peer)

@@ -7,8 +7,11 @@ on an in-process simulated axis, two identifications, the robust certificate):
   family sets it up: the cascaded settling-time tuner);
 - ``direct``: the project's modified DIRECT on the settling time itself, without the cascade;
 - ``tpe`` / ``gp``: Optuna's TPE and GP samplers (the certificate's verdict told as a constraint,
-  ``Trial.set_constraint``), ``cmaes``: CMA-ES (:func:`~optimizer.cmaes_search.run_cmaes`, what
-  a job with ``tuner = "cmaes"`` runs; a rejected sample is resampled).
+  ``Trial.set_constraint``), ``cmaes``: CMA-ES (:func:`~optimizer.cmaes_search.run_cmaes`; a
+  rejected sample is resampled), from the box's centre as a user would run it;
+- ``cmaes-job``: not a peer but a job's ``tuner = "cmaes"`` (:class:`~optimizer.tuning.cmaes.
+  CmaesMethod` through the same lab as ``esc``: it starts from the baselines' designs too);
+  not in the default ``--methods``.
 
 The peers search the unit cube of the same box (log-scaled where the family is) and see the
 worst-case settling time (s) of the tuning window of each experiment (an unsettled move counts
@@ -47,6 +50,7 @@ from optimizer.direct import ModifiedDirect
 from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks
 from optimizer.studies.tuning_problem import TuningProblem, build_problem, validate, with_budget
+from optimizer.tuning.cmaes import CmaesMethod
 
 __all__ = [
     "METHODS",
@@ -60,6 +64,8 @@ __all__ = [
 
 BUDGETS = (100, 200, 400, 800)
 METHODS = ("esc", "direct", "tpe", "gp", "cmaes")
+#: the methods run as a job runs its tuner (the rest are peers on the black box)
+JOB_TUNERS = ("esc", "cmaes-job")
 #: the packages a peer needs (the ``study`` extra of pyproject.toml)
 PEER_MODULES = {"tpe": ("optuna",), "gp": ("optuna", "torch"), "cmaes": ("cma",)}
 
@@ -95,8 +101,13 @@ def _best_by_budget(trace: list[tuple[float, np.ndarray]], budgets: tuple[int, .
 
 
 # ---------------------------------------------------------------------- the methods
-def _esc(problem: TuningProblem, budget: int, seed: int) -> list[tuple[float, np.ndarray]]:
-    """The job's tuner: the pid setup's ESC through a lab with ``budget`` experiments."""
+def _job_tuner(problem: TuningProblem, budget: int, method: str) -> list[tuple[float, np.ndarray]]:
+    """A job's tuner (``esc``: the pid setup's default; ``cmaes-job``: ``tuner = "cmaes"``)
+    through a lab with ``budget`` experiments and the baselines' designs, as a job runs it."""
+    tuner = problem.setup.tuner
+    if method == "cmaes-job":
+        setup = problem.setup
+        tuner = CmaesMethod(setup.search, setup.certificate, tuner.bound_ratio)
     trace: list[tuple[float, np.ndarray]] = []
 
     def on_exp(d: dict) -> None:
@@ -104,8 +115,8 @@ def _esc(problem: TuningProblem, budget: int, seed: int) -> list[tuple[float, np
         ts = m.settling_time_s if math.isfinite(m.settling_time_s) else math.inf
         trace.append((ts, np.asarray(m.theta, float)))
 
-    cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-esc")
-    problem.setup.tuner.design(problem.ctx, problem.lab(cfg, TunerCallbacks(on_experiment=on_exp)))
+    cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-{method}")
+    tuner.design(problem.ctx, problem.lab(cfg, TunerCallbacks(on_experiment=on_exp)))
     return trace
 
 
@@ -156,8 +167,8 @@ def run_method(
     """One run of ``method`` on ``problem``: the (settling s, theta) of every experiment in
     order, and the wall time (s)."""
     t0 = time.perf_counter()
-    if method == "esc":
-        return _esc(problem, budget, seed), time.perf_counter() - t0
+    if method in JOB_TUNERS:
+        return _job_tuner(problem, budget, method), time.perf_counter() - t0
     obj = objective(problem, budget, method, free_per_experiment)
     try:
         _PEERS[method](obj, seed)
@@ -355,7 +366,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--machines", nargs="+", default=["wb-ref", "wb-001", "wb-002", "wb-003",
                                                       "wb-004"])  # fmt: skip
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS),
+                    choices=(*METHODS, "cmaes-job"))  # fmt: skip
     ap.add_argument("--budgets", nargs="+", type=int, default=list(BUDGETS))
     ap.add_argument("--out", type=Path, default=Path("runs/tuner-comparison"))
     ap.add_argument(

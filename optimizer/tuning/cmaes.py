@@ -19,7 +19,6 @@ import time
 
 import numpy as np
 
-from optimizer import unit_box
 from optimizer.cmaes_search import run_cmaes
 from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker
@@ -47,7 +46,7 @@ class CmaesMethod(AxisSearch):
         self.free_per_experiment = int(free_per_experiment)
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
-        tuner = self.tuner(ctx, lab)
+        tuner = self.tuner(ctx, lab, None if lab is None else self.prior_thetas(lab.priors))
         assert lab is not None  # self.tuner raised otherwise
         cfg = tuner.config
         obj = SettlingObjective(tuner, self.free_per_experiment)
@@ -69,9 +68,10 @@ class CmaesMethod(AxisSearch):
                 "feasible_in_batch": 0, "batch": 0,
             })  # fmt: skip
 
-        x0, n_priors, stop = self._start(obj, lab)
-        if stop is None:
-            stop = run_cmaes(obj, cfg.seed, progress, x0)
+        try:
+            stop = run_cmaes(obj, cfg.seed, progress, obj.start())
+        except ObjectiveSpent as spent:  # the priors spent a budget
+            stop = spent.reason
         best = obj.best()
         tau = None if best is None else settled_tau(best[1])
         res = TunerResult(
@@ -81,31 +81,9 @@ class CmaesMethod(AxisSearch):
             experiments=tuner.experiments, feasibility_checks=tuner.feasibility_checks,
             infeasible=tuner.infeasible, rejections=tuner.rejections, trips=tuner.trips,
             cache_hits=tuner.cache_hits, wall_s=time.perf_counter() - t0, stop_reason=stop,
-            history=[], status_counts=dict(tuner.status_counts), priors_measured=n_priors,
-            settling_times_s=[t for t, _ in obj.trace],
+            history=[], status_counts=dict(tuner.status_counts),
+            priors_measured=tuner.priors_measured, settling_times_s=[t for t, _ in obj.trace],
         )  # fmt: skip
         summary = {"method": "cmaes", **tuner_summary(res, cfg.e_b_m)}
         return Design(self.name, self.family, res.theta, experiments=res.experiments,
                       summary=summary)  # fmt: skip
-
-    def _start(self, obj: SettlingObjective, lab: Lab) -> tuple[np.ndarray | None, int, str | None]:
-        """Measure the lab's prior designs in this method's box that pass the certificate, in
-        order: ``(the best one's unit-cube point or None, how many were measured, the reason
-        a budget ran out meanwhile or None)``."""
-        fam = self.family
-        best: tuple[float, np.ndarray] | None = None
-        n = 0
-        for theta in self.prior_thetas(lab.priors):
-            u = unit_box.to_unit(theta, fam.lower, fam.upper, np.asarray(fam.log_scale, bool))
-            if not np.all((u >= 0.0) & (u <= 1.0)):
-                continue
-            try:
-                v = obj.value(u)
-            except ObjectiveSpent as spent:
-                return (None if best is None else best[1]), n, spent.reason
-            if v is None:
-                continue
-            n += 1
-            if best is None or v < best[0]:
-                best = (v, u)
-        return (None if best is None else best[1]), n, None

@@ -5,7 +5,7 @@ experiments on a family's search box, every candidate gated by the family's cert
 for ``bound_ratio x e_b`` (the validation is at ``e_b``). ``search`` overrides the job's
 tuner settings for the family (e.g. :data:`MODEL_SEARCH`: the model-based levels, issue 18).
 The lab's ``priors`` (the job's baseline designs) that are in the search coordinates are the
-tuner's first experiments (:meth:`EscMethod.prior_thetas`).
+tuner's first experiments (:meth:`AxisSearch.prior_thetas`).
 """
 
 from __future__ import annotations

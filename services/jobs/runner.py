@@ -216,15 +216,17 @@ class JobRun(JobAxis):
         def on_feasibility(d: dict) -> None:
             if self.replaying:
                 return
-            status, names = d.get("status"), list(self.family.names)
-            rows = list(zip(d["theta"], d["feasible"], d["reasons"], strict=False))
-            reasons = [[why] if isinstance(why, str) else list(why or []) for _, _, why in rows]
+            status = d.get("status")
+            reasons = [[r for r in ([why] if isinstance(why, str) else why or []) if r]
+                       for why in d["reasons"]]  # fmt: skip
+            # the batch as it came (the log converts it once, as columns)
             self.log.write_feasibilities(
-                [theta for theta, _, _ in rows], [bool(ok) for _, ok, _ in rows],
-                [[r for r in rs if r] for rs in reasons], theta_names=names,
-                details=None if status is None else
-                [{"certificate": str(status[i])} for i in range(len(rows))],
-            )  # fmt: skip
+                d["theta"],
+                d["feasible"],
+                reasons,
+                theta_names=list(self.family.names),
+                details=None if status is None else [{"certificate": str(x)} for x in status],
+            )
 
         def on_iteration(d: dict) -> None:
             with self.job.cond:
