@@ -10,8 +10,10 @@ FROM python:3.11-slim
 COPY --from=wheel /wheels /wheels
 RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels \
     # compile the numba kernels once, from the installed package: their cache lives next to
-    # it in site-packages, so no container pays the ~10 s compile at start-up
+    # it in site-packages, so no container pays the ~10 s compile at start-up (the stage's
+    # sample loop, and the certificate's segment screen, compiled at its import)
     && python -c "from services.bench.sim import measure; measure(repetitions=1, rounds=1)" \
+    && python -c "import optimizer.feasibility.segment_screen" \
     && useradd --system --uid 10001 --home-dir /data settle \
     && mkdir -p /data/runs && chown -R settle /data
 USER settle

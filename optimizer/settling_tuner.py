@@ -258,14 +258,15 @@ _STARVED = ("max_experiments_per_tau", STOP_MAX_EVALS, STOP_MAX_ITERS)
 # the model-based level search (search_model): global candidates and the candidates screened
 # per call, points the hyperparameters are fitted to (the lowest J: the fit costs O(n^3 d)) and
 # how often they are refitted. Ordered candidates are screened (the checker's cheap sound
-# rejections) in calls of 8, 16, 32, ... 128, since a call has a fixed cost: the first feasible
-# lies anywhere from the first few to ~250 deep (median 40-130 on the fleet bench's box: the
-# model's favourites lie past the certified set's edge), and a trust region with none costs a
-# few large calls instead of many small ones; the rows the screen leaves get the full check
-# one by one, in order, until one passes (about one per experiment; the same verdicts either
-# way)
+# rejections) in calls of 32, 64, 128, 128 ..., since a call has a fixed cost: the first
+# feasible lies anywhere from the first few to ~250 deep (median 127 and 158 on wb-ref and
+# wb-003: the model's favourites lie past the certified set's edge; from 8 up, five calls
+# reached the median, from 32 three, ~15 % less screen CPU), and a trust region with none
+# costs a few large calls instead of many small ones; the rows the screen leaves get the full
+# check one by one, in order, until one passes (about one per experiment; the same verdicts
+# and experiments either way)
 _POOL_SIZE = 4096
-_CERTIFY_FIRST = 8
+_CERTIFY_FIRST = 32
 _CERTIFY_MAX = 128
 # trust region: uniform and Gaussian candidates per experiment, largest side (unit cube), the
 # improving experiments in a row that double it, the relative decrease of J that counts

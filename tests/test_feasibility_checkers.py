@@ -153,6 +153,7 @@ def test_the_tuner_finds_the_same_first_feasible_through_the_screen(axis_plant) 
     for candidates ordered so that the first feasible lies deep in the list, and the full
     check sees a few of them, not all."""
     from optimizer.feasibility.checkers import ScreenedChecker, check_family
+    from optimizer.settling_tuner import _CERTIFY_FIRST, _CERTIFY_MAX
 
     axis, plant = axis_plant
     fam = PidFamily(FS)
@@ -180,7 +181,7 @@ def test_the_tuner_finds_the_same_first_feasible_through_the_screen(axis_plant) 
     assert 0 < sum(fully) < expected / 3  # the rows the screen cannot decide (unstable ones)
     # each row screened once, in the growing chunks up to the one holding the answer (the full
     # check of an undecided row does not screen it again)
-    ends = np.cumsum([min(8 * 2**i, 128) for i in range(20)])
+    ends = np.cumsum([min(_CERTIFY_FIRST * 2**i, _CERTIFY_MAX) for i in range(20)])
     assert sum(seen) == int(ends[np.searchsorted(ends, expected + 1)])
     # a checker without a screen: every chunk checked in full, the same row
     plain = SettlingTuner(AxisClient(axis), fam, plant, traj, config=cfg,

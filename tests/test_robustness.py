@@ -286,16 +286,76 @@ def test_the_lti_checkers_sensitivity_floor_screen_keeps_every_verdict() -> None
     assert not np.any(by_floor & full.feasible)
 
 
-def test_arc_distance_at_equals_arc_distance_on_every_segment() -> None:
-    """The few-segment evaluation uses arc_distance's neighbours, also at both grid ends."""
-    from optimizer.feasibility.nyquist import arc_distance, arc_distance_at
+def _screen_reference(
+    pset, c: np.ndarray, unc: float, at_least: float, every_segment: bool = False
+) -> np.ndarray:
+    """The segment screen from the full check's numpy pieces on the whole curve (the arcs,
+    chord allowances and radii of every segment, then the hull bound), read at the segments
+    next to the four least local minima of the floor's distance (or at every segment)."""
+    from optimizer.feasibility.nyquist import arc_distance, interpolation_uncertainty
+    from optimizer.feasibility.robustness import _hull_bound
+
+    n, nf = c.shape
+    loop = c * pset.nominal.response[None, :]
+    m = c * pset.bias_centre[None, :]
+    near = np.maximum(np.abs(1.0 + loop), np.abs(1.0 + m))
+    local = np.ones(near.shape, dtype=bool)
+    local[:, 1:] &= near[:, 1:] <= near[:, :-1]
+    local[:, :-1] &= near[:, :-1] <= near[:, 1:]
+    lines = np.argpartition(np.where(local, near, np.inf), 3, axis=1)[:, :4]
+    k = np.clip(lines[:, :, None] + np.arange(-2, 2), 0, nf - 2).reshape(n, -1)
+    if every_segment:
+        k = np.broadcast_to(np.arange(nf - 1), (n, nf - 1))
+    rows = np.broadcast_to(np.arange(n)[:, None], k.shape)
+    arc = arc_distance(loop)[rows, k]
+    allowance = unc * interpolation_uncertainty(loop)[rows, k]
+    rad = np.abs(c) * pset.nominal_radius[None, :]
+    d = arc - allowance - np.maximum(rad[rows, k], rad[rows, k + 1])
+    limit = np.inf if at_least <= 0.0 else 1.0 / at_least
+    seg = _hull_bound(loop, arc, allowance, m, c * pset.bias[None, :],
+                      np.abs(c) * pset.bias_radius[None, :], rows, k)  # fmt: skip
+    dist = np.where(d <= limit, np.maximum(d, seg), d)
+    dmin = np.min(np.where(np.isnan(dist), np.inf, dist), axis=1)
+    with np.errstate(divide="ignore"):
+        bound = np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+    return np.where(dmin <= limit, bound, 0.0)
+
+
+@pytest.mark.parametrize("unc", [0.0, 0.5])
+def test_the_compiled_segment_screen_equals_the_checks_numpy_formulas(unc: float) -> None:
+    """The compiled screen (``segment_screen.segment_distance_bound`` behind
+    ``sensitivity_screen``) gives the numpy formulas' values to 1e-12 on candidates on both
+    sides of the margin, with and without the chord allowance and the ``at_least`` cut."""
+    from optimizer.feasibility.robustness import sensitivity_screen
+
+    f, _, _, pset, theta = _two_frfs_and_candidates(11, 600)
+    c = FAM.frequency_response(theta, f)
+    for at_least in (0.0, 2.0):
+        ref = _screen_reference(pset, c, unc, at_least)
+        got = sensitivity_screen(pset, c, unc, at_least)
+        np.testing.assert_array_equal(got == 0.0, ref == 0.0)
+        np.testing.assert_allclose(got, ref, rtol=1e-12)
+        # both sides of the margin among the worked-out ones
+        assert 50 < np.count_nonzero(ref >= 2.0) < 550
+
+
+def test_the_compiled_segment_screen_on_every_segment_equals_the_whole_curve() -> None:
+    """With as many minima as lines the compiled screen covers every segment, the two at the
+    grid's ends included (their arcs use the one neighbour there is), and gives the whole
+    curve's least distance of the numpy formulas."""
+    from optimizer.feasibility.robustness import sensitivity_screen
 
     rng = np.random.default_rng(2)
     f = np.geomspace(10.0, 4000.0, 40)
-    theta = FAM.from_unit(rng.random((30, 4)))
-    loop = PLANT.frf(f)[None, :] * FAM.frequency_response(theta, f)
-    rows, k = np.meshgrid(np.arange(30), np.arange(39), indexing="ij")
-    np.testing.assert_allclose(arc_distance_at(loop, rows, k), arc_distance(loop), rtol=1e-12)
+    first = Frd(f, PLANT.frf(f))
+    second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
+    from optimizer.feasibility.uncertainty import plant_set
+
+    pset = plant_set(first, second)
+    c = FAM.frequency_response(FAM.from_unit(rng.random((30, 4))), f)
+    got = sensitivity_screen(pset, c, 0.5, minima=f.size)
+    ref = _screen_reference(pset, c, 0.5, 0.0, every_segment=True)
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
 
 
 @pytest.mark.parametrize("unc", [0.0, 0.5])

@@ -252,19 +252,6 @@ def _nearer_arc(
     return np.min(_arc_distance(a[None], b[None], np.stack([prev, nxt]), target), axis=0)
 
 
-def arc_distance_at(
-    L: np.ndarray, rows: np.ndarray, k: np.ndarray, target: complex = -1.0
-) -> np.ndarray:
-    """``arc_distance(L, target)[rows, k]`` on a few segments only (``rows``, ``k``: index
-    arrays of one shape into ``L (n, m)``, ``m >= 3``, ``0 <= k <= m - 2``), with the same
-    neighbours as :func:`arc_distance`."""
-    m = L.shape[-1]
-    a, b = L[rows, k], L[rows, k + 1]
-    prev = L[rows, np.where(k > 0, k - 1, 2)]
-    nxt = L[rows, np.where(k + 2 < m, k + 2, m - 3)]
-    return _nearer_arc(a, b, prev, nxt, target)
-
-
 def arc_resolves(
     L: np.ndarray, margin: np.ndarray, target: complex = -1.0, where: np.ndarray | None = None
 ) -> np.ndarray:

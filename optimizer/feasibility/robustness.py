@@ -23,11 +23,11 @@ from optimizer.feasibility.nyquist import (
     NyquistOptions,
     NyquistResult,
     arc_distance,
-    arc_distance_at,
     interpolation_uncertainty,
     nyquist_test,
     segment_distance,
 )
+from optimizer.feasibility.segment_screen import segment_distance_bound
 from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd, FrdError
 
@@ -278,45 +278,21 @@ def sensitivity_screen(
     local minima, where the loops pass ``-1`` closest (on wb-ref's ESC run they decided
     99.9 % of the candidates the check rejects for the margin after the floor, with 16 of
     259 segments). The hull bound, the costly part, is needed only where the disk bound is
-    within ``1 / at_least``. The values are the check's own formulas on those segments;
-    rounding may differ in the last bits (another array layout), so a caller compares with
-    a small tolerance.
+    within ``1 / at_least``. The values are the check's own formulas on those segments,
+    compiled (:mod:`~optimizer.feasibility.segment_screen`: one pass per candidate instead of
+    ~40 array calls per batch); rounding may differ in the last bits, so a caller compares
+    with a small tolerance.
     """
-    c = np.atleast_2d(controller)
-    n, nf = c.shape
-    loop = c * plants.nominal.response[None, :]
-    c_abs = np.abs(c)
-    rad = c_abs * plants.nominal_radius[None, :]
-    m = c * plants.bias_centre[None, :]
-    near = np.maximum(np.abs(1.0 + loop), np.abs(1.0 + m))
-    local = np.ones(near.shape, dtype=bool)
-    local[:, 1:] &= near[:, 1:] <= near[:, :-1]
-    local[:, :-1] &= near[:, :-1] <= near[:, 1:]
-    j = min(minima, nf)
-    lines = np.argpartition(np.where(local, near, np.inf), j - 1, axis=1)[:, :j]
-    k = np.clip(lines[:, :, None] + np.arange(-2, 2), 0, nf - 2).reshape(n, -1)
-    rows = np.broadcast_to(np.arange(n)[:, None], k.shape)
-    arc = arc_distance_at(loop, rows, k)
-    allowance = None
-    d = arc
-    if uncertainty_factor > 0.0:
-        allowance = uncertainty_factor * interpolation_uncertainty(loop)[rows, k]
-        d = d - allowance
-    d = d - np.maximum(rad[rows, k], rad[rows, k + 1])
-    # max(d, hull) > 1 / at_least wherever d is: the hull only where d is within it
+    c = np.ascontiguousarray(np.atleast_2d(controller), dtype=complex)
     limit = np.inf if at_least <= 0.0 else 1.0 / at_least
-    near_rows, near_k = np.nonzero(d <= limit)
-    dist = np.where(np.isnan(d), np.inf, d)  # a nan says nothing (the check decides it)
-    if near_rows.size:
-        pick = (rows[near_rows, near_k], k[near_rows, near_k])
-        seg = _hull_bound(
-            loop, arc[near_rows, near_k],
-            None if allowance is None else allowance[near_rows, near_k],
-            m, c * plants.bias[None, :], c_abs * plants.bias_radius[None, :], *pick,
-        )  # fmt: skip
-        both = np.maximum(d[near_rows, near_k], seg)
-        dist[near_rows, near_k] = np.where(np.isnan(both), np.inf, both)
-    dmin = np.min(dist, axis=1)
+    dmin = segment_distance_bound(
+        c, np.ascontiguousarray(plants.nominal.response, dtype=complex),
+        np.ascontiguousarray(plants.nominal_radius, dtype=float),
+        np.ascontiguousarray(plants.bias_centre, dtype=complex),
+        np.ascontiguousarray(plants.bias, dtype=complex),
+        np.ascontiguousarray(plants.bias_radius, dtype=float),
+        float(uncertainty_factor), float(limit), int(minima),
+    )  # fmt: skip
     with np.errstate(divide="ignore"):
         bound = np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
     return np.where(dmin <= limit, bound, 0.0)
