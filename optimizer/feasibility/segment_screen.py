@@ -1,14 +1,14 @@
 """The certificate's segment screen compiled: :func:`segment_distance_bound`.
 
 :func:`~optimizer.feasibility.robustness.sensitivity_screen` looks at 16 segments per
-candidate, and the tuner screens ~100 candidates per experiment in chunks of 8 to 128. Written
-with numpy, each chunk paid ~40 array calls whatever its size (~1.1 ms for 8 candidates, 3.3 ms
-for 128 on wb-ref): a fifth of a fleet worker's CPU per experiment. Here one compiled pass per
-candidate does the same arithmetic on scalars (the formulas of
-:func:`~optimizer.feasibility.nyquist.arc_distance` (on the few segments),
+candidate, and the tuner screens ~100-250 candidates per experiment in calls of 32 to 128.
+Written with numpy, a call paid ~40 array operations whatever its size (~1.1 ms for 8
+candidates, 3.3 ms for 128 on wb-ref): the largest share of a fleet worker's CPU per
+experiment. Here one compiled pass per candidate does the same arithmetic on scalars: the
+formulas of :func:`~optimizer.feasibility.nyquist.arc_distance`,
 :func:`~optimizer.feasibility.nyquist.interpolation_uncertainty` and
-:func:`~optimizer.feasibility.robustness._hull_bound`; ``tests/test_robustness.py`` compares
-the two to 1e-12 on random candidates).
+:func:`~optimizer.feasibility.robustness._hull_bound` on the few segments
+(``tests/test_robustness.py`` compares the two to 1e-12 on random candidates).
 
 Any set of segments gives a lower bound of the check's ``max |S|``, so the screen stays sound
 whichever segments it picks; it picks the ones the numpy version picked (the two on either
