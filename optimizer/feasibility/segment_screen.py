@@ -244,17 +244,18 @@ def segment_distance_bound(
                     )
                 ck, ck1 = controller[i, k], controller[i, k + 1]
                 ca, cb = abs(ck), abs(ck1)
-                shrink = allowance + _nanmax(ca * nominal_radius[k], cb * nominal_radius[k + 1])
+                radius = _nanmax(ca * nominal_radius[k], cb * nominal_radius[k + 1])
                 # a segment whose disk bound is beyond the limit even on the whole circles
                 # cannot bring the least within it (and beyond it the value is not reported)
                 lb1 = _circle_distance(c1, r1, flat1, chord, target)
                 lb2 = _circle_distance(c2, r2, flat2, chord, target)
-                if min(lb1, lb2) - shrink > limit:
+                if min(lb1, lb2) - allowance - radius > limit:
                     continue
                 d1 = _arc_distance(a, b, prev, c1, r1, flat1, chord, target)
                 d2 = _arc_distance(a, b, nxt, c2, r2, flat2, chord, target)
                 arc = math.nan if (d1 != d1 or d2 != d2) else min(d1, d2)
-                d = arc - allowance - _nanmax(ca * nominal_radius[k], cb * nominal_radius[k + 1])
+                # in the numpy formula's order: (arc - allowance) - radius
+                d = arc - allowance - radius
                 if d <= limit:
                     lo, hi = ck * bias_centre[k], ck1 * bias_centre[k + 1]
                     blo, bhi = ck * bias[k], ck1 * bias[k + 1]
