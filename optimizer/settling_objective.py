@@ -79,9 +79,10 @@ class SettlingObjective:
             m = self.tuner.measure(theta)
         except _BudgetExhausted as exc:
             raise ObjectiveSpent(exc.reason) from None
+        seconds = self._seconds(m)
         if fresh:
-            self.trace.append((self._seconds(m), theta))
-        return self._seconds(m)
+            self.trace.append((seconds, theta))
+        return seconds
 
     def start(self) -> np.ndarray | None:
         """The tuner's prior designs measured first (:meth:`SettlingTuner.measure_priors`; call

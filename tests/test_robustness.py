@@ -344,13 +344,12 @@ def test_the_compiled_segment_screen_on_every_segment_equals_the_whole_curve() -
     grid's ends included (their arcs use the one neighbour there is), and gives the whole
     curve's least distance of the numpy formulas."""
     from optimizer.feasibility.robustness import sensitivity_screen
+    from optimizer.feasibility.uncertainty import plant_set
 
     rng = np.random.default_rng(2)
     f = np.geomspace(10.0, 4000.0, 40)
     first = Frd(f, PLANT.frf(f))
     second = Frd(f, first.response * (1.0 + 0.06 * np.exp(1j * rng.uniform(-1, 1, f.size))))
-    from optimizer.feasibility.uncertainty import plant_set
-
     pset = plant_set(first, second)
     c = FAM.frequency_response(FAM.from_unit(rng.random((30, 4))), f)
     got = sensitivity_screen(pset, c, 0.5, minima=f.size)

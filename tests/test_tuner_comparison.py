@@ -126,3 +126,21 @@ def test_the_job_s_cmaes_starts_at_fba_and_the_peer_at_the_centre(problem):
     assert len(job) == len(peer) == 3
     np.testing.assert_array_equal(job[0][1], fba.theta)
     assert not any(np.array_equal(t, fba.theta) for _, t in peer)
+
+
+def test_the_cpu_account_times_the_parts_of_the_same_run(problem):
+    """optimizer.studies.tuner_cpu: the parts it times are within the run's CPU, the timers are
+    removed afterwards, and its digest is that of the same ESC run's experiments."""
+    from optimizer.feasibility.checkers import ScreenedChecker
+    from optimizer.studies import tuner_cpu
+
+    screen = ScreenedChecker.screen
+    out = tuner_cpu.measure(problem, 12)
+    assert ScreenedChecker.screen is screen
+    assert out["experiments"] == 12 and out["machine"] == "wb-ref"
+    names = ("screen", "full_check", "gp_fit", "gp_posterior", "gp_predict", "experiment")
+    parts = [out[f"{k}_ms"] for k in names]
+    assert all(v > 0 for v in parts)
+    assert sum(parts) <= out["cpu_ms_per_experiment"] * 1.01
+    trace, _ = tc.run_method(problem, "esc", 12, 0)
+    assert out["digest"] == tuner_cpu.digest(trace)

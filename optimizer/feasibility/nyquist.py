@@ -240,15 +240,8 @@ def arc_distance(L: np.ndarray, target: complex = -1.0) -> np.ndarray:
     a, b = L[..., :-1], L[..., 1:]
     prev = np.concatenate([L[..., 2:3], L[..., :-2]], axis=-1)  # L[k-1]; for k = 0: L[2]
     nxt = np.concatenate([L[..., 2:], L[..., -3:-2]], axis=-1)  # L[k+2]; for the last: L[m-3]
-    return _nearer_arc(a, b, prev, nxt, target)
-
-
-def _nearer_arc(
-    a: np.ndarray, b: np.ndarray, prev: np.ndarray, nxt: np.ndarray, target: complex
-) -> np.ndarray:
-    """The smaller :func:`_arc_distance` of the arcs through ``prev`` and through ``nxt``, both
-    in one set of array operations (numpy's per-call cost is most of the work on the few
-    segments per candidate the certificate's screen looks at)."""
+    # the two arcs in one set of array operations (numpy's per-call cost is most of the work
+    # on one candidate's curve, as the full check sees it)
     return np.min(_arc_distance(a[None], b[None], np.stack([prev, nxt]), target), axis=0)
 
 

@@ -39,13 +39,6 @@ def _nanmax(a: float, b: float) -> float:
 
 
 @njit(inline="always")
-def _pymod(x: float, y: float) -> float:
-    """``np.mod`` for floats (numba's ``%`` is Python's: ``fmod``, moved to the sign of
-    ``y``, as numpy's)."""
-    return x % y
-
-
-@njit(inline="always")
 def _segment_distance(a: complex, b: complex, target: complex) -> float:
     """Distance from ``target`` to the segment ``a -> b`` (as ``nyquist.segment_distance``)."""
     a0 = a - target
@@ -88,16 +81,17 @@ def _arc_distance(
     ``(c, r)`` through ``a``, ``b``, ``q`` that does not pass ``q`` (``chord`` when flat)."""
     if flat:
         return chord
+    # numba's float % is Python's, as np.mod: fmod moved to the sign of the divisor
     th_a = math.atan2((a - c).imag, (a - c).real)
     th_b = math.atan2((b - c).imag, (b - c).real)
     th_q = math.atan2((q - c).imag, (q - c).real)
-    s_ab = _pymod(th_b - th_a, _TWO_PI)
-    if _pymod(th_q - th_a, _TWO_PI) < s_ab:
+    s_ab = (th_b - th_a) % _TWO_PI
+    if (th_q - th_a) % _TWO_PI < s_ab:
         start, span = th_b, _TWO_PI - s_ab
     else:
         start, span = th_a, s_ab
     w = target - c
-    if _pymod(math.atan2(w.imag, w.real) - start, _TWO_PI) <= span:
+    if (math.atan2(w.imag, w.real) - start) % _TWO_PI <= span:
         return abs(abs(w) - r)
     ea, eb = abs(a - target), abs(b - target)
     if ea != ea or eb != eb:

@@ -216,6 +216,7 @@ class GfaMethod(TuningMethod):
         self.gate = gate
         self.result: GfaResult | None = None
         self.problem: GfaProblem | None = None
+        self._passes: bool | None = None  # the gate's verdict on the result, once
 
     def run(self, ctx: TuningContext) -> GfaResult:
         if self.result is None:
@@ -230,8 +231,10 @@ class GfaMethod(TuningMethod):
     def passes_gate(self, ctx: TuningContext) -> bool:
         """Whether the GFA's best design passes :attr:`gate` (the certificate for the plant
         set): what an ESC box may be centred on, whether or not it met every GFA constraint."""
-        res = self.run(ctx)
-        return bool(self.gate(ctx.plant, self.family, res.theta[None, :]).feasible[0])
+        if self._passes is None:
+            res = self.run(ctx)
+            self._passes = bool(self.gate(ctx.plant, self.family, res.theta[None, :]).feasible[0])
+        return self._passes
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
         res = self.run(ctx)
