@@ -212,6 +212,8 @@ def test_the_driver_waits_on_status_notifications_not_polls(rig, local):
     assert res.status == "ok"
     np.testing.assert_array_equal(res.e, local.run_experiment(req).e)
     assert drv.notifications - before >= 2  # RUNNING, DONE
+    # the notification's ctypes thunk outlives its deletion (a dispatch in flight at close)
+    assert drv._thunks and all(callable(f) for f in drv._thunks)
     # polling at 0.5 ms (no notifications) would read ~2000 times in that second
     assert len(reads) <= took / FALLBACK_POLL_S + 1, (len(reads), took)
 

@@ -125,6 +125,11 @@ class AdsDriver:
         self._pushed_at = 0.0
         self._polled_at = 0.0
         self._notes: tuple[int, int] | None = None
+        # the ctypes thunks of our notifications, held for the driver's life: pyads drops its
+        # own reference when a notification is deleted, and a dispatch still running on the
+        # ADS library's thread then returns into freed memory (a segfault in close(), seen once
+        # in the suite); a few hundred bytes per connection
+        self._thunks: list[object] = []
         self.notifications = 0  # received, for tests and the bench
         if target.local_net_id:
             pyads.open_port()
@@ -189,6 +194,9 @@ class AdsDriver:
             )
         except pyads.ADSError:
             self._notes = None
+            return
+        handle = self._notes[0]
+        self._thunks += [f for (_, h), f in pyads.pyads_ex.callback_store.items() if h == handle]
 
     def _on_status(self, notification, _data) -> None:
         """ADS notification thread: keep the pushed ``stStatus``, wake the waiter."""
