@@ -145,6 +145,33 @@ def test_abort_stops_a_paced_run_early(make, sim):
     assert out["r"].status == "tripped" and "abort" in out["r"].reason
 
 
+@pytest.mark.parametrize("driver", [False, True])
+def test_a_paced_run_ends_its_machine_time_after_its_start_not_after_the_computing(
+    driver, sim, monkeypatch
+):
+    """A real move ends its machine time after it starts: the simulation's computing lies
+    inside the paced hold, not before it (slowed here by 0.25 s to tell the two apart)."""
+    real = sim_exp.run_motion
+
+    def slow(*a, **k):
+        time.sleep(0.25)
+        return real(*a, **k)
+
+    monkeypatch.setattr(sim_exp, "run_motion", slow)
+    axis = (
+        DriverAxis(SimDriver(MACHINE, pace=1.0), MACHINE) if driver else SimAxis(MACHINE, pace=1.0)
+    )
+    axis.configure()
+    axis.activate()
+    req = _ref(sim, trajectory=TrajectoryMsg(moves=[MoveMsg(distance_m=1e-3, dwell_s=0.6)]))
+    t0 = time.monotonic()
+    res = axis.run_experiment(req)
+    took = time.monotonic() - t0
+    assert res.status == "ok"
+    assert res.duration_s > 0.5
+    assert res.duration_s <= took < res.duration_s + 0.15
+
+
 def test_lifecycle_transitions_and_recovery():
     driver = SimDriver(MACHINE)
     axis = DriverAxis(driver, MACHINE)

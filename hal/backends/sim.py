@@ -3,9 +3,11 @@
 This is the only place where HAL messages are mapped to ``sim_backend`` types
 (:class:`~sim_backend.controller.ControllerDescription`, :class:`~sim_backend.trajectory.Task`).
 
-``pace`` makes the simulation behave like a real axis in time: after computing, the result is held
-back for ``pace`` x the experiment's machine time (1.0 = real time), and :meth:`SimAxis.abort`
-ends that wait early with a ``tripped`` result. With ``pace = 0`` (the default) it returns at once.
+``pace`` makes the simulation behave like a real axis in time: the result is held back until
+``pace`` x the experiment's machine time (1.0 = real time) after the request was taken, as a
+real move ends its machine time after its start however long the simulation took to compute
+(the ADS target's emulated PLC does the same), and :meth:`SimAxis.abort` ends that wait early
+with a ``tripped`` result. With ``pace = 0`` (the default) it returns at once.
 """
 
 from __future__ import annotations
@@ -196,10 +198,12 @@ class SimAxis(Axis):
             "compute_s": time.perf_counter() - t0,
         }
 
-    def _hold(self, machine_time_s: float) -> bool:
-        """Wait out the paced duration; False if aborted meanwhile."""
+    def _hold(self, machine_time_s: float, started: float) -> bool:
+        """Wait until the paced duration from ``started`` (``time.perf_counter``, s) is over;
+        False if aborted meanwhile."""
         if self.pace > 0:
-            return not self._abort.wait(self.pace * machine_time_s)
+            left = started + self.pace * machine_time_s - time.perf_counter()
+            return not self._abort.wait(max(left, 0.0))
         return not self._abort.is_set()
 
     def run_experiment(self, req: ExperimentRequest) -> ExperimentResult:
@@ -215,7 +219,7 @@ class SimAxis(Axis):
             self.stage, desc, signals, req.repetitions, req.seed, sim_limits(req.limits), req.noise
         )
         result = motion_to_result(req.experiment_id, res, req.channels, self._meta(t0))
-        if not self._hold(result.duration_s):
+        if not self._hold(result.duration_s, t0):
             return _aborted(result)
         return result
 
@@ -238,7 +242,7 @@ class SimAxis(Axis):
                 meta=meta,
             )  # fmt: skip
         result = identification.estimate_to_result(req, ms, res.u, res.y, w, meta)
-        if not self._hold(w.size / stage.fs):
+        if not self._hold(w.size / stage.fs, t0):
             return result.model_copy(update={"status": "tripped", "reason": "aborted by request"})
         return result
 

@@ -3,13 +3,15 @@
 It behaves like a drive as far as the protocol shows: uploads are validated when they arrive,
 ``run`` returns at once and the loop runs on the drive's own thread, ``wait`` polls, ``abort``
 stops it. The loop itself is :mod:`sim_backend.experiment` on the machine's stage; ``pace`` holds
-the run for ``pace`` x its machine time (1.0 = real time) so that aborts and timeouts can be
+the run until ``pace`` x its machine time after its start (1.0 = real time; the computing inside it,
+as a real move) so that aborts and timeouts can be
 exercised. Used to test :class:`~hal.backends.driver.DriverAxis` for real.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 
@@ -97,9 +99,12 @@ class SimDriver:
         return cap
 
     def _loop(self) -> None:
+        started = time.monotonic()
         cap = self._simulate()
         if self.pace > 0:
-            self._stop.wait(self.pace * cap.channels["r"].size / self.stage.fs)
+            # the machine time counts from the start, the computing inside it (a real move)
+            due = started + self.pace * cap.channels["r"].size / self.stage.fs
+            self._stop.wait(max(due - time.monotonic(), 0.0))
         self._capture = cap
         self._limits = None  # one run per arm
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 
+from optimizer.feasibility.compiled_check import kernel_array, low_end_worst
 from optimizer.frf_data import Frd, FrdError
 
 
@@ -256,17 +257,24 @@ def _edge_max_ratio(a: np.ndarray, d: np.ndarray, cc: np.ndarray) -> np.ndarray:
     return best
 
 
-def low_end_sensitivity(model: LowFrequencyModel, f_hz: np.ndarray, controller: np.ndarray):
+def low_end_sensitivity(
+    model: LowFrequencyModel, f_hz: np.ndarray, controller: np.ndarray, compiled: bool = True
+):
     """Worst ``|S|`` over every plant of the box at each ``f_hz`` below ``f_1``.
 
     controller: ``C`` (N/m) at ``f_hz``, ``(n, n_low)``. Returns ``(n, n_low)`` (linear, ``inf``
     where some plant of the box puts a closed-loop pole on the axis, and everywhere when the
-    model is not consistent with the data).
+    model is not consistent with the data). compiled: one compiled pass
+    (:func:`~optimizer.feasibility.compiled_check.low_end_worst`); False: the array
+    operations, the reference the tests hold it to.
     """
     cc = np.atleast_2d(np.asarray(controller, complex))
     if not model.consistent:
         return np.full(cc.shape, np.inf)
     re_lo, re_hi, im_lo, im_hi = _box(model, 2 * np.pi * np.asarray(f_hz, float))
+    if compiled:
+        box = (kernel_array(x, float, cc.shape[1:]) for x in (re_lo, re_hi, im_lo, im_hi))
+        return low_end_worst(kernel_array(cc, complex), *box)
     a, d = _edges(re_lo, re_hi, im_lo, im_hi)
     # the four edges at once (one set of array operations, not four: the tuner checks one
     # candidate at a time, where numpy's per-call cost is most of the work)

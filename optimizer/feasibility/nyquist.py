@@ -44,6 +44,7 @@ from enum import IntEnum
 
 import numpy as np
 
+from optimizer.feasibility.compiled_check import kernel_array, nyquist_codes
 from optimizer.frf_data import Frd, FrdError
 
 
@@ -302,6 +303,7 @@ def nyquist_test(
     dc_gain_sign: int = 1,
     radius: np.ndarray | None = None,
     near_dc: bool = False,
+    compiled: bool = True,
 ) -> NyquistResult:
     """Nyquist verdicts for a stack of loops.
 
@@ -321,6 +323,10 @@ def nyquist_test(
         real value ``L(0)`` and its short closing segment to the mirror point is safe wherever
         it stays clear of ``-1`` (``Re L > -1`` and ``|Im L| < |L + 1| / 2``), not only inside
         the unit disc.
+    compiled: with ``radius``, one compiled pass per loop
+        (:func:`~optimizer.feasibility.compiled_check.nyquist_codes`, the certificate's path:
+        ~60 us a loop against ~1.4 ms of numpy calls); False: these array operations, the
+        reference the tests hold it to.
     """
     opt = options or NyquistOptions()
     if int(n_integrators) != n_integrators or n_integrators < 0:
@@ -336,6 +342,9 @@ def nyquist_test(
     n = L.shape[0]
     if L.ndim != 2:
         raise FrdError("response", f"expected (n_candidates, n_freq), got {loop.response.shape}")
+    if radius is not None and compiled:
+        return _compiled_test(L, radius, loop.frequencies_hz, n0, int(n_unstable_poles),
+                              dc_gain_sign, near_dc, opt)  # fmt: skip
     reason = np.full(n, Reason.STABLE, dtype=np.int8)
 
     def flag(mask: np.ndarray, code: Reason) -> None:
@@ -431,5 +440,30 @@ def nyquist_test(
         decided=decided,
         encirclements=encircle_cw,
         closed_loop_unstable=z,
+        reason=reason,
+    )
+
+
+def _compiled_test(
+    L: np.ndarray, radius: np.ndarray, f_hz: np.ndarray, n0: int, n_unstable: int,
+    dc_gain_sign: int, near_dc: bool, opt: NyquistOptions,
+) -> NyquistResult:  # fmt: skip
+    """:func:`nyquist_test` with ``radius`` by the compiled kernel."""
+    options = np.array([
+        opt.asymptote_tol_deg, opt.max_relative_step, opt.max_step_hz, opt.resolution_level,
+        opt.near_unity, opt.max_phase_step_deg, opt.max_angle_step_deg, opt.uncertainty_factor,
+        opt.min_distance,
+    ], dtype=float)  # fmt: skip
+    reason, encircle_cw = nyquist_codes(
+        kernel_array(L, complex), kernel_array(radius, float, L.shape),
+        kernel_array(f_hz, float), n0, n_unstable, int(dc_gain_sign), bool(near_dc), options,
+        bool(opt.arc_between_lines),
+    )  # fmt: skip
+    decided = (reason == Reason.STABLE) | (reason == Reason.UNSTABLE)
+    return NyquistResult(
+        stable=reason == Reason.STABLE,
+        decided=decided,
+        encirclements=encircle_cw,
+        closed_loop_unstable=encircle_cw + n_unstable,
         reason=reason,
     )

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from optimizer.feasibility.compiled_check import curve_distance, kernel_array
 from optimizer.feasibility.low_frequency import low_end_sensitivity, nominal_response
 from optimizer.feasibility.nyquist import (
     NyquistOptions,
@@ -104,6 +105,7 @@ def sensitivity_peak(
     interpolation: str = "chord",
     bias: tuple[np.ndarray, np.ndarray] | None = None,
     bias_radius: np.ndarray | None = None,
+    compiled: bool = True,
 ) -> np.ndarray:
     """``max |1/(1+L)|`` over the interpolated loop in a band, per candidate ``(n,)`` (linear).
 
@@ -124,12 +126,16 @@ def sensitivity_peak(
     ``-1`` by the distance from ``-1`` to the convex hull of the two lines' segments, less the
     arc's approach to ``-1`` beyond the chord's (on the nominal ``loop``) and the larger
     ``bias_radius``; the larger of that and the disk bound counts (the truth is in both sets).
+    compiled: the bias case in one compiled pass per candidate
+    (:func:`~optimizer.feasibility.compiled_check.curve_distance`, the certificate's path);
+    False: the array operations, the reference the tests hold it to.
     """
     fb, pts = band_curve(loop, f_from_hz, f_to_hz)
     if pts.shape[1] == 0:
         return np.full(pts.shape[0], np.nan)
     if interpolation == "arc" and loop.frequencies_hz.size >= 3:
-        return _arc_peak(loop, f_from_hz, f_to_hz, uncertainty_factor, radius, bias, bias_radius)
+        return _arc_peak(loop, f_from_hz, f_to_hz, uncertainty_factor, radius, bias, bias_radius,
+                         compiled=compiled)  # fmt: skip
     if pts.shape[1] == 1:
         d = np.abs(pts[:, :1] + 1.0)
         seg_f = fb
@@ -178,27 +184,48 @@ def _arc_peak(
     radius: np.ndarray | None,
     bias: tuple[np.ndarray, np.ndarray] | None = None,
     bias_radius: np.ndarray | None = None,
+    compiled: bool = True,
 ) -> np.ndarray:
     """:func:`sensitivity_peak` with ``interpolation="arc"``."""
     resp = np.atleast_2d(loop.response)
     f = loop.frequencies_hz
+    overlap = (f[1:] >= f_from_hz) & (f[:-1] <= f_to_hz)
+    if radius is not None and bias is not None and bias_radius is not None and compiled:
+        shape = resp.shape
+        dmin = curve_distance(
+            kernel_array(resp, complex), kernel_array(radius, float, shape),
+            *(kernel_array(x, complex, shape) for x in bias),
+            kernel_array(bias_radius, float, shape), float(uncertainty_factor),
+            kernel_array(overlap, bool),
+        )  # fmt: skip
+    else:
+        dmin = _arc_distance_min(resp, overlap, uncertainty_factor, radius, bias, bias_radius)
+    with np.errstate(divide="ignore"):
+        return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+
+
+def _arc_distance_min(
+    resp: np.ndarray,
+    overlap: np.ndarray,
+    uncertainty_factor: float,
+    radius: np.ndarray | None,
+    bias: tuple[np.ndarray, np.ndarray] | None,
+    bias_radius: np.ndarray | None,
+) -> np.ndarray:
+    """The least distance of :func:`_arc_peak` over the band's segments ``overlap``, by array
+    operations (per candidate ``(n,)``)."""
     arc = arc_distance(resp, -1.0)
     d = arc
     unc = interpolation_uncertainty(resp) if uncertainty_factor > 0.0 else None
     if unc is not None:
         d = d - uncertainty_factor * unc
-    overlap = (f[1:] >= f_from_hz) & (f[:-1] <= f_to_hz)
     if radius is None:
-        dmin = np.min(d[:, overlap], axis=1)
-    else:
-        rad = np.atleast_2d(np.broadcast_to(radius, resp.shape))
-        d = np.where(overlap, d - np.maximum(rad[:, 1:], rad[:, :-1]), np.inf)
-        if bias is not None and bias_radius is not None:
-            dmin = _min_with_bias_hull(resp, arc, d, unc, uncertainty_factor, bias, bias_radius)
-        else:
-            dmin = np.min(d, axis=1)
-    with np.errstate(divide="ignore"):
-        return np.where(dmin > 0.0, 1.0 / np.maximum(dmin, 1e-300), np.inf)
+        return np.min(d[:, overlap], axis=1)
+    rad = np.atleast_2d(np.broadcast_to(radius, resp.shape))
+    d = np.where(overlap, d - np.maximum(rad[:, 1:], rad[:, :-1]), np.inf)
+    if bias is not None and bias_radius is not None:
+        return _min_with_bias_hull(resp, arc, d, unc, uncertainty_factor, bias, bias_radius)
+    return np.min(d, axis=1)
 
 
 def _min_with_bias_hull(

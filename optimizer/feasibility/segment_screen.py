@@ -149,6 +149,53 @@ def _vertex_curvature(loop: np.ndarray, j: int) -> float:
     return abs(loop[j + 1] - 2.0 * loop[j] + loop[j - 1]) / 8.0
 
 
+@njit(inline="always")
+def segment_disk(
+    loop: np.ndarray, radius: float, uncertainty_factor: float, k: int, limit: float
+) -> tuple[float, float, float, float, bool]:
+    """The disk bound of segment ``k`` of ``loop`` (``robustness._arc_peak``: ``(arc -
+    allowance) - radius``, ``radius`` the larger of its two lines' disk radii):
+    ``(d, chord, arc, allowance, beyond)``; ``beyond`` (``d`` inf, ``arc`` unset) when even
+    the whole circles lie further than ``limit``, so the segment cannot bring a least within
+    it."""
+    m = loop.shape[0]
+    target = complex(-1.0, 0.0)
+    a, b = loop[k], loop[k + 1]
+    prev = loop[k - 1] if k > 0 else loop[2]
+    nxt = loop[k + 2] if k + 2 < m else loop[m - 3]
+    chord = _segment_distance(a, b, target)
+    c1, r1, flat1 = _arc_circle(a, b, prev)
+    c2, r2, flat2 = _arc_circle(a, b, nxt)
+    allowance = 0.0
+    if uncertainty_factor > 0.0:
+        allowance = uncertainty_factor * _nanmax(
+            _vertex_curvature(loop, k), _vertex_curvature(loop, k + 1)
+        )
+    lb1 = _circle_distance(c1, r1, flat1, chord, target)
+    lb2 = _circle_distance(c2, r2, flat2, chord, target)
+    if min(lb1, lb2) - allowance - radius > limit:
+        return math.inf, chord, math.nan, allowance, True
+    d1 = _arc_distance(a, b, prev, c1, r1, flat1, chord, target)
+    d2 = _arc_distance(a, b, nxt, c2, r2, flat2, chord, target)
+    arc = math.nan if (d1 != d1 or d2 != d2) else min(d1, d2)
+    # in the numpy formula's order: (arc - allowance) - radius
+    return arc - allowance - radius, chord, arc, allowance, False
+
+
+@njit(inline="always")
+def segment_hull(
+    lo: complex, hi: complex, blo: complex, bhi: complex, rho: float, chord: float, arc: float,
+    allowance: float,
+) -> float:  # fmt: skip
+    """The bias segments' hull bound of a segment (``robustness._hull_bound``): the loops'
+    bias segments ``lo +- blo`` and ``hi +- bhi`` at its two lines, ``rho`` the larger of
+    their margins; ``chord`` and ``arc`` the nominal's distances there, ``allowance`` the
+    interpolation allowance."""
+    hull = _hull_distance(lo - blo, lo + blo, hi - bhi, hi + bhi, complex(-1.0, 0.0))
+    sag = _nanmax(chord - arc, 0.0)
+    return hull - sag - rho - allowance
+
+
 # compiled (or loaded from the cache) at import, not at the first screen: a job worker imports
 # the pipeline while it waits as the spare, so its first experiment does not wait ~0.4 s
 @njit(
@@ -176,7 +223,6 @@ def segment_distance_bound(
     """
     n, m = controller.shape
     out = np.empty(n)
-    target = complex(-1.0, 0.0)
     loop = np.empty(m, np.complex128)
     near = np.empty(m)
     j = min(minima, m)
@@ -222,41 +268,23 @@ def segment_distance_bound(
                     lines[q] = k
                     q += 1
         dmin = math.inf
+        crow = controller[i]
         for q in range(j):
             for off in range(-2, 2):
                 k = min(max(lines[q] + off, 0), m - 2)
-                a, b = loop[k], loop[k + 1]
-                prev = loop[k - 1] if k > 0 else loop[2]
-                nxt = loop[k + 2] if k + 2 < m else loop[m - 3]
-                chord = _segment_distance(a, b, target)
-                c1, r1, flat1 = _arc_circle(a, b, prev)
-                c2, r2, flat2 = _arc_circle(a, b, nxt)
-                allowance = 0.0
-                if uncertainty_factor > 0.0:
-                    allowance = uncertainty_factor * _nanmax(
-                        _vertex_curvature(loop, k), _vertex_curvature(loop, k + 1)
-                    )
-                ck, ck1 = controller[i, k], controller[i, k + 1]
+                ck, ck1 = crow[k], crow[k + 1]
                 ca, cb = abs(ck), abs(ck1)
                 radius = _nanmax(ca * nominal_radius[k], cb * nominal_radius[k + 1])
-                # a segment whose disk bound is beyond the limit even on the whole circles
-                # cannot bring the least within it (and beyond it the value is not reported)
-                lb1 = _circle_distance(c1, r1, flat1, chord, target)
-                lb2 = _circle_distance(c2, r2, flat2, chord, target)
-                if min(lb1, lb2) - allowance - radius > limit:
+                d, chord, arc, allowance, beyond = segment_disk(
+                    loop, radius, uncertainty_factor, k, limit
+                )
+                if beyond:
                     continue
-                d1 = _arc_distance(a, b, prev, c1, r1, flat1, chord, target)
-                d2 = _arc_distance(a, b, nxt, c2, r2, flat2, chord, target)
-                arc = math.nan if (d1 != d1 or d2 != d2) else min(d1, d2)
-                # in the numpy formula's order: (arc - allowance) - radius
-                d = arc - allowance - radius
                 if d <= limit:
-                    lo, hi = ck * bias_centre[k], ck1 * bias_centre[k + 1]
-                    blo, bhi = ck * bias[k], ck1 * bias[k + 1]
-                    hull = _hull_distance(lo - blo, lo + blo, hi - bhi, hi + bhi, target)
-                    sag = _nanmax(chord - arc, 0.0)
                     rho = _nanmax(ca * bias_radius[k], cb * bias_radius[k + 1])
-                    seg = hull - sag - rho - allowance
+                    seg = segment_hull(ck * bias_centre[k], ck1 * bias_centre[k + 1],
+                                       ck * bias[k], ck1 * bias[k + 1], rho, chord, arc,
+                                       allowance)  # fmt: skip
                     d = _nanmax(d, seg)
                 if d == d and d < dmin:
                     dmin = d
