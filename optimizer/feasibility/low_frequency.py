@@ -33,6 +33,7 @@ solve a quadratic) unless ``-C`` is inside (``inf``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.optimize import linprog
@@ -92,13 +93,14 @@ class LowFrequencyModel:
     reason: str
     options: LowFrequencyOptions
 
-    @property
+    # cached: the certificate reads both for every candidate it checks
+    @cached_property
     def integrators(self) -> int:
         """Pure integrators of the nominal plant: 0 spring, 1 damper, 2 free mass."""
         _, c, k = self.nominal
         return 0 if k > 0 else (1 if c > 0 else 2)
 
-    @property
+    @cached_property
     def nominal(self) -> tuple[float, float, float]:
         """``(m, c, k)`` of the nominal plant: the estimate clipped into the box (a member)."""
         bounds = (self.mass_kg, self.damping_n_s_per_m, self.stiffness_n_per_m)

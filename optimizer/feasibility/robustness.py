@@ -130,19 +130,19 @@ def sensitivity_peak(
     (:func:`~optimizer.feasibility.compiled_check.curve_distance`, the certificate's path);
     False: the array operations, the reference the tests hold it to.
     """
-    fb, pts = band_curve(loop, f_from_hz, f_to_hz)
-    if pts.shape[1] == 0:
-        return np.full(pts.shape[0], np.nan)
-    if interpolation == "arc" and loop.frequencies_hz.size >= 3:
+    f = loop.frequencies_hz
+    if max(f_from_hz, f[0]) > min(f_to_hz, f[-1]):  # the band misses the grid
+        return np.full(np.atleast_2d(loop.response).shape[0], np.nan)
+    if interpolation == "arc" and f.size >= 3:
         return _arc_peak(loop, f_from_hz, f_to_hz, uncertainty_factor, radius, bias, bias_radius,
                          compiled=compiled)  # fmt: skip
+    fb, pts = band_curve(loop, f_from_hz, f_to_hz)
     if pts.shape[1] == 1:
         d = np.abs(pts[:, :1] + 1.0)
         seg_f = fb
     else:
         d = segment_distance(pts, -1.0)
         seg_f = 0.5 * (fb[1:] + fb[:-1])
-    f = loop.frequencies_hz
     k = np.clip(np.searchsorted(f, seg_f, side="right") - 1, 0, f.size - 2)
     if uncertainty_factor > 0.0:
         unc = interpolation_uncertainty(np.atleast_2d(loop.response))
