@@ -143,3 +143,13 @@ def test_without_a_second_frf_the_check_is_unchanged(monkeypatch: pytest.MonkeyP
     np.testing.assert_array_equal(ours.feasible, ref.feasible)
     assert ours.reasons == ref.reasons
     assert 0 < np.count_nonzero(ref.feasible) < 300
+
+
+def test_the_kernels_reason_codes_are_nyquists() -> None:
+    from optimizer.feasibility import compiled_check as cc
+
+    codes = {"STABLE": cc._STABLE, "UNSTABLE": cc._UNSTABLE, "NON_FINITE": cc._NON_FINITE,
+             "HIGH_END_GAIN": cc._HIGH_END_GAIN, "LOW_END_NOT_ASYMPTOTIC": cc._LOW_END,
+             "COARSE_PHASE_STEP": cc._COARSE_PHASE, "NEAR_CRITICAL_POINT": cc._NEAR_CRITICAL,
+             "COARSE_SPACING": cc._COARSE_SPACING}  # fmt: skip
+    assert codes == {r.name: int(r) for r in Reason}

@@ -1,5 +1,5 @@
 """The certificate's full check compiled: the Nyquist test with plant disks, the ``|S|`` bound
-over the whole curve and the low-end box, each one pass per candidate.
+with bias segments over a band and the low-end box, each one pass per candidate.
 
 The tuner fully checks about one candidate per experiment (the screen rejects the rest), and
 on one candidate numpy's per-call cost was the check: ~1700 Python calls, ~3-4 ms, most of a
@@ -9,8 +9,8 @@ fleet worker's certificate CPU. These kernels do the same arithmetic as
 the whole band) and :func:`~optimizer.feasibility.low_frequency.low_end_sensitivity`, on
 scalars; :func:`~optimizer.feasibility.robustness.check_lti` calls them on the certificate's
 path and keeps the numpy functions for the others. Rounding may differ in the last bits
-(``atan2``, complex division, sums in another order), so the tests compare values to 1e-9
-relative and verdicts one for one, on random candidates and on every candidate of tuner runs.
+(``atan2``, complex division, sums in another order), so ``tests/test_compiled_check.py``
+compares values to 1e-12 relative and codes, verdicts and reasons one for one.
 
 ``cache=True``: compiled once per machine, loaded by each process at import.
 """
@@ -44,7 +44,7 @@ def kernel_array(x: np.ndarray, dtype: type, shape: tuple[int, ...] | None = Non
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
-# nyquist.Reason, as plain ints for the kernel
+# nyquist.Reason as plain ints (nyquist imports this module; the tests compare the two)
 _STABLE, _UNSTABLE, _NON_FINITE, _HIGH_END_GAIN = 0, 1, 2, 3
 _LOW_END, _COARSE_PHASE, _NEAR_CRITICAL, _COARSE_SPACING = 4, 5, 6, 7
 
