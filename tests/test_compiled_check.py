@@ -153,3 +153,22 @@ def test_the_kernels_reason_codes_are_nyquists() -> None:
              "COARSE_PHASE_STEP": cc._COARSE_PHASE, "NEAR_CRITICAL_POINT": cc._NEAR_CRITICAL,
              "COARSE_SPACING": cc._COARSE_SPACING}  # fmt: skip
     assert codes == {r.name: int(r) for r in Reason}
+
+
+def test_two_line_curves_and_broadcast_controllers_give_the_array_results() -> None:
+    """A two-line curve (too short for the kernel's arcs) and a controller constant over the
+    low grid ``(n, 1)`` give what the array operations give."""
+    f = np.array([1.0, 1.5])
+    for resp in ([[-1.2 + 0.3j, -0.9 + 0.1j]], [[-0.9 + 0.4j, -0.9 - 0.4j]]):
+        for n0, opt in ((1, NyquistOptions()), (0, NyquistOptions(arc_between_lines=False))):
+            args = (Frd(f, np.array(resp)), n0, 0, opt)
+            ours = nyquist_test(*args, radius=0.0)
+            ref = nyquist_test(*args, radius=0.0, compiled=False)
+            np.testing.assert_array_equal(ours.reason, ref.reason)
+    _, _, _, pset, _ = _two_frfs_and_candidates(9, 2)
+    fl = lf.low_grid(float(pset.plant.frequencies_hz[0]), pset.low.options)
+    c = np.array([[2e3 + 1e3j], [5e4 - 2e4j]])
+    ours = lf.low_end_sensitivity(pset.low, fl, c)
+    ref = lf.low_end_sensitivity(pset.low, fl, c, compiled=False)
+    assert ours.shape == ref.shape == (2, fl.size)
+    np.testing.assert_allclose(ours, ref, rtol=1e-12)

@@ -190,7 +190,8 @@ def nyquist_codes(
     """:func:`~optimizer.feasibility.nyquist.nyquist_test` with ``radius`` given, per
     candidate: ``(reason codes (n,), clockwise encirclements (n,))``.
 
-    loop: ``L`` ``(n, m)``; radius: its disks' radius ``(n, m)``; f_hz: the grid ``(m,)``;
+    loop: ``L`` ``(n, m)``, ``m >= 3`` (the arcs need a neighbour line); radius: its disks'
+    radius ``(n, m)``; f_hz: the grid ``(m,)``;
     options: ``NyquistOptions`` as ``[asymptote_tol_deg, max_relative_step, max_step_hz,
     resolution_level, near_unity, max_phase_step_deg, max_angle_step_deg, uncertainty_factor,
     min_distance]``.

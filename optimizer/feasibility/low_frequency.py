@@ -275,8 +275,9 @@ def low_end_sensitivity(
         return np.full(cc.shape, np.inf)
     re_lo, re_hi, im_lo, im_hi = _box(model, 2 * np.pi * np.asarray(f_hz, float))
     if compiled:
-        box = (kernel_array(x, float, cc.shape[1:]) for x in (re_lo, re_hi, im_lo, im_hi))
-        return low_end_worst(kernel_array(cc, complex), *box)
+        shape = np.broadcast_shapes(cc.shape, np.shape(re_lo))  # as the array operations'
+        box = (kernel_array(x, float, shape[1:]) for x in (re_lo, re_hi, im_lo, im_hi))
+        return low_end_worst(kernel_array(cc, complex, shape), *box)
     a, d = _edges(re_lo, re_hi, im_lo, im_hi)
     # the four edges at once (one set of array operations, not four: the tuner checks one
     # candidate at a time, where numpy's per-call cost is most of the work)

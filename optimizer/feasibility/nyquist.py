@@ -323,7 +323,7 @@ def nyquist_test(
         real value ``L(0)`` and its short closing segment to the mirror point is safe wherever
         it stays clear of ``-1`` (``Re L > -1`` and ``|Im L| < |L + 1| / 2``), not only inside
         the unit disc.
-    compiled: with ``radius``, one compiled pass per loop
+    compiled: with ``radius`` (and three lines or more), one compiled pass per loop
         (:func:`~optimizer.feasibility.compiled_check.nyquist_codes`, the certificate's path:
         ~60 us a loop against ~1.4 ms of numpy calls); False: these array operations, the
         reference the tests hold it to.
@@ -342,7 +342,8 @@ def nyquist_test(
     n = L.shape[0]
     if L.ndim != 2:
         raise FrdError("response", f"expected (n_candidates, n_freq), got {loop.response.shape}")
-    if radius is not None and compiled:
+    # the kernel's arcs and curvature need three lines (a two-line curve takes the array path)
+    if radius is not None and compiled and L.shape[1] >= 3:
         return _compiled_test(L, radius, loop.frequencies_hz, n0, int(n_unstable_poles),
                               dc_gain_sign, near_dc, opt)  # fmt: skip
     reason = np.full(n, Reason.STABLE, dtype=np.int8)
