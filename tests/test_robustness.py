@@ -212,8 +212,7 @@ def test_bias_segment_bound_holds_for_sampled_plants_of_the_set() -> None:
 def test_bias_hull_bound_evaluated_near_the_peak_only_equals_the_dense_bound() -> None:
     """The hull bound is evaluated only on segments that can lower the minimum distance; the
     |S| peak must be exactly the one of the dense evaluation (every segment, as written in
-    the docstring of ``sensitivity_peak``), for many loops, bands and uncertainty factors; the
-    compiled pass to 1e-12 (its scalar rounding)."""
+    the docstring of ``sensitivity_peak``), for many loops, bands and uncertainty factors."""
     from optimizer.feasibility.nyquist import arc_distance, interpolation_uncertainty
     from optimizer.feasibility.nyquist import segment_distance as seg_dist
     from optimizer.feasibility.robustness import hull_distance
@@ -231,13 +230,9 @@ def test_bias_hull_bound_evaluated_near_the_peak_only_equals_the_dense_bound() -
     disk = np.abs(half) + rho
     kinds: set[bool] = set()
     for uf, band in ((0.0, (0.0, np.inf)), (1.0, (30.0, 500.0)), (0.5, (100.0, 101.0))):
-        args = (Frd(f, resp), band[0], band[1], uf, disk, "arc", (mid, half), rho)
-        ours = sensitivity_peak(*args, compiled=False)
-        # the compiled pass (the certificate's) evaluates the hull bound near the peak too
-        compiled = sensitivity_peak(*args)
-        np.testing.assert_array_equal(np.isfinite(compiled), np.isfinite(ours))
-        np.testing.assert_allclose(compiled[np.isfinite(ours)], ours[np.isfinite(ours)],
-                                   rtol=1e-12)  # fmt: skip
+        # the array operations (the compiled pass is held to them in test_compiled_check.py)
+        ours = sensitivity_peak(Frd(f, resp), band[0], band[1], uf, disk, "arc", (mid, half),
+                                rho, compiled=False)  # fmt: skip
         arc = arc_distance(resp, -1.0)
         unc = uf * interpolation_uncertainty(resp)
         d = arc - unc - np.maximum(disk[:, 1:], disk[:, :-1])

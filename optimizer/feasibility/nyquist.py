@@ -325,8 +325,8 @@ def nyquist_test(
         the unit disc.
     compiled: with ``radius`` (and three lines or more), one compiled pass per loop
         (:func:`~optimizer.feasibility.compiled_check.nyquist_codes`, the certificate's path:
-        ~60 us a loop against ~1.4 ms of numpy calls); False: these array operations, the
-        reference the tests hold it to.
+        ~75 us a loop, against ~1.4 ms of numpy calls on one candidate); False: these array
+        operations, the reference the tests hold it to.
     """
     opt = options or NyquistOptions()
     if int(n_integrators) != n_integrators or n_integrators < 0:

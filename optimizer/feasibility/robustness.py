@@ -310,14 +310,12 @@ def sensitivity_screen(
     ~40 array calls per batch); rounding may differ in the last bits, so a caller compares
     with a small tolerance.
     """
-    c = np.ascontiguousarray(np.atleast_2d(controller), dtype=complex)
     limit = np.inf if at_least <= 0.0 else 1.0 / at_least
     dmin = segment_distance_bound(
-        c, np.ascontiguousarray(plants.nominal.response, dtype=complex),
-        np.ascontiguousarray(plants.nominal_radius, dtype=float),
-        np.ascontiguousarray(plants.bias_centre, dtype=complex),
-        np.ascontiguousarray(plants.bias, dtype=complex),
-        np.ascontiguousarray(plants.bias_radius, dtype=float),
+        kernel_array(np.atleast_2d(controller), complex),
+        kernel_array(plants.nominal.response, complex),
+        kernel_array(plants.nominal_radius, float), kernel_array(plants.bias_centre, complex),
+        kernel_array(plants.bias, complex), kernel_array(plants.bias_radius, float),
         float(uncertainty_factor), float(limit), int(minima),
     )  # fmt: skip
     with np.errstate(divide="ignore"):
