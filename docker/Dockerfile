@@ -11,9 +11,10 @@ COPY --from=wheel /wheels /wheels
 RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels \
     # compile the numba kernels once, from the installed package: their cache lives next to
     # it in site-packages, so no container pays the ~10 s compile at start-up (the stage's
-    # sample loop, and the certificate's segment screen and full check, compiled at import)
+    # sample loop, the certificate's segment screen and full check, and the GP likelihood's
+    # passes, compiled at import)
     && python -c "from services.bench.sim import measure; measure(repetitions=1, rounds=1)" \
-    && python -c "import optimizer.feasibility.compiled_check" \
+    && python -c "import optimizer.feasibility.compiled_check, optimizer.matern_kernel" \
     && useradd --system --uid 10001 --home-dir /data settle \
     && mkdir -p /data/runs && chown -R settle /data
 USER settle

@@ -8,7 +8,8 @@ so the same data always give the same model (a resumed tuner replays its choices
 
 Why our own and not a library: scikit-learn is not a dependency, and the tuner needs little —
 a few hundred points in 4–8 dimensions, a fit in milliseconds, predictions vectorised over
-thousands of candidates; 100 lines of numpy do that.
+thousands of candidates; 100 lines of numpy do that, with the likelihood's elementwise work
+compiled (:mod:`optimizer.matern_kernel`).
 """
 
 from __future__ import annotations
@@ -19,9 +20,13 @@ import numpy as np
 from scipy.linalg import cho_solve, lapack, solve_triangular
 from scipy.optimize import minimize
 
+from optimizer.kernel_arrays import kernel_array
+from optimizer.matern_kernel import nll_gradient, nll_matrices
+
 __all__ = ["GaussianProcess", "fit_gp"]
 
 _SQRT5 = np.sqrt(5.0)
+
 # bounds of the log hyperparameters: lengthscales in the unit cube, signal and noise variance of
 # the normalised data (noise >= 1e-6: a jitter that keeps the Cholesky factor well posed)
 _LOG_L = (np.log(0.02), np.log(3.0))
@@ -65,16 +70,13 @@ class GaussianProcess:
 def _nll(p: np.ndarray, x: np.ndarray, y: np.ndarray, sq: np.ndarray) -> tuple[float, np.ndarray]:
     """Negative log marginal likelihood and its gradient in the log hyperparameters ``p``.
 
-    sq: ``(n*n, d)`` squared coordinate differences of ``x`` (rows ``i*n + j``)."""
+    sq: ``(n*n, d)`` squared coordinate differences of ``x`` (rows ``i*n + j``, C-contiguous)."""
     n, d = x.shape
-    ell, s2, noise = np.exp(p[:d]), np.exp(p[d]), np.exp(p[d + 1])
+    ell, s2, noise = np.exp(p[:d]), float(np.exp(p[d])), float(np.exp(p[d + 1]))
     inv_l2 = 1.0 / (ell * ell)
-    # r^2 and the lengthscale gradient as products with sq: no (n, n, d) temporaries (a fit
-    # evaluates this ~40 times, once per refit of the tuner's model)
+    # r^2 as a product with sq: no (n, n, d) temporary
     r = np.sqrt(np.maximum(sq @ inv_l2, 0.0)).reshape(n, n)
-    ex = np.exp(-_SQRT5 * r)
-    kf = s2 * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r * r) * ex
-    k = kf + noise * np.eye(n)
+    k, kf, base = nll_matrices(r, np.exp(-_SQRT5 * r), s2, noise)
     c, info = lapack.dpotrf(k, lower=1, clean=0)
     if info != 0:
         return 1e10, np.zeros_like(p)
@@ -83,15 +85,8 @@ def _nll(p: np.ndarray, x: np.ndarray, y: np.ndarray, sq: np.ndarray) -> tuple[f
     kinv, info = lapack.dpotri(c, lower=1)
     if info != 0:
         return 1e10, np.zeros_like(p)
-    kinv = np.tril(kinv)
-    kinv += np.tril(kinv, -1).T
-    w = np.outer(alpha, alpha) - kinv
-    # dK/dlog l_d = s2 5/3 (1 + sqrt5 r) exp(-sqrt5 r) (x_d - x'_d)^2 / l_d^2
-    base = s2 * (5.0 / 3.0) * (1.0 + _SQRT5 * r) * ex
-    g = np.empty_like(p)
-    g[:d] = -0.5 * ((w * base).reshape(-1) @ sq) * inv_l2
-    g[d] = -0.5 * np.sum(w * kf)
-    g[d + 1] = -0.5 * noise * np.trace(w)
+    g = nll_gradient(kernel_array(kinv, float), kernel_array(alpha, float), kf, base, sq,
+                     inv_l2, noise)  # fmt: skip
     return float(nll), g
 
 

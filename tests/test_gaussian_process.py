@@ -65,3 +65,29 @@ def test_condition_keeps_hyperparameters_and_interpolates_new_data():
     np.testing.assert_array_equal(g2.ell, gp.ell)
     mu, _ = g2.predict(x2)
     np.testing.assert_allclose(mu, x2[:, 0] ** 2, atol=0.02)
+
+
+def test_compiled_likelihood_gradient_equals_the_array_formula():
+    # -1/2 tr((alpha alpha^T - K^-1) dK/dp) with the full matrices, as numpy computes it; the
+    # compiled passes sum each symmetric pair once, so they agree to rounding
+    rng = np.random.default_rng(4)
+    n, d = 120, 4
+    x = rng.random((n, d))
+    y = np.cos(4 * x[:, 0]) * x[:, 2] + 0.05 * rng.standard_normal(n)
+    y = (y - y.mean()) / y.std()
+    sq = ((x[:, None, :] - x[None, :, :]) ** 2).reshape(-1, d)
+    for p in (np.log([0.2, 0.5, 1.0, 2.0, 1.5, 1e-3]), np.log([0.05, 3.0, 0.1, 0.4, 0.1, 0.3])):
+        ell, s2, noise = np.exp(p[:d]), np.exp(p[d]), np.exp(p[d + 1])
+        r = cdist(x / ell, x / ell)
+        ex = np.exp(-np.sqrt(5) * r)
+        kf = s2 * (1 + np.sqrt(5) * r + 5 / 3 * r**2) * ex
+        kinv = np.linalg.inv(kf + noise * np.eye(n))
+        w = np.outer(kinv @ y, kinv @ y) - kinv
+        base = s2 * 5 / 3 * (1 + np.sqrt(5) * r) * ex
+        want = np.r_[
+            [-0.5 * np.sum(w * base * sq[:, c].reshape(n, n)) / ell[c] ** 2 for c in range(d)],
+            -0.5 * np.sum(w * kf),
+            -0.5 * noise * np.trace(w),
+        ]
+        _, g = _nll(p, x, y, sq)
+        np.testing.assert_allclose(g, want, rtol=1e-7, atol=1e-9 * np.max(np.abs(want)))

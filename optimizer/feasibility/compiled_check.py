@@ -32,14 +32,7 @@ from optimizer.feasibility.segment_screen import (
     segment_hull,
 )
 
-__all__ = ["curve_distance", "kernel_array", "low_end_worst", "nyquist_codes"]
-
-
-def kernel_array(x: np.ndarray, dtype: type, shape: tuple[int, ...] | None = None) -> np.ndarray:
-    """``x`` (broadcast to ``shape``) as the kernels take it: C-contiguous, writable (their
-    signatures are fixed at import; a read-only view, e.g. of ``np.broadcast_to``, is copied)."""
-    x = np.asarray(x) if shape is None else np.broadcast_to(x, shape)
-    return np.require(x, dtype, ["C", "W"])
+__all__ = ["curve_distance", "low_end_worst", "nyquist_codes"]
 
 
 _PI = math.pi

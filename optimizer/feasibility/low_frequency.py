@@ -38,8 +38,9 @@ from functools import cached_property
 import numpy as np
 from scipy.optimize import linprog
 
-from optimizer.feasibility.compiled_check import kernel_array, low_end_worst
+from optimizer.feasibility.compiled_check import low_end_worst
 from optimizer.frf_data import Frd, FrdError
+from optimizer.kernel_arrays import kernel_array
 
 
 @dataclass(frozen=True)

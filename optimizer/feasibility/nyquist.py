@@ -44,8 +44,9 @@ from enum import IntEnum
 
 import numpy as np
 
-from optimizer.feasibility.compiled_check import kernel_array, nyquist_codes
+from optimizer.feasibility.compiled_check import nyquist_codes
 from optimizer.frf_data import Frd, FrdError
+from optimizer.kernel_arrays import kernel_array
 
 
 class Reason(IntEnum):

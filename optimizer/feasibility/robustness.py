@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from optimizer.feasibility.compiled_check import curve_distance, kernel_array
+from optimizer.feasibility.compiled_check import curve_distance
 from optimizer.feasibility.low_frequency import low_end_sensitivity, nominal_response
 from optimizer.feasibility.nyquist import (
     NyquistOptions,
@@ -31,6 +31,7 @@ from optimizer.feasibility.nyquist import (
 from optimizer.feasibility.segment_screen import segment_distance_bound
 from optimizer.feasibility.uncertainty import PlantSet, plant_set
 from optimizer.frf_data import Frd, FrdError
+from optimizer.kernel_arrays import kernel_array
 
 SIX_DB = 20.0 * np.log10(2.0)
 
