@@ -31,15 +31,18 @@ def watch_parent(fd: int, stop: threading.Event) -> threading.Thread:
 @contextmanager
 def stop_requested(parent_fd: int | None = None) -> Iterator[threading.Event]:
     """An event set on SIGINT / SIGTERM or, with ``parent_fd``, when that pipe closes
-    (:func:`watch_parent`); the former signal handlers are back on exit."""
+    (:func:`watch_parent`); the former signal handlers are back on exit. Both signals are
+    unblocked meanwhile: a mask inherited from the launcher would keep them pending for ever."""
     stop = threading.Event()
     if parent_fd is not None:
         watch_parent(parent_fd, stop)
     previous = {
         sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
     }
+    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
     try:
         yield stop
     finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -95,6 +95,40 @@ def test_settle_run_stops_cleanly_on_sigint_and_sigterm(sig, tmp_path):
         _no_aborted_experiment(log_path)
 
 
+# how the command is started when its parent hands it SIGINT ignored (a background job of a
+# non-interactive shell) or blocked (the mask survives exec): a wrapper that sets it, then execs
+_INHERITED = {
+    "ignored": "signal.signal(signal.SIGINT, signal.SIG_IGN)",
+    "blocked": "signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})",
+}
+
+
+@pytest.mark.parametrize("inherited", list(_INHERITED))
+def test_settle_run_stops_on_sigint_its_parent_ignored_or_blocked(inherited, tmp_path):
+    job = tmp_path / "job.json"
+    job.write_text(json.dumps(_spec()))
+    runs = tmp_path / "runs"
+    wrapper = (f"import os, signal, sys; {_INHERITED[inherited]}; "
+               "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])")  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("SETTLE_API_TOKEN", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", wrapper, *CLI[1:], "run", str(job), "--runs-dir", str(runs),
+         "--json"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        until(lambda: _logged(runs) >= 3, 120, "3 logged experiments")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    assert proc.returncode == 130, err
+    assert json.loads(out)["error"].startswith("interrupted; resume with --resume "), out
+
+
 def test_settle_run_killed_9_takes_its_node_along(tmp_path):
     job = tmp_path / "job.json"
     job.write_text(json.dumps(_spec()))
