@@ -35,13 +35,30 @@ def _spec(n: int = 400) -> dict:
     return fast_job(MACHINE, n, "embedded")
 
 
-def _popen(args: list[str]) -> subprocess.Popen:
+def _popen(args: list[str], command: list[str] = CLI) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO))
     env.pop("SETTLE_API_TOKEN", None)
     return subprocess.Popen(
-        [*CLI, *args], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        [*command, *args], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, start_new_session=True,
     )  # fmt: skip
+
+
+def _signal_when_logged(
+    proc: subprocess.Popen, runs: Path, n: int, sig: int
+) -> tuple[str, str, list[int]]:
+    """Send ``sig`` once ``n`` experiments are logged; the process's stdout, stderr and the
+    children it had then (the process group is killed if it does not end within 30 s)."""
+    try:
+        until(lambda: _logged(runs) >= n, 120, f"{n} logged experiments")
+        kids = descendants(proc.pid)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    return out, err, kids
 
 
 def _logged(runs: Path) -> int:
@@ -60,16 +77,8 @@ def test_settle_run_stops_cleanly_on_sigint_and_sigterm(sig, tmp_path):
     job.write_text(json.dumps(_spec()))
     runs = tmp_path / "runs"
     proc = _popen(["run", str(job), "--runs-dir", str(runs), "--json"])
-    try:
-        until(lambda: _logged(runs) >= 5, 120, "5 logged experiments")
-        kids = descendants(proc.pid)
-        assert kids, "the embedded node is a child of settle run"
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
+    out, err, kids = _signal_when_logged(proc, runs, 5, sig)
+    assert kids, "the embedded node is a child of settle run"
     assert proc.returncode == 130, err
     doc = json.loads(out)  # exactly one JSON document, the error
     assert doc["error"].startswith("interrupted; resume with --resume "), doc
@@ -110,21 +119,9 @@ def test_settle_run_stops_on_sigint_its_parent_ignored_or_blocked(inherited, tmp
     runs = tmp_path / "runs"
     wrapper = (f"import os, signal, sys; {_INHERITED[inherited]}; "
                "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])")  # fmt: skip
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    env.pop("SETTLE_API_TOKEN", None)
-    proc = subprocess.Popen(
-        [sys.executable, "-c", wrapper, *CLI[1:], "run", str(job), "--runs-dir", str(runs),
-         "--json"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, start_new_session=True,
-    )  # fmt: skip
-    try:
-        until(lambda: _logged(runs) >= 3, 120, "3 logged experiments")
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
+    proc = _popen(["run", str(job), "--runs-dir", str(runs), "--json"],
+                  [sys.executable, "-c", wrapper, *CLI[1:]])  # fmt: skip
+    out, err, _ = _signal_when_logged(proc, runs, 3, signal.SIGINT)
     assert proc.returncode == 130, err
     assert json.loads(out)["error"].startswith("interrupted; resume with --resume "), out
 
