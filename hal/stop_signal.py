@@ -5,10 +5,29 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any
 
-__all__ = ["stop_requested", "watch_parent"]
+__all__ = ["stop_handler", "stop_requested", "watch_parent"]
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextmanager
+def stop_handler(handler: Callable[[int, Any], None]) -> Iterator[None]:
+    """``handler`` for SIGINT and SIGTERM within the block, whatever the launcher left in
+    place: an inherited ``SIG_IGN`` (a background job of a non-interactive shell) is replaced,
+    and both signals are unblocked (a mask inherited across ``exec`` would keep them pending
+    for ever). The former handlers and mask are back on exit."""
+    previous = {sig: signal.signal(sig, handler) for sig in _STOP_SIGNALS}
+    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def watch_parent(fd: int, stop: threading.Event) -> threading.Thread:
@@ -30,19 +49,10 @@ def watch_parent(fd: int, stop: threading.Event) -> threading.Thread:
 
 @contextmanager
 def stop_requested(parent_fd: int | None = None) -> Iterator[threading.Event]:
-    """An event set on SIGINT / SIGTERM or, with ``parent_fd``, when that pipe closes
-    (:func:`watch_parent`); the former signal handlers are back on exit. Both signals are
-    unblocked meanwhile: a mask inherited from the launcher would keep them pending for ever."""
+    """An event set on SIGINT / SIGTERM (:func:`stop_handler`) or, with ``parent_fd``, when
+    that pipe closes (:func:`watch_parent`)."""
     stop = threading.Event()
     if parent_fd is not None:
         watch_parent(parent_fd, stop)
-    previous = {
-        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    blocked = signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
-    try:
+    with stop_handler(lambda *_: stop.set()):
         yield stop
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)

@@ -1,10 +1,11 @@
 """The elementwise work of the GP's marginal likelihood and its gradient, compiled (numba).
 
 A hyperparameter fit of the tuner's GP (:mod:`optimizer.gaussian_process`) evaluates the
-likelihood ~50 times; besides LAPACK's factorisation and inverse, each evaluation was ~15
-array passes over ``(n, n)`` with a temporary each (the covariance, the gradient's weights
-``alpha alpha^T - K^-1``, the symmetrised inverse). Here they are two passes. The ``exp``
-stays numpy's: its SIMD loop is ~7x faster than a scalar ``exp`` in a compiled loop (measured
+likelihood ~50 times; besides LAPACK's factorisation and inverse, each evaluation was about
+two dozen array operations over ``(n, n)`` with a temporary each (the covariance, the
+gradient's weights ``alpha alpha^T - K^-1``, the symmetrised inverse). The ones after the
+scaled distances and their ``exp`` are now two compiled passes. The distances and the ``exp``
+stay numpy's: its SIMD loop is ~7x faster than a scalar ``exp`` in a compiled loop (measured
 here on 1e5 values), which also is why the covariance for predictions stays array operations.
 
 Sums run in another order than numpy's, so values agree to rounding, not to the bit
