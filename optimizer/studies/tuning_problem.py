@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from hal.messages import ExperimentRequest, SafetyLimits, TrajectoryMsg
+from hal.messages import ExperimentRequest, ExperimentResult, SafetyLimits, TrajectoryMsg
 from optimizer import metrics
 from optimizer.experiment_client import AxisClient, ExperimentClient, to_controller_msg
 from optimizer.feasibility.robustness import FeasibilitySpec
@@ -36,7 +36,9 @@ from optimizer.task import VALIDATION_SEED_OFFSET, forward_back_moves
 from optimizer.tuning.method import Design, Lab, TuningContext, TuningSetup
 from optimizer.tuning.pid import PidSpec, PidTuning
 
-__all__ = ["JobDefaults", "TuningProblem", "build_problem", "sim_client", "validate"]
+__all__ = [
+    "JobDefaults", "TuningProblem", "build_problem", "sim_client", "task_experiment", "validate",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -160,6 +162,25 @@ def with_budget(config: TunerConfig, max_experiments: int, job_id: str) -> Tuner
     return dataclasses.replace(config, max_experiments=max_experiments, job_id=job_id)
 
 
+def task_experiment(
+    problem: TuningProblem, theta: np.ndarray, eid: str, dwell_s: float, seed: int,
+    family: Any = None,
+) -> ExperimentResult:  # fmt: skip
+    """One forward-and-back experiment of ``theta`` (in ``family``'s coordinates, default the
+    searched family) on the job's task with ``dwell_s`` (s) of rest after each move and the
+    noise seed ``seed``."""
+    d = problem.defaults
+    fam = problem.setup.search if family is None else family
+    req = ExperimentRequest(
+        experiment_id=eid,
+        controller=to_controller_msg(fam.to_description(np.asarray(theta, float)), problem.ctx.ff),
+        trajectory=forward_back_moves(d.distance_m, d.move_time_s, dwell_s),
+        repetitions=d.repetitions, channels=["r", "e", "u"], seed=seed,
+        limits=problem.config.limits,
+    )  # fmt: skip
+    return problem.client.run_experiment(req)
+
+
 def validate(
     problem: TuningProblem, theta: np.ndarray | None, eid: str, family: Any = None
 ) -> float:
@@ -170,15 +191,9 @@ def validate(
     if theta is None:
         return math.inf
     d = problem.defaults
-    fam = problem.setup.search if family is None else family
-    req = ExperimentRequest(
-        experiment_id=eid,
-        controller=to_controller_msg(fam.to_description(np.asarray(theta, float)), problem.ctx.ff),
-        trajectory=forward_back_moves(d.distance_m, d.move_time_s, d.validation_dwell_s),
-        repetitions=d.repetitions, channels=["r", "e", "u"],
-        seed=problem.seed + VALIDATION_SEED_OFFSET, limits=problem.config.limits,
-    )  # fmt: skip
-    res = problem.client.run_experiment(req)
+    res = task_experiment(
+        problem, theta, eid, d.validation_dwell_s, problem.seed + VALIDATION_SEED_OFFSET, family
+    )
     if res.status != "ok":
         return math.inf
     if metrics.unsettled_moves(res.e, res.segments, d.e_b_m).size:
