@@ -13,6 +13,8 @@ Which experiments form the settling-time table:
   their id ``<job>-val-<name>``, and, when the tuned controller has no validation yet (none was
   logged after a tuning experiment: baselines validate before the tuner starts), the tuning
   experiment with the shortest re-computed worst-case settling time as ``ESC*`` (best so far).
+  A controller's second validation, on the task's own dwell (``<job>-task-<name>``), is
+  neither a row nor a tuning experiment.
 - Any further experiment asked for by index or id, named ``#<index>``.
 
 A move that is still outside the bound at the end of its dwell has no settling time; the
@@ -35,6 +37,8 @@ from optimizer import metrics
 from services.mcap_log import LogContents, LoggedExperiment, read_log
 
 VALIDATION_MARK = "-val-"
+# a controller's second validation, on the task's own dwell (its row is the -val- one's)
+TASK_MARK = "-task-"
 BEST_SO_FAR = "ESC*"
 # Logged and re-computed settling times come from the same formula on the same samples; any
 # difference beyond float rounding means the log or the metric changed.
@@ -231,6 +235,11 @@ def _is_validation(x: LoggedExperiment) -> bool:
     return VALIDATION_MARK in x.request.experiment_id
 
 
+def _is_tuning(x: LoggedExperiment) -> bool:
+    eid = x.request.experiment_id
+    return VALIDATION_MARK not in eid and TASK_MARK not in eid
+
+
 def _validation_name(x: LoggedExperiment) -> str:
     return x.request.experiment_id.rsplit(VALIDATION_MARK, 1)[1].upper()
 
@@ -248,7 +257,7 @@ def _select(log: LogContents, e_b_m: float) -> list[tuple[str, LoggedExperiment]
         return chosen
     chosen = [(_validation_name(x), x) for x in log.experiments if _is_validation(x)]
     if _tuned_validation(log) is None:
-        tuning = [x for x in log.experiments if not _is_validation(x)]
+        tuning = [x for x in log.experiments if _is_tuning(x)]
         scored = [(_worst(recompute(x, e_b_m)), x.index, x) for x in tuning]
         finite = [s for s in scored if math.isfinite(s[0])]
         if finite:
@@ -302,7 +311,7 @@ def _best(log: LogContents, table: list[ControllerRow]) -> dict[str, Any] | None
 def _tuned_validation(log: LogContents) -> LoggedExperiment | None:
     """The tuned controller's validation in a log without a result: the first validation logged
     after a tuning experiment (every baseline validates before the tuner starts), or None."""
-    first = next((x.index for x in log.experiments if not _is_validation(x)), None)
+    first = next((x.index for x in log.experiments if _is_tuning(x)), None)
     if first is None:
         return None
     return next((x for x in log.experiments if _is_validation(x) and x.index > first), None)
@@ -317,7 +326,7 @@ def summarise_contents(
     """Summary of already-read log contents; ``extra`` = experiment ids or indices to add."""
     e_b = _e_b(log, e_b_m)
     names = list((log.result or {}).get("theta_names") or [])
-    tuning = [x for x in log.experiments if not _is_validation(x)]
+    tuning = [x for x in log.experiments if _is_tuning(x)]
     rows = [_row(name, x, e_b, names) for name, x in _select(log, e_b)]
     for ref in extra:
         x = _find(log, ref)

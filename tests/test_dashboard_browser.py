@@ -327,7 +327,11 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
         f" window.settleDashboard.model.trace.experiment_id === '{eid}'",
         timeout=15_000,
     )
-    assert fresh.text_content("#job-state") == "done"
+    # the model has the trace; the header is drawn by the page's 100 ms render interval, which
+    # under load came after a bare read of it once (the test's race, not the page's)
+    fresh.wait_for_function(
+        "document.querySelector('#job-state').textContent === 'done'", timeout=10_000
+    )
     fresh.context.close()
 
 

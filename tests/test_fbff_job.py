@@ -101,9 +101,9 @@ def test_fbff_job_runs_logs_and_resumes(tmp_path) -> None:
             again = mgr.resume_from_log(cut)
             assert mgr.wait(again, 240) == "done", mgr.get(again)["error"]
             replayed = mgr.get(again)["result"]
-            # the FRFs, both 12-move experiments and the baseline's validation came from the
-            # log: only the tuned design's validation was not in it
-            assert executions(node) == before + 1
+            # the FRFs, both 12-move experiments and the baseline's two validations came from
+            # the log: only the tuned design's two (its window, the task's dwell) were not in it
+            assert executions(node) == before + 2
         finally:
             mgr.close()
     tuner = result["tuner"]

@@ -136,7 +136,8 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
     for name, c in line["controllers"].items():
         # the tuned controller also says when it came within 2 % of its best (issue 18)
         tuned = {"experiments_to_within_2pct"} if c["experiments"] else set()
-        assert set(c) == {"worst_settling_ms", "rmse_nm", "certified", "experiments"} | tuned, name
+        keys = {"worst_settling_ms", "task_settling_ms", "rmse_nm", "certified", "experiments"}
+        assert set(c) == keys | tuned, name
         assert c["rmse_nm"] == ctrl[name]["rmse_nm"] and c["certified"] is True
     # each experiment-driven controller with its own run's figure, not the tuner's for both
     lin = line["controllers"]["ESC-linear"]["experiments_to_within_2pct"]

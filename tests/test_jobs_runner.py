@@ -109,6 +109,16 @@ def test_job_end_to_end_logs_exactly_the_counted_experiments(fast_node, tmp_path
         # censored: still outside the bound at the end of the validation window, from the trace
         unsettled = metrics.unsettled_moves(val.result.e, val.result.segments, 1e-6).size > 0
         assert rec["result"]["controllers"]["LS"]["censored"] == unsettled
+        # and on the task's own dwell (15 ms here against the validation's 30 ms)
+        task = next(x for x in log.experiments if x.request.experiment_id.endswith("-task-ls"))
+        assert {m.dwell_s for m in task.request.trajectory.moves} == {0.015}
+        assert {m.dwell_s for m in val.request.trajectory.moves} == {0.03}
+        ls = rec["result"]["controllers"]["LS"]
+        if ls["task_settling_ms"] is not None:
+            got = task.metrics["worst_settling_time_s"] * 1e3
+            assert got == pytest.approx(ls["task_settling_ms"], abs=1e-3)
+        unsettled = metrics.unsettled_moves(task.result.e, task.result.segments, 1e-6).size > 0
+        assert ls["task_censored"] == (unsettled or task.result.status != "ok")
         summary = mgr.experiments(job_id)
         assert [s["experiment_id"] for s in summary] == ids
         tr = mgr.trace(job_id, ids[3])
@@ -275,17 +285,26 @@ def test_demo_json_line(tmp_path):
     assert set(line["controllers"]) == {"ESC", "FBA", "LS"}
     assert line["controllers"]["ESC"]["experiments"] == 6
     assert set(line["controllers"]["ESC"]) == {
-        "worst_settling_ms", "experiments", "experiments_to_within_2pct"
+        "worst_settling_ms", "task_settling_ms", "experiments", "experiments_to_within_2pct"
     }  # fmt: skip
     assert 1 <= line["controllers"]["ESC"]["experiments_to_within_2pct"] <= 6
     for name in ("FBA", "LS"):
-        assert set(line["controllers"][name]) == {"worst_settling_ms", "experiments"}
+        assert set(line["controllers"][name]) == {
+            "worst_settling_ms", "task_settling_ms", "experiments"
+        }  # fmt: skip
     esc, fba = line["controllers"]["ESC"]["worst_settling_ms"], line["controllers"]["FBA"]
     assert line["reduction_vs_fba"] == pytest.approx(
         100 * (1 - esc / fba["worst_settling_ms"]), abs=0.06
     )
     log = Path(line["log"])
-    assert len(read_log(log).experiments) == 6 + 3  # ESC + three validations
+    # ESC + three validations, each in the 200 ms window and on the task's 100 ms dwell
+    logged = read_log(log).experiments
+    assert len(logged) == 6 + 3 + 3
+    for name, c in line["controllers"].items():
+        task = next(x for x in logged if x.request.experiment_id.endswith(f"-task-{name.lower()}"))
+        assert {m.dwell_s for m in task.request.trajectory.moves} == {0.1}
+        ms = c["task_settling_ms"]
+        assert task.metrics["worst_settling_time_s"] * 1e3 == pytest.approx(ms, abs=1e-3)
     for png in ("errors.png", "tuning.png", "loop.png"):
         assert (log.parent / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

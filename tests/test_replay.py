@@ -140,7 +140,7 @@ os.kill(os.getpid(), signal.SIGKILL)
 
 def test_crashed_log_is_summarised_unfinished_and_repair_finishes_it(job_log, tmp_path, capsys):
     crashed, repaired = tmp_path / "crashed.mcap", tmp_path / "repaired.mcap"
-    n = 4  # FBA and LS validations and two tuning experiments
+    n = 6  # FBA and LS validations (their window and the task's dwell), two tuning experiments
     proc = subprocess.run(
         [sys.executable, "-c", textwrap.dedent(_CRASH_WRITER), str(job_log), str(crashed), str(n)],
         cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)), timeout=60,

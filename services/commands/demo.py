@@ -4,9 +4,11 @@ A simulated axis node as a separate process on loopback Zenoh, then one job: FRF
 for PID + low-pass; prints the comparison table, writes ``runs/<job>/job.mcap`` and PNG plots
 (:mod:`services.plots`). ``--json`` prints exactly one JSON document on stdout (the table and
 the file names go to stderr), the line
-``{"controllers": {"ESC": {"worst_settling_ms", "experiments", "experiments_to_within_2pct"},
-"FBA": .., "LS": ..},
-"reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}``: settling times in ms, reductions in
+``{"controllers": {"ESC": {"worst_settling_ms", "task_settling_ms", "experiments",
+"experiments_to_within_2pct"}, "FBA": .., "LS": ..},
+"reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}``: settling times in ms
+(``worst_settling_ms`` in the validation window, ``task_settling_ms`` on the task's own dwell,
+where a slow tail of the first move carries into the second), reductions in
 percent of the baseline's settling time, ``experiments`` = tuning experiments (FBA and LS tune on
 the FRF only: 0), ``experiments_to_within_2pct`` (the tuned controller only) the experiments
 after which its best tuning-window settling time was within 2 % of the run's final best,
@@ -152,6 +154,8 @@ def _json_line(result: dict, wall_s: float, log: Path) -> dict:
         "controllers": {
             name: {
                 "worst_settling_ms": c.get("worst_settling_ms"),
+                # the same controller on the task's own dwell (a slow tail carries over)
+                "task_settling_ms": c.get("task_settling_ms"),
                 **({"rmse_nm": c.get("rmse_nm"), "certified": c.get("certified")} if gated else {}),
                 "experiments": c.get("experiments", 0),
                 # an experiment-driven controller: experiments until its best was within 2 % of

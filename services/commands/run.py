@@ -39,16 +39,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """The controllers' worst-case settling times (ms) and tuning experiments, one per row."""
-    rows = [f"{'controller':<10} {'worst settling (ms)':>20} {'experiments':>12}  PID on the drive"]
+    """The controllers' worst-case settling times (ms: the validation window's, and the
+    task's own dwell's) and tuning experiments, one per row."""
+    rows = [
+        f"{'controller':<10} {'worst settling (ms)':>20} {'task dwell (ms)':>16} "
+        f"{'experiments':>12}  PID on the drive"
+    ]
     names = ("kp", "ki", "kd", "f")
+
+    def ms(v: Any) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
     for name, c in result.get("controllers", {}).items():
-        ts = c.get("worst_settling_ms")
         pid = c.get("pid")
         th = " ".join(f"{n}={v:.4g}" for n, v in zip(names, pid, strict=False)) if pid else "-"
         rows.append(
-            f"{name:<10} {('-' if ts is None else f'{ts:.3f}'):>20} {c.get('experiments', 0):>12}"
-            f"  {th}"
+            f"{name:<10} {ms(c.get('worst_settling_ms')):>20} {ms(c.get('task_settling_ms')):>16} "
+            f"{c.get('experiments', 0):>12}  {th}"
         )
     controllers = list(result.get("controllers", {}))
     tuned = controllers[0] if controllers else "ESC"  # the runner lists the tuned one first

@@ -133,21 +133,19 @@ class JobRun(JobAxis):
 
     def _validate(self, design: Design, ff: np.ndarray) -> dict[str, Any]:
         """One validation experiment of ``design`` in the ``validation_dwell_s`` window: its
-        worst-case settling time (ms)."""
+        worst-case settling time (ms). And one on the task itself (``task_settling_ms``, when
+        that window is longer than the task's dwell): after the task's shorter rest a loop's
+        slow tail below the bound (the base-frame mode) is still there when the next move
+        starts, and the next move settles later than the longer window shows (README, the
+        dwell carry-over)."""
         theta = np.asarray(design.theta, dtype=float)
-        req = ExperimentRequest(
-            experiment_id=f"{self.job.id}-val-{design.name.lower()}",
-            controller=to_controller_msg(design.family.to_description(theta), ff),
-            trajectory=self.trajectory(self.spec.task.validation_dwell_s),
-            repetitions=self.spec.task.repetitions, channels=["r", "e", "u"],
-            seed=self.spec.seed + VALIDATION_SEED_OFFSET, limits=self.limits(),
-        )  # fmt: skip
-        res = self.experiment(req, theta, list(design.family.names))
-        ts = self._settling_s(res)
-        # still outside the bound at the end of the window: the settling time is a lower bound
-        censored = res.status != "ok" or bool(
-            metrics.unsettled_moves(res.e, res.segments, self.spec.task.e_b_m).size
-        )
+        t = self.spec.task
+        res, eid = self._validation_run(design, theta, ff, "val", t.validation_dwell_s)
+        ts, censored = self._settling_in_window(res)
+        task_res = res
+        if t.validation_dwell_s != t.dwell_s:
+            task_res, _ = self._validation_run(design, theta, ff, "task", t.dwell_s)
+        task_ts, task_censored = self._settling_in_window(task_res)
         return {
             "theta": [float(x) for x in theta],
             "censored": censored,
@@ -158,8 +156,32 @@ class JobRun(JobAxis):
             if res.status == "ok"
             else None,
             "status": res.status,
-            "validation_id": req.experiment_id,
+            "validation_id": eid,
+            "task_settling_ms": round(1e3 * task_ts, 3) if math.isfinite(task_ts) else None,
+            "task_censored": task_censored,
         }
+
+    def _validation_run(
+        self, design: Design, theta: np.ndarray, ff: np.ndarray, kind: str, dwell_s: float
+    ) -> tuple[ExperimentResult, str]:
+        """``design``'s experiment ``<job>-<kind>-<name>`` on the task's moves with ``dwell_s``
+        (s) of rest after each, the validation's noise seed; (result, experiment id)."""
+        req = ExperimentRequest(
+            experiment_id=f"{self.job.id}-{kind}-{design.name.lower()}",
+            controller=to_controller_msg(design.family.to_description(theta), ff),
+            trajectory=self.trajectory(dwell_s),
+            repetitions=self.spec.task.repetitions, channels=["r", "e", "u"],
+            seed=self.spec.seed + VALIDATION_SEED_OFFSET, limits=self.limits(),
+        )  # fmt: skip
+        return self.experiment(req, theta, list(design.family.names)), req.experiment_id
+
+    def _settling_in_window(self, res: ExperimentResult) -> tuple[float, bool]:
+        """Worst-case settling time (s) of ``res`` and whether it is censored: still outside
+        the bound at the end of a move's window (the time is then a lower bound) or not run."""
+        censored = res.status != "ok" or bool(
+            metrics.unsettled_moves(res.e, res.segments, self.spec.task.e_b_m).size
+        )
+        return self._settling_s(res), censored
 
     def _validate_gated(self, design: Design, ctx: TuningContext) -> dict[str, Any]:
         """:meth:`_validate` after the design's gate: a controller designed on an approximation
@@ -169,7 +191,8 @@ class JobRun(JobAxis):
         if design.theta is None:
             return {
                 "theta": None, "pid": None, "censored": True, "worst_settling_ms": None,
-                "status": "none", "validation_id": None,
+                "status": "none", "validation_id": None, "task_settling_ms": None,
+                "task_censored": True,
             }  # fmt: skip
         if design.gate is None:
             return self._validate(design, ctx.ff if design.ff is None else design.ff)
@@ -189,6 +212,7 @@ class JobRun(JobAxis):
         return {
             "theta": [float(x) for x in theta], "pid": None, "censored": True, "certified": False,
             "worst_settling_ms": None, "status": "not run", "validation_id": None,
+            "task_settling_ms": None, "task_censored": True,
             "reason": "; ".join(verdict.reasons[0]) or "not certified",
         }  # fmt: skip
 
