@@ -118,7 +118,9 @@ class TaskSpec(_Strict):
 
     The dwell is the tuning window: 100 ms by default, because the base-frame mode (25 Hz)
     decays in ~40 ms and a shorter window calls loops settled whose error returns above
-    ``e_b`` later. Every final controller is validated once with ``validation_dwell_s``."""
+    ``e_b`` later. Every final controller is validated with ``validation_dwell_s`` (its
+    ``worst_settling_ms``) and once more on ``dwell_s`` itself (``task_settling_ms``: after the
+    task's rest a slow tail of one move is still there when the next starts)."""
 
     kind: Literal["forward_back"] = "forward_back"
     distance_m: Annotated[float, at_most(0.5, "m")] = Field(default=2e-3, gt=0, allow_inf_nan=False)
