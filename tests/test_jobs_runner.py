@@ -119,6 +119,14 @@ def test_job_end_to_end_logs_exactly_the_counted_experiments(fast_node, tmp_path
             assert got == pytest.approx(ls["task_settling_ms"], abs=1e-3)
         unsettled = metrics.unsettled_moves(task.result.e, task.result.segments, 1e-6).size > 0
         assert ls["task_censored"] == (unsettled or task.result.status != "ok")
+        # the reduction on the task's dwell: from the two task figures, none against a bound
+        esc = rec["result"]["controllers"]["ESC"]
+        red = rec["result"]["reduction_task_vs_ls"]
+        if esc["task_censored"] or ls["task_censored"]:
+            assert red is None
+        else:
+            want = 100 * (1 - esc["task_settling_ms"] / ls["task_settling_ms"])
+            assert red == pytest.approx(want, abs=0.06)
         summary = mgr.experiments(job_id)
         assert [s["experiment_id"] for s in summary] == ids
         tr = mgr.trace(job_id, ids[3])

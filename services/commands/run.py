@@ -63,7 +63,13 @@ def format_table(result: dict[str, Any]) -> str:
         if key.startswith("reduction_vs_") and red is not None:
             base = key.removeprefix("reduction_vs_")  # the baseline's name, lower, '-' -> '_'
             name = next((n for n in controllers if n.lower().replace("-", "_") == base), base)
-            rows.append(f"{tuned} vs {name}: {red:+.1f} % settling time reduction")
+            line = f"{tuned} vs {name}: {red:+.1f} % settling time reduction"
+            task_key = f"reduction_task_vs_{base}"
+            if task_key in result:
+                # None: a figure censored (not settled before the next move) or missing
+                task = result[task_key]
+                line += f" (on the task's dwell: {'-' if task is None else f'{task:+.1f} %'})"
+            rows.append(line)
     return "\n".join(rows)
 
 

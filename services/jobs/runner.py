@@ -317,6 +317,10 @@ class JobRun(JobAxis):
             f"reduction_rmse_vs_{m.key}": _reduction(controllers, m.name, tuned.name, "rmse_nm")
             for m in setup.baseline_methods()
         })  # fmt: skip
+        reductions.update({
+            f"reduction_task_vs_{m.key}": _task_reduction(controllers, m.name, tuned.name)
+            for m in setup.baseline_methods()
+        })  # fmt: skip
         self._phase("done")
         self._store_progress(force=True)
         return json_safe(
@@ -339,6 +343,14 @@ def _frd(res: FrfResult) -> Frd:
     if res.status != "ok":
         raise JobFailed(f"frf: measurement {res.status}: {res.field} {res.reason}".strip())
     return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
+
+
+def _task_reduction(controllers: dict[str, dict[str, Any]], base: str, tuned: str) -> float | None:
+    """:func:`_reduction` of the settling times on the task's own dwell; None when either is
+    censored (not settled before the next move: only a bound)."""
+    if any(controllers.get(n, {}).get("task_censored", True) for n in (base, tuned)):
+        return None
+    return _reduction(controllers, base, tuned, "task_settling_ms")
 
 
 def _reduction(
