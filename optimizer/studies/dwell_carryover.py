@@ -2,11 +2,12 @@
 optimizer.studies.dwell_carryover`` (a study, not product code).
 
 The job's task is a forward move, ``dwell_s`` of rest, the move back and ``dwell_s`` again; the
-tuner measures it with the task's dwell (100 ms) and a job validates its controllers once with
-``validation_dwell_s`` (200 ms). A controller that leaves a slow tail below the bound after the
-first move hands it to the second: the back move then settles later at the task's dwell than
-after a longer rest. This runs one controller on the task at several dwells (the same noise
-seed) and prints each move's settling time, so the two windows can be told apart.
+tuner measures it with the task's dwell (100 ms) and a job validates its controllers with
+``validation_dwell_s`` (200 ms; since this study also on the task's dwell). A controller that
+leaves a slow tail below the bound after the first move hands it to the second: the back move
+then settles later at the task's dwell than after a longer rest. This runs one controller on the
+task at several dwells (the same noise seed) and prints each move's settling time, so the two
+windows can be told apart.
 """
 
 from __future__ import annotations
