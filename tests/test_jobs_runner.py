@@ -313,6 +313,15 @@ def test_demo_json_line(tmp_path):
         assert {m.dwell_s for m in task.request.trajectory.moves} == {0.1}
         ms = c["task_settling_ms"]
         assert task.metrics["worst_settling_time_s"] * 1e3 == pytest.approx(ms, abs=1e-3)
+    # every wb-ref controller settles within the task's 100 ms: the reductions on the task are
+    # the two task figures', and the table prints them next to the window's
+    result = read_log(log).result
+    for base in ("fba", "ls"):
+        ref = line["controllers"][base.upper()]["task_settling_ms"]
+        want = 100 * (1 - line["controllers"]["ESC"]["task_settling_ms"] / ref)
+        assert result[f"reduction_task_vs_{base}"] == pytest.approx(want, abs=0.06)
+        red = result[f"reduction_task_vs_{base}"]
+        assert f"(on the task's dwell: {red:+.1f} %)" in proc.stderr
     for png in ("errors.png", "tuning.png", "loop.png"):
         assert (log.parent / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

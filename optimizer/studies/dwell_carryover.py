@@ -29,7 +29,8 @@ def settling_per_move(
     seed: int = 123,
 ) -> dict[float, list[float]]:  # fmt: skip
     """Settling time (ms) of each move of the task with ``theta`` at each dwell (s) of
-    ``dwells_s``, measured in that dwell's window (``inf``: not settled, or not run);
+    ``dwells_s``, measured in that dwell's window (a move not settled by its end: the window's
+    length; ``inf``: not run);
     ``name`` makes the experiment ids (an axis answers a repeated id from its cache)."""
     e_b = problem.defaults.e_b_m
     out: dict[float, list[float]] = {}
@@ -39,8 +40,7 @@ def settling_per_move(
             out[dwell] = [float("inf")] * 2
             continue
         out[dwell] = [
-            1e3 * float(metrics.worst_settling_time(res.e, res.fs_hz, seg[None, :], e_b))
-            for seg in res.segments
+            1e3 * float(t) for t in metrics.settling_times(res.e, res.fs_hz, res.segments, e_b)
         ]
     return out
 

@@ -141,11 +141,10 @@ class JobRun(JobAxis):
         theta = np.asarray(design.theta, dtype=float)
         t = self.spec.task
         res, eid = self._validation_run(design, theta, ff, "val", t.validation_dwell_s)
-        ts, censored = self._settling_in_window(res)
-        task_res = res
+        ts, censored = task_ts, task_censored = self._settling_in_window(res)
         if t.validation_dwell_s != t.dwell_s:
             task_res, _ = self._validation_run(design, theta, ff, "task", t.dwell_s)
-        task_ts, task_censored = self._settling_in_window(task_res)
+            task_ts, task_censored = self._settling_in_window(task_res)
         return {
             "theta": [float(x) for x in theta],
             "censored": censored,
