@@ -14,20 +14,26 @@ from services.mcap_log import read_log
 
 def check_common_times(machines: dict[str, Any], common_log: Path) -> int:
     """Each machine's ``common`` / ``common-frf`` worst settling time (ms; None = not settled)
-    equals the one of its logged validation trace at the job's default ``e_b`` (1 um);
-    returns how many validations were checked (two per machine)."""
+    in the validation window and on the task's dwell equals the one of its logged validation
+    trace at the job's default ``e_b`` (1 um), each trace of the dwell it names (200 / 100 ms,
+    the job's defaults); returns how many validations were checked (four per machine)."""
     checked = 0
     for x in read_log(common_log).experiments:
         eid = x.request.experiment_id
-        for design, tag in (("common", "-val-esc-"), ("common-frf", "-val-frf-")):
-            if tag in eid:
-                m = eid.rsplit(tag, 1)[1]
-                r = x.result
-                ts = metrics.worst_settling_time(r.e, r.fs_hz, r.segments, 1e-6)
-                unsettled = metrics.unsettled_moves(r.e, r.segments, 1e-6).size
-                want = None if unsettled else round(1e3 * ts, 3)
-                got = machines[m]["worst_settling_ms"][design]
-                assert got == want or np.isclose(got, want), (m, design, got, want)
-                checked += 1
-    assert checked == 2 * len(machines)
+        for field, kind, dwell in (
+            ("worst_settling_ms", "val", 0.2),
+            ("task_settling_ms", "task", 0.1),
+        ):
+            for design, tag in (("common", f"-{kind}-esc-"), ("common-frf", f"-{kind}-frf-")):
+                if tag in eid:
+                    m = eid.rsplit(tag, 1)[1]
+                    assert all(mv.dwell_s == dwell for mv in x.request.trajectory.moves), eid
+                    r = x.result
+                    ts = metrics.worst_settling_time(r.e, r.fs_hz, r.segments, 1e-6)
+                    unsettled = metrics.unsettled_moves(r.e, r.segments, 1e-6).size
+                    want = None if unsettled else round(1e3 * ts, 3)
+                    got = machines[m][field][design]
+                    assert got == want or np.isclose(got, want), (m, field, design, got, want)
+                    checked += 1
+    assert checked == 4 * len(machines)
     return checked

@@ -227,6 +227,21 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     assert rec["result"]["tuner"]["experiments"] == OTHER_BUDGET  # it ran the whole budget
     # the result table appears within 2 s of the job's end (same machine clock)
     page.wait_for_selector("#result tr:nth-child(2)", timeout=5_000)
+    # each controller's two validations: the 200 ms window and the task's own dwell
+    cells = page.evaluate(
+        "[...document.querySelectorAll('#result tr')]"
+        ".map(r => [...r.children].map(c => c.textContent))"
+    )
+    assert cells[0][1:3] == ["worst settling time (validation)", "on the task's dwell"]
+    for name, *shown in cells[1:]:
+        c = rec["result"]["controllers"][name]
+        ms = c["task_settling_ms"]
+        if ms is None:
+            assert shown[1] == "—"
+        elif c["task_censored"]:
+            assert shown[1].startswith("not settled (≥ "), shown
+        else:
+            assert shown[1] == f"{ms:.3f} ms"
     shown_ms = _model(page, "m.resultShownAt")
     delay_s = shown_ms / 1e3 - rec["updated"]
     tasks = page.evaluate("window.__longTasks")

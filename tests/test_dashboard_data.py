@@ -134,10 +134,15 @@ def test_loop_data_of_a_logged_controller(tmp_path: Path):
             theta=PID, theta_names=list(fam.names), metrics={"worst_settling_time_s": 0.01},
         )  # fmt: skip
     tail = LogTail(path, JOB).update()
-    result = {"controllers": {"ESC": {"validation_id": vid, "pid": PID.tolist(),
-                                      "worst_settling_ms": 10.0, "censored": False}}}  # fmt: skip
+    esc = {"validation_id": vid, "pid": PID.tolist(), "worst_settling_ms": 10.0,
+           "censored": False, "task_settling_ms": 17.5, "task_censored": False}  # fmt: skip
+    result = {"controllers": {"ESC": esc}}
     out = loop_data(tail, result, 6.02)
     c = out["controllers"]["ESC"]
+    # both validations reach the page's best-controller facts
+    assert [c[k] for k in ("worst_settling_ms", "task_settling_ms", "task_censored")] == [
+        10.0, 17.5, False,
+    ]  # fmt: skip
     f = frf.frequencies_hz
     loop = frf.response * fam.frequency_response(PID[None, :], f)[0]
     s_db = 20 * np.log10(np.abs(1 / (1 + loop)))

@@ -55,9 +55,12 @@ def test_embedded_fleet_json_line_matches_store_and_logs(tmp_path) -> None:
         rec = store.get(row["job_id"])
         assert rec.state == "done" and rec.fleet == line["fleet_id"]
         c = rec.result["controllers"]
+        assert set(row["task_settling_ms"]) == set(times)
         for name in ("ESC", "FBA"):
             expect = None if c[name]["censored"] else c[name]["worst_settling_ms"]
             assert times[name] == expect
+            task = None if c[name]["task_censored"] else c[name]["task_settling_ms"]
+            assert row["task_settling_ms"][name] == task
         log = read_log(rec.log_path)
         assert len([x for x in log.experiments if "-esc-" in x.request.experiment_id]) == 8
     # the common designs' numbers are the settling times of their logged validation traces

@@ -144,3 +144,34 @@ def test_the_cpu_account_times_the_parts_of_the_same_run(problem):
     assert sum(parts) <= out["cpu_ms_per_experiment"] * 1.01
     trace, _ = tc.run_method(problem, "esc", 12, 0)
     assert out["digest"] == tuner_cpu.digest(trace)
+
+
+def test_rows_are_validated_in_the_window_and_on_the_task_dwell(tmp_path):
+    """Each budget's best controller is validated twice: in the 200 ms window and on the task's
+    100 ms dwell (what a job reports as ``task_settling_ms``); both agree with each move's
+    settling time measured again on a fresh axis, and each measure gets its own summary."""
+    from optimizer.studies.dwell_carryover import settling_per_move
+    from optimizer.task import VALIDATION_SEED_OFFSET
+
+    rows = tc.compare(["wb-ref"], [0], ("direct",), (4, 8), tmp_path, progress=lambda _: None)
+    (row,) = rows
+    assert len(row["validated_ms"]) == len(row["task_ms"]) == 2
+    fresh = build_problem("wb-ref", 0, max_experiments=10)
+    per = settling_per_move(fresh, np.array(row["theta"]), (0.1, 0.2), "check",
+                            seed=VALIDATION_SEED_OFFSET)  # fmt: skip
+    for dwell, got in ((0.1, row["task_ms"][-1]), (0.2, row["validated_ms"][-1])):
+        worst = max(per[dwell])
+        if got is None:  # unsettled at the end of the dwell: the per-move figure is its length
+            assert worst >= 1e3 * dwell - 1.0
+        else:
+            assert got == pytest.approx(worst, abs=1e-3)
+    assert [r["task_ms"] for r in tc.compare(["wb-ref"], [0], ("direct",), (4, 8), tmp_path)] == [
+        row["task_ms"]
+    ]  # a rerun reads the rows back, it does not measure again
+    for measure in ("validated_ms", "task_ms"):
+        s = tc.summarise(rows, measure)["wb-ref"]
+        assert s["measure"] == measure
+        finite = [v for v in row[measure] if v is not None]
+        assert s["best_known_ms"] == (min(finite) if finite else float("inf"))
+    old = {k: v for k, v in row.items() if k != "task_ms"}  # a row of an older study
+    assert tc.summarise([old], "task_ms") == {}

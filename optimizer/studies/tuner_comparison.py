@@ -22,9 +22,12 @@ Experiments go through :meth:`SettlingTuner.measure`, the request the job's tune
 
 A run lasts ``max(budgets)`` experiments; the best controller measured within the first ``b``
 (the smallest tuning-window settling time, as the tuner reports) is validated at every budget
-``b`` in the job's 200 ms window (a separate experiment, not counted). Every method is
-sequential and none looks at the total budget, so its first ``b`` experiments are those of a run
-with budget ``b``.
+``b`` in the job's 200 ms window (``validated_ms``) and on the task's own 100 ms dwell
+(``task_ms``, a job's ``task_settling_ms``: after the shorter rest a slow tail of the loop
+carries into the next move; README, the dwell carry-over), two separate experiments with the
+validation's noise seed, not counted. The summary, table and plot are made for each measure.
+Every method is sequential and none looks at the total budget, so its first ``b`` experiments
+are those of a run with budget ``b``.
 
 Command (needs the ``study`` extra: ``pip install -e '.[study]'``, torch from its CPU wheel)::
 
@@ -63,6 +66,11 @@ __all__ = [
 ]
 
 BUDGETS = (100, 200, 400, 800)
+#: the validations a row holds: the job's 200 ms window, the task's own dwell
+_MEASURES = {
+    "validated_ms": "validated (200 ms window)",
+    "task_ms": "validated on the task's dwell",
+}
 METHODS = ("esc", "direct", "tpe", "gp", "cmaes")
 #: the methods run as a job runs its tuner (the rest are peers on the black box)
 JOB_TUNERS = ("esc", "cmaes-job")
@@ -229,25 +237,33 @@ def compare(
                     x if b <= cap else None
                     for b, x in zip(budgets, _best_by_budget(trace, budgets), strict=True)
                 ]
-                validated: dict[bytes, float] = {}
+                validated: dict[bytes, tuple[float, float]] = {}
                 val_ms: list[float | None] = []
+                task_ms: list[float | None] = []
                 tune_ms: list[float | None] = []
                 for b, item in zip(budgets, best, strict=True):
                     if item is None:
                         val_ms.append(None)
+                        task_ms.append(None)
                         tune_ms.append(None)
                         continue
                     k = np.asarray(item[1], float).tobytes()
                     if k not in validated:
                         eid = f"{problem.config.job_id}-{method}-val{b}"
-                        validated[k] = validate(problem, item[1], eid)
-                    v = validated[k]
-                    val_ms.append(round(1e3 * v, 3) if math.isfinite(v) else None)
-                    tune_ms.append(round(1e3 * item[0], 3) if math.isfinite(item[0]) else None)
+                        validated[k] = (
+                            validate(problem, item[1], eid),
+                            validate(problem, item[1], f"{eid}-task",
+                                     dwell_s=problem.defaults.dwell_s),
+                        )  # fmt: skip
+                    v, vt = validated[k]
+                    val_ms.append(_ms(v))
+                    task_ms.append(_ms(vt))
+                    tune_ms.append(_ms(item[0]))
                 ts = np.array([t[0] for t in trace])
                 row = {
                     "machine": machine, "seed": seed, "method": method,
-                    "budgets": list(budgets), "validated_ms": val_ms, "tuning_ms": tune_ms,
+                    "budgets": list(budgets), "validated_ms": val_ms, "task_ms": task_ms,
+                    "tuning_ms": tune_ms,
                     "cap": cap,
                     "experiments": len(trace), "wall_s": round(wall, 1), "cpu_s": round(cpu, 2),
                     "best_curve_ms": [round(1e3 * x, 3) for x in np.minimum.accumulate(ts)]
@@ -265,6 +281,11 @@ def compare(
     return rows
 
 
+def _ms(seconds: float) -> float | None:
+    """Seconds as ms to the microsecond; None for an unsettled (infinite) time."""
+    return round(1e3 * seconds, 3) if math.isfinite(seconds) else None
+
+
 def _median(values: list[float | None]) -> float | None:
     v = [math.inf if x is None else x for x in values]
     if not v:
@@ -273,23 +294,26 @@ def _median(values: list[float | None]) -> float | None:
     return m if math.isfinite(m) else None
 
 
-def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def summarise(rows: list[dict[str, Any]], measure: str = "validated_ms") -> dict[str, Any]:
     """Per machine: the best settling time known (ms, over all methods, budgets and seeds), the
-    median over seeds of every method at every budget, and experiments to within 2 %."""
+    median over seeds of every method at every budget, and experiments to within 2 %, all of
+    ``measure`` (``validated_ms``: the 200 ms window; ``task_ms``: the task's dwell; rows
+    without it are left out)."""
     out: dict[str, Any] = {}
+    rows = [r for r in rows if measure in r]
     for machine in dict.fromkeys(r["machine"] for r in rows):
         mine = [r for r in rows if r["machine"] == machine]
         budgets = mine[0]["budgets"]
-        known = min((v for r in mine for v in r["validated_ms"] if v is not None), default=math.inf)
+        known = min((v for r in mine for v in r[measure] if v is not None), default=math.inf)
         per: dict[str, Any] = {}
         for method in dict.fromkeys(r["method"] for r in mine):
             rs = [r for r in mine if r["method"] == method]
-            med = [_median([r["validated_ms"][i] for r in rs]) for i in range(len(budgets))]
+            med = [_median([r[measure][i] for r in rs]) for i in range(len(budgets))]
             within = [
                 next(
                     (
                         b
-                        for b, v in zip(budgets, r["validated_ms"], strict=True)
+                        for b, v in zip(budgets, r[measure], strict=True)
                         if v is not None and v <= 1.02 * known
                     ),
                     None,
@@ -298,7 +322,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             ]
             cap = min(r.get("cap", max(budgets)) for r in rs)
             per[method] = {"median_ms": med, "budget_to_within_2pct": within, "cap": cap}
-        out[machine] = {"best_known_ms": known, "budgets": budgets, "methods": per}
+        out[machine] = {"best_known_ms": known, "budgets": budgets, "methods": per,
+                        "measure": measure}  # fmt: skip
     return out
 
 
@@ -321,20 +346,22 @@ def format_table(summary: dict[str, Any]) -> str:
 
 def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Path:
     """Best validated settling time vs experiments: one panel per machine, the median over
-    seeds per method with its range, the best known value and the 2 % band."""
+    seeds per method with its range, the best known value and the 2 % band (of the summary's
+    measure)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     machines = list(summary)
+    measure = summary[machines[0]]["measure"]
     fig, axes = plt.subplots(1, len(machines), figsize=(4.2 * len(machines), 3.8), squeeze=False)
     for ax, machine in zip(axes[0], machines, strict=True):
         s = summary[machine]
         b = np.array(s["budgets"])
         for method in s["methods"]:
             rs = [r for r in rows if r["machine"] == machine and r["method"] == method]
-            v = np.array([[np.nan if x is None else x for x in r["validated_ms"]] for r in rs])
+            v = np.array([[np.nan if x is None else x for x in r[measure]] for r in rs])
             med = np.array([np.nan if x is None else x for x in s["methods"][method]["median_ms"]])
             (line,) = ax.plot(b, med, "o-", label=method)
             ax.fill_between(b, np.nanmin(v, axis=0), np.nanmax(v, axis=0), alpha=0.15,
@@ -347,7 +374,7 @@ def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Pat
         ax.set_title(machine)
         ax.set_xlabel("experiments")
         ax.grid(True, alpha=0.3)
-    axes[0][0].set_ylabel("validated worst settling time (ms)")
+    axes[0][0].set_ylabel(f"{_MEASURES[measure]} worst settling time (ms)")
     # one legend for every method drawn on any machine (a capped peer may miss the last one)
     labels: dict[str, Any] = {}
     for ax in axes[0]:
@@ -392,13 +419,17 @@ def main(argv: list[str] | None = None) -> None:
     else:
         rows = compare(args.machines, args.seeds, tuple(args.methods), tuple(args.budgets),
                        args.out, caps=caps)  # fmt: skip
-    summary = summarise(rows)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    table = format_table(summary)
-    (args.out / "table.md").write_text(table)
-    png = plot(rows, summary, args.out / "tuner_comparison.png")
-    print(table)
-    print(f"plot: {png}", file=sys.stderr)
+    for measure, label in _MEASURES.items():
+        summary = summarise(rows, measure)
+        if not summary:
+            continue  # rows of an older study: no task-dwell validation
+        tail = "" if measure == "validated_ms" else "_task"
+        (args.out / f"summary{tail}.json").write_text(json.dumps(summary, indent=1))
+        table = format_table(summary)
+        (args.out / f"table{tail}.md").write_text(table)
+        png = plot(rows, summary, args.out / f"tuner_comparison{tail}.png")
+        print(f"## {label}\n\n{table}")
+        print(f"plot: {png}", file=sys.stderr)
 
 
 if __name__ == "__main__":

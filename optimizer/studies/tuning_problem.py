@@ -13,7 +13,8 @@ needs no Zenoh and no job log:
 5. the FRF-only baselines' designs (FBA, LS: :meth:`TuningProblem.baseline_designs`), which
    a job hands to its tuner as starting points.
 
-:func:`validate` is the job's validation experiment (200 ms window, its own noise seed).
+:func:`validate` is the job's validation experiment (200 ms window, its own noise seed; or on
+the task's own dwell, as a job's ``task_settling_ms``).
 """
 
 from __future__ import annotations
@@ -182,18 +183,19 @@ def task_experiment(
 
 
 def validate(
-    problem: TuningProblem, theta: np.ndarray | None, eid: str, family: Any = None
-) -> float:
+    problem: TuningProblem, theta: np.ndarray | None, eid: str, family: Any = None,
+    dwell_s: float | None = None,
+) -> float:  # fmt: skip
     """The job's validation experiment of ``theta`` (in ``family``'s coordinates, default the
-    searched family): worst-case settling time (s) in the ``validation_dwell_s`` window;
-    ``inf`` when none, when the axis refuses or trips, or when a move has not settled by the
-    end of the window."""
+    searched family): worst-case settling time (s) in the ``validation_dwell_s`` window, or
+    with ``dwell_s`` (s) of rest after each move (the task's ``dwell_s``: a job's
+    ``task_settling_ms``); the validation's noise seed either way. ``inf`` when none, when the
+    axis refuses or trips, or when a move has not settled by the end of its dwell."""
     if theta is None:
         return math.inf
     d = problem.defaults
-    res = task_experiment(
-        problem, theta, eid, d.validation_dwell_s, problem.seed + VALIDATION_SEED_OFFSET, family
-    )
+    dwell = d.validation_dwell_s if dwell_s is None else dwell_s
+    res = task_experiment(problem, theta, eid, dwell, problem.seed + VALIDATION_SEED_OFFSET, family)
     if res.status != "ok":
         return math.inf
     if metrics.unsettled_moves(res.e, res.segments, d.e_b_m).size:

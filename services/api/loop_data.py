@@ -131,6 +131,8 @@ def loop_data(
             "pid": summary.get("pid"),
             "worst_settling_ms": summary.get("worst_settling_ms"),
             "censored": summary.get("censored"),
+            "task_settling_ms": summary.get("task_settling_ms"),
+            "task_censored": summary.get("task_censored"),
             "drive": _plain(ctrl.model_dump()),
         }
     return out

@@ -8,7 +8,8 @@ nodes they reach; ``--embedded`` starts a router and one simulated node per mach
 and stops them after. ``--store postgresql://...`` shares the job store with other instances
 (``settle serve --store``): each takes pending jobs and picks up those of a dead instance.
 ``--json``: stdout carries one JSON line ``{"fleet_id", "machines": {<machine>:
-{"worst_settling_ms": {"ESC", "common", "common-frf", "FBA"}}}, "summary", "wall_s", ...}``.
+{"worst_settling_ms": {"ESC", "common", "common-frf", "FBA"}, "task_settling_ms": {...}}},
+"summary", "task_summary", "wall_s", ...}`` (``task_*``: validated on the task's own dwell).
 Exit codes as ``settle run``: 0 done, 1 failed, 2 a user error, 130 interrupted: ``settle fleet
 --resume FLEET_ID`` (with ``--embedded`` and the same machines for an embedded fleet) continues
 it, each job from its log (any instance on the same store picks the jobs up as well).
@@ -85,20 +86,32 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def format_report(report: dict[str, Any]) -> str:
-    """Per machine the worst-case settling time (ms) of each design; then worst and median."""
+    """Per machine the worst-case settling time (ms) of each design; then worst and median; in
+    the validation window, then on the task's own dwell."""
     designs = list(report["summary"])
-    rows = [f"{'machine':<10}" + "".join(f"{d:>12}" for d in designs)]
 
     def cell(v: float | None) -> str:
         return f"{'not settled' if v is None else f'{v:.3f}':>12}"
 
-    for m, row in report["machines"].items():
-        rows.append(f"{m:<10}" + "".join(cell(row["worst_settling_ms"].get(d)) for d in designs))
-    for stat in ("worst_ms", "median_ms"):
-        rows.append(f"{stat[:-3]:<10}" + "".join(cell(report["summary"][d][stat]) for d in designs))
-    red = report.get("median_reduction_individual_vs_common")
-    if red is not None:
-        rows.append(f"individual ESC vs common: {red:+.1f} % median settling time reduction")
+    rows: list[str] = []
+    for title, field, summary, red in (
+        ("validation window", "worst_settling_ms", "summary",
+         "median_reduction_individual_vs_common"),
+        ("task's dwell", "task_settling_ms", "task_summary",
+         "median_reduction_individual_vs_common_task"),
+    ):  # fmt: skip
+        if summary not in report:
+            continue
+        rows.append(f"{'machine':<10}" + "".join(f"{d:>12}" for d in designs) + f"  ({title})")
+        for m, row in report["machines"].items():
+            rows.append(f"{m:<10}" + "".join(cell(row[field].get(d)) for d in designs))
+        for stat in ("worst_ms", "median_ms"):
+            rows.append(
+                f"{stat[:-3]:<10}" + "".join(cell(report[summary][d][stat]) for d in designs)
+            )
+        r = report.get(red)
+        if r is not None:
+            rows.append(f"individual ESC vs common: {r:+.1f} % median settling time reduction")
     return "\n".join(rows)
 
 
@@ -221,11 +234,14 @@ def _main(args: argparse.Namespace) -> int:
     if args.json:
         line = {
             "fleet_id": report["fleet_id"],
-            "machines": {m: {"worst_settling_ms": r["worst_settling_ms"], "job_id": r["job_id"],
+            "machines": {m: {"worst_settling_ms": r["worst_settling_ms"],
+                             "task_settling_ms": r["task_settling_ms"], "job_id": r["job_id"],
                              "state": r["state"]} for m, r in report["machines"].items()},
-            "summary": report["summary"],
+            "summary": report["summary"], "task_summary": report["task_summary"],
             "median_reduction_individual_vs_common": report[
                 "median_reduction_individual_vs_common"],
+            "median_reduction_individual_vs_common_task": report[
+                "median_reduction_individual_vs_common_task"],
             "common_design": report["common_design"], "plot": report["plot"],
             "wall_s": round(time.perf_counter() - t0, 2),
         }  # fmt: skip

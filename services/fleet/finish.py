@@ -7,7 +7,8 @@ Once every job of the fleet is final, the coordinator (:mod:`services.fleet.mana
    ``controller.family``; the box the union of the jobs' boxes). The common family is the
    first machine's (its theta -> controller map, so one theta is one controller everywhere);
 2. FRF only: the worst case over the fleet's FRFs — FBA under every machine's certificate at
-   once (:func:`optimizer.fleet_design.fba_common`), validated on every machine (``common-frf``);
+   once (:func:`optimizer.fleet_design.fba_common`), validated on every machine (``common-frf``)
+   in the validation window and, as a job does, on the task's own dwell;
 3. machine in the loop: the cascaded tuner with that joint certificate, each candidate run on
    the ``common.subset`` machines whose ``common-frf`` validation settled slowest, its cost the
    worst over them (:class:`optimizer.fleet_design.WorstOfClient`); validated on every machine
@@ -159,14 +160,17 @@ class _Common:
         return res
 
     # ------------------------------------------------------------------ designs
-    def validate(self, name: str, theta: np.ndarray) -> dict[str, float | None]:
+    def validate(self, name: str, theta: np.ndarray, task: bool = False) -> dict[str, float | None]:
         """One validation experiment of ``theta`` on every machine (concurrently): worst
-        settling time (ms) per machine, None if not settled in the window."""
+        settling time (ms) per machine, None if not settled in the window; in the
+        ``validation_dwell_s`` window (``<owner>-val-<name>-<machine>``) or, ``task``, on the
+        task's own dwell (``<owner>-task-<name>-<machine>``)."""
         t = self.spec.task
+        kind, dwell = ("task", t.dwell_s) if task else ("val", t.validation_dwell_s)
         base = ExperimentRequest(
-            experiment_id=f"{self.owner}-val-{name}",
+            experiment_id=f"{self.owner}-{kind}-{name}",
             controller=to_controller_msg(self.family.to_description(theta), self.ctx.ff),
-            trajectory=forward_back_moves(t.distance_m, t.move_time_s, t.validation_dwell_s),
+            trajectory=forward_back_moves(t.distance_m, t.move_time_s, dwell),
             repetitions=t.repetitions, channels=["r", "e", "u"],
             seed=self.spec.seed + VALIDATION_SEED_OFFSET,
             limits=SafetyLimits(**self.spec.limits.model_dump()),
@@ -184,6 +188,14 @@ class _Common:
             for m, f in zip(self.machines, futures, strict=True):
                 out[m.machine] = _settling_ms(f.result(), t.e_b_m)
         return out
+
+    def validate_task(
+        self, name: str, theta: np.ndarray, window: dict[str, float | None]
+    ) -> dict[str, float | None]:
+        """:meth:`validate` on the task's dwell; the ``window`` figures when that is the
+        validation window (no second experiment)."""
+        t = self.spec.task
+        return window if t.dwell_s == t.validation_dwell_s else self.validate(name, theta, True)
 
     def tune(self, subset: list[_Machine], max_experiments: int, per_tau: int) -> np.ndarray:
         s = self.spec
@@ -232,6 +244,7 @@ def finish_fleet(fm: Any, fleet_id: str) -> dict[str, Any]:
     done = [j for j in jobs if j.state == "done" and j.result]
     run_dir = fm.jobs.runs_dir / fleet_id
     common: dict[str, dict[str, float | None]] = {}
+    common_task: dict[str, dict[str, float | None]] = {}
     info: dict[str, Any] = {}
     opts = rec.spec.get("common") or {}
     if opts.get("enabled", True) and done:
@@ -242,6 +255,7 @@ def finish_fleet(fm: Any, fleet_id: str) -> dict[str, Any]:
             run.take_axes()
             theta_frf = fba_common(run.family, run.ctx.plant, run.certificate, seed=run.spec.seed)
             common["common-frf"] = run.validate("frf", theta_frf)
+            common_task["common-frf"] = run.validate_task("frf", theta_frf, common["common-frf"])
             subset_ids = _slowest(common["common-frf"], int(opts.get("subset", 3)))
             subset = [m for m in machines if m.machine in subset_ids]
             fm.store.update_fleet(fleet_id, progress={**rec.progress, "phase": "common-esc",
@@ -249,6 +263,7 @@ def finish_fleet(fm: Any, fleet_id: str) -> dict[str, Any]:
             theta = run.tune(subset, int(opts.get("max_experiments", 300)),
                              int(opts.get("max_experiments_per_tau", 100)))  # fmt: skip
             common["common"] = run.validate("esc", theta)
+            common_task["common"] = run.validate_task("esc", theta, common["common"])
             info = {
                 "theta_names": list(run.family.names), "theta_common": theta.tolist(),
                 "theta_common_frf": theta_frf.tolist(), "subset": subset_ids,
@@ -257,4 +272,4 @@ def finish_fleet(fm: Any, fleet_id: str) -> dict[str, Any]:
             }  # fmt: skip
         finally:
             run.release()
-    return fleet_report(fleet_id, jobs, common, info, run_dir)
+    return fleet_report(fleet_id, jobs, common, info, run_dir, common_task)

@@ -6,6 +6,10 @@ group per machine, the medians as lines).
 A controller that did not settle within the validation window counts as not settled (None in
 the table, and as worse than any settled one in the worst / median: the median of a fleet
 where most machines did not settle is "not settled" too).
+
+The same again on the task's own dwell (``task_settling_ms``, ``task_summary``,
+``median_reduction_individual_vs_common_task``; a job's ``task_settling_ms``): after the task's
+shorter rest a loop's slow tail carries into the next move (README, the dwell carry-over).
 """
 
 from __future__ import annotations
@@ -21,22 +25,31 @@ __all__ = ["fleet_report", "DESIGNS", "individual_times"]
 DESIGNS = ("ESC", "common", "common-frf", "FBA")
 
 
-def individual_times(result: dict[str, Any] | None) -> dict[str, float | None]:
+#: the two validations: (settling-time key, censored key) of a job's result's controller
+WINDOW = ("worst_settling_ms", "censored")
+TASK = ("task_settling_ms", "task_censored")
+
+
+def individual_times(
+    result: dict[str, Any] | None, keys: tuple[str, str] = WINDOW
+) -> dict[str, float | None]:
     """``ESC`` (the job's tuned controller: listed first in its result) and ``FBA`` (the first
-    baseline whose name starts with FBA) of one job's result, in ms."""
+    baseline whose name starts with FBA) of one job's result, in ms, of the validation
+    ``keys`` (:data:`WINDOW` or :data:`TASK`)."""
     controllers = (result or {}).get("controllers") or {}
     names = list(controllers)
     out: dict[str, float | None] = {"ESC": None, "FBA": None}
     if names:
-        out["ESC"] = _settled(controllers[names[0]])
+        out["ESC"] = _settled(controllers[names[0]], keys)
         fba = next((n for n in names[1:] if n.upper().startswith("FBA")), None)
         if fba is not None:
-            out["FBA"] = _settled(controllers[fba])
+            out["FBA"] = _settled(controllers[fba], keys)
     return out
 
 
-def _settled(c: dict[str, Any]) -> float | None:
-    return None if c.get("censored") else c.get("worst_settling_ms")
+def _settled(c: dict[str, Any], keys: tuple[str, str]) -> float | None:
+    ms, censored = keys
+    return None if c.get(censored, False) else c.get(ms)
 
 
 def _stats(values: list[float | None]) -> dict[str, float | None]:
@@ -55,28 +68,46 @@ def _stats(values: list[float | None]) -> dict[str, float | None]:
 def fleet_report(
     fleet_id: str, jobs: list[Any], common: dict[str, dict[str, float | None]],
     info: dict[str, Any], run_dir: Path,
+    common_task: dict[str, dict[str, float | None]] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """The report (module docstring); ``common`` maps a common design to its per-machine
-    times, ``info`` what the common design did (theta, subset, log)."""
+    times, ``common_task`` the same on the task's dwell (default: ``common``, the task's dwell
+    being the window), ``info`` what the common design did (theta, subset, log)."""
+    common_task = common if common_task is None else common_task
     machines: dict[str, dict[str, Any]] = {}
     for j in jobs:
         m = (j.spec.get("axis") or {}).get("machine", j.id)
-        times = individual_times(j.result) if j.state == "done" else {"ESC": None, "FBA": None}
-        for name, per in common.items():
-            times[name] = per.get(m)
-        machines[m] = {"job_id": j.id, "state": j.state, "worst_settling_ms": times}
+        entry: dict[str, Any] = {"job_id": j.id, "state": j.state}
+        for field, keys, designs_ in (("worst_settling_ms", WINDOW, common),
+                                      ("task_settling_ms", TASK, common_task)):  # fmt: skip
+            times = individual_times(j.result, keys) if j.state == "done" else {}
+            times = {"ESC": times.get("ESC"), "FBA": times.get("FBA")}
+            for name, per in designs_.items():
+                times[name] = per.get(m)
+            entry[field] = times
+        machines[m] = entry
     designs = [d for d in DESIGNS if d in ("ESC", "FBA") or d in common]
-    summary = {d: _stats([v["worst_settling_ms"].get(d) for v in machines.values()])
-               for d in designs}  # fmt: skip
-    esc, com = summary["ESC"]["median_ms"], summary.get("common", {}).get("median_ms")
-    reduction = None if esc is None or com is None or com <= 0 else round(100 * (1 - esc / com), 1)
+    summary, reduction = _summary(machines, designs, "worst_settling_ms")
+    task_summary, task_reduction = _summary(machines, designs, "task_settling_ms")
     run_dir.mkdir(parents=True, exist_ok=True)
     png = _plot(machines, designs, summary, run_dir / "fleet.png")
     return {
         "fleet_id": fleet_id, "machines": machines, "summary": summary,
-        "median_reduction_individual_vs_common": reduction, "common_design": info,
+        "median_reduction_individual_vs_common": reduction, "task_summary": task_summary,
+        "median_reduction_individual_vs_common_task": task_reduction, "common_design": info,
         "plot": str(png),
     }  # fmt: skip
+
+
+def _summary(
+    machines: dict[str, dict[str, Any]], designs: list[str], field: str
+) -> tuple[dict[str, Any], float | None]:
+    """Worst / median per design of the machines' ``field`` and the individual ESC's median
+    reduction (%) against the common design's."""
+    summary = {d: _stats([v[field].get(d) for v in machines.values()]) for d in designs}
+    esc, com = summary["ESC"]["median_ms"], summary.get("common", {}).get("median_ms")
+    reduction = None if esc is None or com is None or com <= 0 else round(100 * (1 - esc / com), 1)
+    return summary, reduction
 
 
 def _plot(

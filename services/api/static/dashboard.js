@@ -249,18 +249,28 @@ function renderResult(result) {
   if (!result || !result.controllers) return;
   const t = el("table");
   t.id = "result";
-  t.appendChild(row(["controller", "worst settling time (validation)", "tuning experiments", "validation"].map((h) => el("th", h))));
+  // the validation window (validation_dwell_s) and the task's own dwell, whose shorter rest a
+  // loop's slow tail carries into the next move (README, the dwell carry-over)
+  t.appendChild(row(["controller", "worst settling time (validation)", "on the task's dwell", "tuning experiments", "validation"].map((h) => el("th", h))));
   for (const [name, c] of Object.entries(result.controllers)) {
-    const ts = c.worst_settling_ms == null ? (c.status === "not run" ? "not run: " + (c.reason || "") : "—")
-      : c.censored ? "not settled (≥ " + fmt(c.worst_settling_ms) + " ms)" : fmt(c.worst_settling_ms, 3) + " ms";
+    const ts = c.worst_settling_ms == null && c.status === "not run" ? "not run: " + (c.reason || "")
+      : validatedText(c.worst_settling_ms, c.censored);
     let v = "—";
     if (c.validation_id) { v = el("a", "trace"); v.href = `#job=${enc(result.job_id)}&exp=${enc(c.validation_id)}`; }
-    t.appendChild(row([name, ts, String(c.experiments ?? 0), v]));
+    t.appendChild(row([name, ts, validatedText(c.task_settling_ms, c.task_censored), String(c.experiments ?? 0), v]));
   }
-  const red = Object.entries(result).filter(([k, x]) => k.startsWith("reduction_vs_") && x != null);
   box.appendChild(t);
   if (!model.resultShownAt) model.resultShownAt = Date.now();
-  if (red.length) box.appendChild(el("div", "ESC settling-time reduction: " + red.map(([k, x]) => `${x} % vs ${k.slice(13).toUpperCase()}`).join(", "), "facts"));
+  const reductions = (prefix) => Object.entries(result).filter(([k, x]) => k.startsWith(prefix) && x != null)
+    .map(([k, x]) => `${x} % vs ${k.slice(prefix.length).toUpperCase()}`).join(", ");
+  const red = reductions("reduction_vs_"), task = reductions("reduction_task_vs_");
+  if (red) box.appendChild(el("div", "ESC settling-time reduction: " + red + (task ? `; on the task's dwell: ${task}` : ""), "facts"));
+}
+
+// a validated settling time (ms): censored = still outside the bound when its window ended
+function validatedText(v, censored) {
+  if (v == null) return "—";
+  return censored ? "not settled (≥ " + fmt(v) + " ms)" : fmt(v, 3) + " ms";
 }
 
 function renderTauSteps() {
@@ -433,6 +443,7 @@ function renderBestController() {
     ["crossover", c.crossover_hz == null ? "—" : fmt(c.crossover_hz, 1) + " Hz"],
     ["response", c.response],
   ];
+  if (c.task_settling_ms != null) facts.unshift(["on the task's dwell", c.task_censored ? "not settled" : fmt(c.task_settling_ms, 3) + " ms"]);
   if (c.worst_settling_ms != null) facts.unshift(["validated settling time", c.censored ? "not settled" : fmt(c.worst_settling_ms, 3) + " ms"]);
   $("best-facts").replaceChildren(...facts.map(([k, v]) => { const s = el("div"); s.append(el("b", k + ": "), v); return s; }));
   $("best-drive").textContent = JSON.stringify(driveJson(name, c), null, 1);
