@@ -9,9 +9,9 @@ on an in-process simulated axis, two identifications, the robust certificate):
 - ``tpe`` / ``gp``: Optuna's TPE and GP samplers (the certificate's verdict told as a constraint,
   ``Trial.set_constraint``), ``cmaes``: CMA-ES (:func:`~optimizer.cmaes_search.run_cmaes`; a
   rejected sample is resampled), from the box's centre as a user would run it;
-- ``cmaes-job``: not a peer but a job's ``tuner = "cmaes"`` (:class:`~optimizer.tuning.cmaes.
-  CmaesMethod` through the same lab as ``esc``: it starts from the baselines' designs too);
-  not in the default ``--methods``.
+- ``cmaes-job`` / ``direct-job``: not peers but a job's ``tuner = "cmaes"`` / ``"direct"``
+  (:mod:`optimizer.tuning.black_box` through the same lab as ``esc``: they measure the
+  baselines' designs first too); not in the default ``--methods``.
 
 The peers search the unit cube of the same box (log-scaled where the family is) and see the
 worst-case settling time (s) of the tuning window of each experiment (an unsettled move counts
@@ -49,11 +49,11 @@ from typing import Any
 import numpy as np
 
 from optimizer.cmaes_search import run_cmaes
-from optimizer.direct import ModifiedDirect
+from optimizer.direct_search import run_direct
 from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks
 from optimizer.studies.tuning_problem import TuningProblem, build_problem, validate, with_budget
-from optimizer.tuning.cmaes import CmaesMethod
+from optimizer.tuning.black_box import CmaesMethod, DirectMethod
 
 __all__ = [
     "METHODS",
@@ -73,7 +73,7 @@ _MEASURES = {
 }
 METHODS = ("esc", "direct", "tpe", "gp", "cmaes")
 #: the methods run as a job runs its tuner (the rest are peers on the black box)
-JOB_TUNERS = ("esc", "cmaes-job")
+JOB_TUNERS = ("esc", "cmaes-job", "direct-job")
 #: the packages a peer needs (the ``study`` extra of pyproject.toml)
 PEER_MODULES = {"tpe": ("optuna",), "gp": ("optuna", "torch"), "cmaes": ("cma",)}
 
@@ -110,12 +110,14 @@ def _best_by_budget(trace: list[tuple[float, np.ndarray]], budgets: tuple[int, .
 
 # ---------------------------------------------------------------------- the methods
 def _job_tuner(problem: TuningProblem, budget: int, method: str) -> list[tuple[float, np.ndarray]]:
-    """A job's tuner (``esc``: the pid setup's default; ``cmaes-job``: ``tuner = "cmaes"``)
-    through a lab with ``budget`` experiments and the baselines' designs, as a job runs it."""
+    """A job's tuner (``esc``: the pid setup's default; ``cmaes-job`` / ``direct-job``:
+    ``tuner = "cmaes"`` / ``"direct"``) through a lab with ``budget`` experiments and the
+    baselines' designs, as a job runs it."""
     tuner = problem.setup.tuner
-    if method == "cmaes-job":
+    if method != "esc":
         setup = problem.setup
-        tuner = CmaesMethod(setup.search, setup.certificate, tuner.bound_ratio)
+        cls = CmaesMethod if method == "cmaes-job" else DirectMethod
+        tuner = cls(setup.search, setup.certificate, tuner.bound_ratio)
     trace: list[tuple[float, np.ndarray]] = []
 
     def on_exp(d: dict) -> None:
@@ -126,20 +128,6 @@ def _job_tuner(problem: TuningProblem, budget: int, method: str) -> list[tuple[f
     cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-{method}")
     tuner.design(problem.ctx, problem.lab(cfg, TunerCallbacks(on_experiment=on_exp)))
     return trace
-
-
-def _direct(obj: SettlingObjective, seed: int) -> None:
-    opt = ModifiedDirect(np.zeros(obj.dim), np.ones(obj.dim), max_evals=10**7, max_iters=10**6)
-    while not opt.done:
-        pts = opt.ask()
-        if pts.shape[0] == 0:
-            return
-        feas = obj.feasible(pts)
-        vals = np.full(pts.shape[0], np.nan)
-        for i in np.flatnonzero(feas):
-            v = obj.value(pts[i])
-            vals[i] = np.nan if v is None else v
-        opt.tell(vals, feas & np.isfinite(vals))
 
 
 def _optuna(obj: SettlingObjective, seed: int, kind: str) -> None:
@@ -162,7 +150,7 @@ def _optuna(obj: SettlingObjective, seed: int, kind: str) -> None:
 
 
 _PEERS: dict[str, Callable[[SettlingObjective, int], object]] = {
-    "direct": _direct,
+    "direct": run_direct,
     "tpe": lambda o, s: _optuna(o, s, "tpe"),
     "gp": lambda o, s: _optuna(o, s, "gp"),
     "cmaes": run_cmaes,
@@ -394,7 +382,7 @@ def main(argv: list[str] | None = None) -> None:
                                                       "wb-004"])  # fmt: skip
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--methods", nargs="+", default=list(METHODS),
-                    choices=(*METHODS, "cmaes-job"))  # fmt: skip
+                    choices=(*METHODS, "cmaes-job", "direct-job"))  # fmt: skip
     ap.add_argument("--budgets", nargs="+", type=int, default=list(BUDGETS))
     ap.add_argument("--out", type=Path, default=Path("runs/tuner-comparison"))
     ap.add_argument(

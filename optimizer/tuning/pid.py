@@ -21,7 +21,7 @@ from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import estimate_search_box
 from optimizer.tuning.baselines import FbaMethod, LoopShapingMethod
-from optimizer.tuning.cmaes import CmaesMethod
+from optimizer.tuning.black_box import CmaesMethod, DirectMethod
 from optimizer.tuning.esc import MODEL_SEARCH, EscMethod
 from optimizer.tuning.method import (
     ControllerSpecBase,
@@ -45,12 +45,12 @@ class PidSpec(ControllerSpecBase):
     in the searched coordinates; the tuner aims for ``e_b`` itself by default (for 0.9 e_b it
     must wait out the base-frame mode: 12.6 ms instead of 8.2 on wb-ref, README). ``tuner``:
     ``"esc"`` (default) the cascaded settling-time tuner, which ends on its own; ``"cmaes"``
-    CMA-ES on the settling time, which spends the whole experiment budget (README, issue 18:
-    where each is ahead)."""
+    CMA-ES or ``"direct"`` the modified DIRECT on the settling time, which spend the whole
+    experiment budget (README, issue 18: where each is ahead)."""
 
     family: Literal["pid"] = "pid"
     search: Literal["shape", "pid"] = "shape"
-    tuner: Literal["esc", "cmaes"] = "esc"
+    tuner: Literal["esc", "cmaes", "direct"] = "esc"
 
     @model_validator(mode="before")
     @classmethod
@@ -128,6 +128,8 @@ class PidTuning(FamilyTuning):
         tuner: TuningMethod
         if spec.tuner == "cmaes":
             tuner = CmaesMethod(family, cert, spec.tuner_bound_ratio)
+        elif spec.tuner == "direct":
+            tuner = DirectMethod(family, cert, spec.tuner_bound_ratio)
         else:
             tuner = EscMethod(family, cert, spec.tuner_bound_ratio, search=MODEL_SEARCH)
         return TuningSetup(

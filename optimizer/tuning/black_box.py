@@ -1,25 +1,30 @@
-"""CMA-ES as a job's tuner (``[controller] tuner = "cmaes"``; issue 18): the general-purpose
-tuner whose validated figures led the cascade's at 400–800 experiments on two machines of the
-tuner comparison study (README; in the tuning window it did not).
+"""General-purpose tuners as a job's tuner (``[controller] tuner = "cmaes"`` or ``"direct"``;
+issue 18): CMA-ES, whose validated figures led the cascade's at 400–800 experiments on two
+machines of the tuner comparison study in the 200 ms window (in the tuning window and on the
+task's dwell it did not), and the project's modified DIRECT without the cascade, ahead of the
+cascade by up to 1 % at 400–800 experiments on wb-002 and wb-003 on the task's dwell (README).
 
-It minimises the tuning-window worst-case settling time of one experiment over the family's
+Either minimises the tuning-window worst-case settling time of one experiment over the family's
 box (:class:`~optimizer.settling_objective.SettlingObjective`), every candidate through the
-family's certificate first (a rejected one is resampled, no experiment), starting from the job's
-baseline designs as the cascade does (those in its box that pass the certificate are measured
-first and the best is CMA-ES's first mean; else the box's centre), with the experiments
-the cascade would send (:meth:`SettlingTuner.measure`: logged before they are counted, replayed
-on resume). It spends its whole ``max_experiments`` budget (``max_wall_s`` still ends it) and
-returns the experiment that settled soonest; the job then validates it like any other.
+family's certificate first (a rejected one costs no experiment), after the job's baseline
+designs as the cascade does (those in its box that pass the certificate are measured first; the
+best is CMA-ES's first mean; DIRECT starts from the box's centre), with the experiments the
+cascade would send (:meth:`SettlingTuner.measure`: logged before they are counted, replayed on
+resume). It spends its whole ``max_experiments`` budget (``max_wall_s`` still ends it; DIRECT
+also ends when its rectangles cannot be divided further) and returns the experiment that
+settled soonest; the job then validates it like any other.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from optimizer.cmaes_search import run_cmaes
+from optimizer.direct_search import run_direct
 from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker
 from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
@@ -27,22 +32,30 @@ from optimizer.settling_tuner import TunerResult
 from optimizer.tuning.esc import AxisSearch, tuner_summary
 from optimizer.tuning.method import Design, Lab, TuningContext
 
-__all__ = ["CmaesMethod"]
+__all__ = ["BlackBoxMethod", "CmaesMethod", "DirectMethod"]
+
+#: a search on the objective: ``(objective, seed, on_iteration, x0) -> stop reason``
+Search = Callable[..., str]
 
 
-class CmaesMethod(AxisSearch):
-    """CMA-ES on ``family`` with ``certificate``; result ``name`` (the job's tuned controller)."""
+class BlackBoxMethod(AxisSearch):
+    """The subclass's ``search`` on ``family`` with ``certificate``; result ``name`` (default
+    ``NAME``: the job's tuned controller), its summary's ``method`` ``KEY``."""
+
+    NAME = ""
+    KEY = ""
+    search: Search
 
     def __init__(
         self,
         family: ControllerFamily,
         certificate: Checker,
         bound_ratio: float = 1.0,
-        name: str = "CMA-ES",
-        key: str = "cmaes",
+        name: str = "",
+        key: str = "",
         free_per_experiment: int = 50,
     ) -> None:
-        super().__init__(family, certificate, bound_ratio, name, key)
+        super().__init__(family, certificate, bound_ratio, name or self.NAME, key or self.KEY)
         self.free_per_experiment = int(free_per_experiment)
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
@@ -57,8 +70,11 @@ class CmaesMethod(AxisSearch):
             inside = np.flatnonzero(tuner.measured[tuner.key(theta)].j_profile <= cfg.e_b_m)
             return int(inside[0]) if inside.size else None
 
+        reported = [0, -1]  # the last progress record's (iteration, experiments)
+
         def progress(generation: int, o: SettlingObjective) -> None:
             # the cascade's progress record, at the tau the best experiment so far settled at
+            reported[:] = [generation, tuner.experiments]
             best = o.best()
             tau = None if best is None else settled_tau(best[1])
             lab.callbacks.on_iteration({
@@ -69,9 +85,11 @@ class CmaesMethod(AxisSearch):
             })  # fmt: skip
 
         try:
-            stop = run_cmaes(obj, cfg.seed, progress, obj.start())
+            stop = self.search(obj, cfg.seed, progress, obj.start())
         except ObjectiveSpent as spent:  # the priors spent a budget
             stop = spent.reason
+        if reported[1] != tuner.experiments:  # the budget ran out inside a generation / batch
+            progress(reported[0] + 1, obj)
         best = obj.best()
         tau = None if best is None else settled_tau(best[1])
         res = TunerResult(
@@ -84,6 +102,20 @@ class CmaesMethod(AxisSearch):
             history=[], status_counts=dict(tuner.status_counts),
             priors_measured=tuner.priors_measured, settling_times_s=[t for t, _ in obj.trace],
         )  # fmt: skip
-        summary = {"method": "cmaes", **tuner_summary(res, cfg.e_b_m)}
+        summary = {"method": self.KEY, **tuner_summary(res, cfg.e_b_m)}
         return Design(self.name, self.family, res.theta, experiments=res.experiments,
                       summary=summary)  # fmt: skip
+
+
+class CmaesMethod(BlackBoxMethod):
+    """CMA-ES (Hansen's ``cma``), from the best prior design or the box's centre."""
+
+    NAME, KEY = "CMA-ES", "cmaes"
+    search = staticmethod(run_cmaes)
+
+
+class DirectMethod(BlackBoxMethod):
+    """The modified DIRECT on the settling time, without the cascade."""
+
+    NAME, KEY = "DIRECT", "direct"
+    search = staticmethod(run_direct)

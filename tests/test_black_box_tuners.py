@@ -1,7 +1,8 @@
-"""CMA-ES as a job's tuner (``[controller] tuner = "cmaes"``, issue 18) on the in-process
-simulated wb-ref axis and in a real job against a HAL node process: only certified candidates
-reach the axis, the budget is spent exactly, the result is the best measured experiment, a
-resumed run (its log replayed) asks the same experiments, and a bad value names the field."""
+"""CMA-ES and the modified DIRECT as a job's tuner (``[controller] tuner = "cmaes"`` /
+``"direct"``, issue 18) on the in-process simulated wb-ref axis and in a real job against a HAL
+node process: only certified candidates reach the axis, the budget is spent exactly, the result
+is the best measured experiment, a resumed run (its log replayed) asks the same experiments,
+and a bad value names the field."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ import numpy as np
 import pytest
 
 from optimizer.cmaes_search import run_cmaes
+from optimizer.direct_search import run_direct
 from optimizer.experiment_client import ReplayingClient
 from optimizer.feasibility.checkers import check_family
 from optimizer.settling_objective import SettlingObjective
-from optimizer.tuning.cmaes import CmaesMethod
+from optimizer.tuning.black_box import CmaesMethod, DirectMethod
 from optimizer.tuning.esc import EscMethod
 from optimizer.tuning.method import Lab, TuningContext
 from optimizer.tuning.pid import PidSpec, PidTuning
@@ -27,40 +29,54 @@ def _objective(setup, client, budget):  # noqa: F811
     return SettlingObjective(_tuner(setup, client, budget=budget), free_per_experiment=50)
 
 
-def test_only_certified_candidates_run_and_the_budget_is_spent(setup):  # noqa: F811
+SEARCHES = pytest.mark.parametrize("search", [run_cmaes, run_direct], ids=["cmaes", "direct"])
+METHODS = pytest.mark.parametrize(
+    "method, key", [(CmaesMethod, "cmaes"), (DirectMethod, "direct")], ids=["cmaes", "direct"]
+)
+
+
+@SEARCHES
+def test_only_certified_candidates_run_and_the_budget_is_spent(setup, search):  # noqa: F811
     rec = Recorder(_fresh_client())
     obj = _objective(setup, rec, 24)
-    assert run_cmaes(obj, seed=0) == "max_experiments"
+    assert search(obj, seed=0) == "max_experiments"
     assert rec.inner.executions == len(rec.requests) == len(obj.trace) == 24
     thetas = np.array([t for _, t in obj.trace])
     assert check_family(setup["plant"], setup["family"], thetas, setup["cfg"].spec).feasible.all()
-    # CMA-ES asked for points the certificate rejected: they cost checks, no experiment
+    # the search asked for points the certificate rejected: they cost checks, no experiment
     assert obj.tuner.feasibility_checks > 24 and obj.tuner.infeasible > 0
     ts, theta = obj.best()
     assert ts == min(t for t, _ in obj.trace) and np.isfinite(ts)
     assert obj.tuner.key(theta) in obj.tuner.measured
 
 
-def test_resume_replays_the_logged_experiments(setup):  # noqa: F811
+@SEARCHES
+def test_resume_replays_the_logged_experiments(setup, search):  # noqa: F811
     first = Recorder(_fresh_client())
-    run_cmaes(_objective(setup, first, 12), seed=3)
+    search(_objective(setup, first, 12), seed=3)
     full = Recorder(_fresh_client())
     ref = _objective(setup, full, 20)
-    run_cmaes(ref, seed=3)
+    search(ref, seed=3)
     live = _fresh_client()
     rec = Recorder(ReplayingClient(first.results, live))
     resumed = _objective(setup, rec, 20)
-    run_cmaes(resumed, seed=3)
+    search(resumed, seed=3)
     assert live.executions == 8
     assert [_theta_key(r) for r in rec.requests] == [_theta_key(r) for r in full.requests]
     assert resumed.best()[0] == ref.best()[0]
+
+
+def test_another_seed_is_another_cmaes_sequence(setup):  # noqa: F811
+    full = Recorder(_fresh_client())
+    run_cmaes(_objective(setup, full, 4), seed=3)
     # another seed is another sequence (the seed reaches cma)
     other = Recorder(_fresh_client())
     run_cmaes(_objective(setup, other, 4), seed=4)
     assert [_theta_key(r) for r in other.requests] != [_theta_key(r) for r in full.requests[:4]]
 
 
-def test_the_method_reports_its_best_experiment(setup):  # noqa: F811
+@METHODS
+def test_the_method_reports_its_best_experiment(setup, method, key):  # noqa: F811
     from optimizer.settling_tuner import TunerCallbacks
 
     plant, family = setup["plant"], setup["family"]
@@ -70,13 +86,13 @@ def test_the_method_reports_its_best_experiment(setup):  # noqa: F811
     iterations: list[dict] = []
     cfg = _tuner(setup, None, budget=16).config
     lab = Lab(_fresh_client(), setup["traj"], cfg, TunerCallbacks(on_iteration=iterations.append))
-    d = CmaesMethod(family, cert).design(ctx, lab)
+    d = method(family, cert).design(ctx, lab)
     s = d.summary
-    assert (d.name, d.experiments, s["experiments"], s["method"]) == ("CMA-ES", 16, 16, "cmaes")
+    assert (d.name, d.experiments, s["experiments"], s["method"]) == (method.NAME, 16, 16, key)
     assert s["stop_reason"] == "max_experiments" and s["history"] == []
     assert 1 <= s["experiments_to_within_2pct"] <= 16
     assert cert(plant, family, d.theta[None, :]).feasible.all()
-    # progress after every generation; its J is the best experiment's at the tau it settled
+    # progress after every generation / batch; its J is the best experiment's at its tau
     assert iterations and iterations[-1]["experiments"] == 16
     last = iterations[-1]
     if s["tau_samples"] is None:  # nothing settled in the window: no J to report
@@ -92,20 +108,21 @@ def test_spec_selects_the_tuner_and_names_a_bad_value():
         parse_spec({"controller": {"family": "pid", "tuner": "tpe"}})
 
 
-def test_a_job_tunes_with_cmaes_and_logs_every_experiment(tmp_path):
+@METHODS
+def test_a_job_tunes_with_the_selected_tuner_and_logs_every_experiment(tmp_path, method, key):
     n = 12
     spec = fast_job("wb-003", n)
-    spec["controller"] = {**spec["controller"], "tuner": "cmaes"}
+    spec["controller"] = {**spec["controller"], "tuner": key}
     job_id, result, log = run_job(tmp_path, "wb-003", spec)
     tuning = [x for x in log.experiments if x.request.experiment_id.startswith(f"{job_id}-esc-")]
     assert len(tuning) == n == result["tuner"]["experiments"]
-    assert result["tuner"]["method"] == "cmaes" and "CMA-ES" in result["controllers"]
+    assert result["tuner"]["method"] == key and method.NAME in result["controllers"]
     # every tuning experiment's controller passed the certificate first (its record says so)
     ok = {tuple(np.round(f.theta, 12)) for f in log.feasibility if f.accepted}
     assert all(tuple(np.round(x.theta, 12)) in ok for x in tuning)
     # the tuned controller is the tuning experiment that settled soonest
     best = min(tuning, key=lambda x: x.metrics["worst_settling_time_s"])
-    assert result["controllers"]["CMA-ES"]["theta"] == pytest.approx(list(best.theta))
+    assert result["controllers"][method.NAME]["theta"] == pytest.approx(list(best.theta))
 
 
 def test_setup_builds_the_selected_method(setup):  # noqa: F811
@@ -115,12 +132,14 @@ def test_setup_builds_the_selected_method(setup):  # noqa: F811
     box = {"lower": list(family.lower), "upper": list(family.upper), "search": "pid"}
     assert isinstance(PidTuning(PidSpec(**box)).setup(ctx).tuner, EscMethod)
     assert isinstance(PidTuning(PidSpec(**box, tuner="cmaes")).setup(ctx).tuner, CmaesMethod)
+    assert isinstance(PidTuning(PidSpec(**box, tuner="direct")).setup(ctx).tuner, DirectMethod)
 
 
-def test_the_job_s_baseline_designs_are_measured_first_and_start_the_search(setup):  # noqa: F811
-    """Like the cascade, CMA-ES measures the job's prior designs in its box that pass the
-    certificate first (one outside the box is skipped) and starts from the best of them: its
-    result is no worse than that design's experiment."""
+@METHODS
+def test_the_job_s_baseline_designs_are_measured_first(setup, method, key):  # noqa: F811
+    """Like the cascade, the tuner measures the job's prior designs in its box that pass the
+    certificate first (one outside the box is skipped; CMA-ES starts from the best of them):
+    its result is no worse than that design's experiment."""
     from optimizer.settling_tuner import TunerCallbacks
     from optimizer.tuning.method import Design
 
@@ -128,7 +147,7 @@ def test_the_job_s_baseline_designs_are_measured_first_and_start_the_search(setu
     ctx = TuningContext(float(family.fs), plant, setup["ff"][2], np.array(setup["ff"]),
                         setup["cfg"].spec, 0)  # fmt: skip
     cert = ctx.lti_certificate()
-    first = CmaesMethod(family, cert).design(
+    first = method(family, cert).design(
         ctx, Lab(_fresh_client(), setup["traj"], _tuner(setup, None, budget=24).config,
                  TunerCallbacks()),
     )  # fmt: skip
@@ -137,7 +156,7 @@ def test_the_job_s_baseline_designs_are_measured_first_and_start_the_search(setu
     seen: list = []
     calls = TunerCallbacks(on_experiment=lambda d: seen.append(d["measurement"]))
     priors = (Design("FBA", family, outside), Design("FBA", family, prior))
-    d = CmaesMethod(family, cert).design(
+    d = method(family, cert).design(
         ctx, Lab(_fresh_client(), setup["traj"], _tuner(setup, None, budget=10).config, calls,
                  priors=priors),
     )  # fmt: skip
