@@ -362,7 +362,8 @@ def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Pat
         ax.set_title(machine)
         ax.set_xlabel("experiments")
         ax.grid(True, alpha=0.3)
-    axes[0][0].set_ylabel(f"{_MEASURES[measure]} worst settling time (ms)")
+    axes[0][0].set_ylabel("worst settling time (ms)")
+    fig.suptitle(f"best controller after n experiments, {_MEASURES[measure]}; median over seeds")
     # one legend for every method drawn on any machine (a capped peer may miss the last one)
     labels: dict[str, Any] = {}
     for ax in axes[0]:

@@ -2,7 +2,7 @@
 issue 18): CMA-ES, whose validated figures led the cascade's at 400–800 experiments on two
 machines of the tuner comparison study in the 200 ms window (in the tuning window and on the
 task's dwell it did not), and the project's modified DIRECT without the cascade, ahead of the
-cascade by up to 1 % at 400–800 experiments on wb-002 and wb-003 on the task's dwell (README).
+cascade by 0.7–1.3 % at 400–800 experiments on wb-003 and wb-002 on the task's dwell (README).
 
 Either minimises the tuning-window worst-case settling time of one experiment over the family's
 box (:class:`~optimizer.settling_objective.SettlingObjective`), every candidate through the
