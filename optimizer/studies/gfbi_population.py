@@ -6,7 +6,9 @@ two identifications (the job's multisine, 40 N RMS and half of it), the plant se
 case the GFA (:mod:`optimizer.gfa`, the job's budget) on the linear reference controller, the
 serial and the parallel GFBI, all under the certificate for every plant of the set, and one
 validation experiment of each design on the task's forward/back moves (2 mm in 10 ms, 200 ms at
-rest, noise on, the rigid-body feedforward):
+rest, noise on, the rigid-body feedforward; for use case 2 once more with the job task's 100 ms
+at rest, ``task_settling_ms``: after the shorter rest a slow tail carries into the next move,
+README, the dwell carry-over):
 
 * use case 1 (``vibration``, seed Fig. 5-2 with the base-frame vibration in the error): GFA
   target 15-40 Hz; judged by the RMS error at rest (settling + bonding stages), nm;
@@ -61,8 +63,12 @@ def _frd(res: FrfResult) -> Frd:
     return Frd(res.frequencies_hz, res.response, res.variance if res.variance.size else None)
 
 
-def _trajectory() -> TrajectoryMsg:
-    mv = {"move_time_s": 0.010, "dwell_s": 0.2}
+#: time at rest after each move (s): the validation's, and the job task's own (``dwell_s``)
+VALIDATION_DWELL_S, TASK_DWELL_S = 0.2, 0.1
+
+
+def _trajectory(dwell_s: float = VALIDATION_DWELL_S) -> TrajectoryMsg:
+    mv = {"move_time_s": 0.010, "dwell_s": dwell_s}
     return TrajectoryMsg(moves=[MoveMsg(distance_m=2e-3, **mv), MoveMsg(distance_m=-2e-3, **mv)])
 
 
@@ -94,14 +100,20 @@ def rms_after_settling(e: np.ndarray, fs: float, segments: np.ndarray, e_b: floa
     return float(np.sqrt(sum(float(p @ p) for p in parts) / sum(p.size for p in parts)))
 
 
+def _run(axis: Any, ctx: TuningContext, eid: str, ctrl: Any, seed: int, dwell_s: float) -> Any:
+    """The forward/back moves with ``dwell_s`` (s) at rest under a controller description,
+    the validation's noise seed; the experiment's result."""
+    req = ExperimentRequest(
+        experiment_id=eid, controller=to_controller_msg(ctrl, ctx.ff),
+        trajectory=_trajectory(dwell_s), channels=["e"], seed=seed + VALIDATION_SEED_OFFSET,
+    )  # fmt: skip
+    return axis.run_experiment(req)
+
+
 def _validate(axis: Any, ctx: TuningContext, eid: str, ctrl: Any, seed: int) -> dict[str, Any]:
     """One validation experiment of a controller description on the task: its worst settling
     time (ms), RMS at rest and seed 002's RMSE after settling (nm)."""
-    req = ExperimentRequest(
-        experiment_id=eid, controller=to_controller_msg(ctrl, ctx.ff), trajectory=_trajectory(),
-        channels=["e"], seed=seed + VALIDATION_SEED_OFFSET,
-    )  # fmt: skip
-    res = axis.run_experiment(req)
+    res = _run(axis, ctx, eid, ctrl, seed, VALIDATION_DWELL_S)
     out: dict[str, Any] = {"status": res.status}
     if res.status == "ok":
         fs = ctx.fs
@@ -110,6 +122,18 @@ def _validate(axis: Any, ctx: TuningContext, eid: str, ctrl: Any, seed: int) -> 
         out["rmse_nm"] = round(1e9 * metrics.rms_at_rest(res.e, res.segments), 2)
         out["rmse_settled_nm"] = round(1e9 * rms_after_settling(res.e, fs, res.segments, E_B_M), 2)
     return out
+
+
+def _validate_task(axis: Any, ctx: TuningContext, eid: str, ctrl: Any, seed: int) -> dict:
+    """The same controller on the job task's own dwell (``TASK_DWELL_S``), the validation's
+    noise seed: ``task_settling_ms`` and ``task_censored`` (a move still outside ``e_b`` when
+    its rest ended: the time is then a lower bound)."""
+    res = _run(axis, ctx, f"{eid}-task", ctrl, seed, TASK_DWELL_S)
+    if res.status != "ok":
+        return {"task_settling_ms": None, "task_censored": True}
+    ts = metrics.worst_settling_time(res.e, ctx.fs, res.segments, E_B_M)
+    censored = bool(metrics.unsettled_moves(res.e, res.segments, E_B_M).size)
+    return {"task_settling_ms": round(1e3 * ts, 3), "task_censored": censored}
 
 
 def _reductions(out: dict[str, Any], key: str) -> None:
@@ -143,11 +167,16 @@ def machine_row(machine: str, seed: int = 0, spec: dict[str, Any] | None = None)
             entry["certified"] = bool(d.gate(ctx.plant, d.family, th[None, :]).feasible[0])
             if entry["certified"]:
                 eid = f"{machine}-{use_case}-{d.name}"
-                entry.update(_validate(axis, ctx, eid, d.family.to_description(th), seed))
+                desc = d.family.to_description(th)
+                entry.update(_validate(axis, ctx, eid, desc, seed))
+                if use_case == "settling":
+                    entry.update(_validate_task(axis, ctx, eid, desc, seed))
             out[d.name] = entry
         out["reference"] = _reference(axis, ctx, gspec, f"{machine}-{use_case}-reference", seed)
         _reductions(out, USE_CASES[use_case])
         _reductions(out, "rmse_settled_nm")
+        if use_case == "settling":
+            _reductions(out, "task_settling_ms")
         _reference_reductions(out)
         row[use_case] = out
     return row
@@ -231,7 +260,8 @@ def summarise(rows: list[dict]) -> dict:
             med[f"gfa_feasible_{name}"] = int(sum(bool(r[use_case][name].get("gfa_feasible"))
                                                   for r in rows))  # fmt: skip
         extra = {}
-        for k in [f"reduction_rmse_settled_nm_{q}" for q in ("serial", "parallel")] + [
+        for k in [f"reduction_{m}_{q}" for m in ("rmse_settled_nm", "task_settling_ms")
+                  for q in ("serial", "parallel")] + [
             f"reduction_vs_reference_{m}_{n}" for m in ("rmse_nm", "rmse_settled_nm")
             for n in CONTROLLERS
         ]:  # fmt: skip

@@ -67,13 +67,11 @@ def _stats(values: list[float | None]) -> dict[str, float | None]:
 
 def fleet_report(
     fleet_id: str, jobs: list[Any], common: dict[str, dict[str, float | None]],
-    info: dict[str, Any], run_dir: Path,
-    common_task: dict[str, dict[str, float | None]] | None = None,
+    info: dict[str, Any], run_dir: Path, common_task: dict[str, dict[str, float | None]],
 ) -> dict[str, Any]:  # fmt: skip
     """The report (module docstring); ``common`` maps a common design to its per-machine
-    times, ``common_task`` the same on the task's dwell (default: ``common``, the task's dwell
-    being the window), ``info`` what the common design did (theta, subset, log)."""
-    common_task = common if common_task is None else common_task
+    times in the validation window, ``common_task`` on the task's dwell, ``info`` what the
+    common design did (theta, subset, log)."""
     machines: dict[str, dict[str, Any]] = {}
     for j in jobs:
         m = (j.spec.get("axis") or {}).get("machine", j.id)
