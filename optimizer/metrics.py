@@ -158,6 +158,14 @@ def worst_settling_time(e: np.ndarray, fs: float, segments: np.ndarray, e_b: flo
     return float(np.max(settling_times(e, fs, segments, e_b)))
 
 
+def censored_worst_settling_time(
+    e: np.ndarray, fs: float, segments: np.ndarray, e_b: float
+) -> tuple[float, bool]:
+    """:func:`worst_settling_time` (s) and whether it is censored: a move still outside ``e_b``
+    (m) at the end of its dwell, so the time is only a lower bound (a validation's verdict)."""
+    return worst_settling_time(e, fs, segments, e_b), bool(unsettled_moves(e, segments, e_b).size)
+
+
 def worst_settling_time_vs_bound(
     e: np.ndarray, fs: float, segments: np.ndarray, e_b: np.ndarray
 ) -> np.ndarray:

@@ -60,6 +60,11 @@ def test_never_settling_returns_window_length_and_is_flagged() -> None:
     seg = np.array([[0, 50, e.size]])
     assert m.unsettled_moves(e, seg, EB).tolist() == [0]
     assert np.isnan(m.rms_after_settling(e, FS, seg, EB)[0])
+    # a validation's verdict: the window's length, but only as a lower bound
+    assert m.censored_worst_settling_time(e, FS, seg, EB) == (pytest.approx(120 * H), True)
+    decayed = _move_trace(3 * EB * np.exp(-np.arange(120) / 10.0))
+    ts, censored = m.censored_worst_settling_time(decayed, FS, seg, EB)
+    assert not censored and ts == pytest.approx(10 * H * np.log(3), abs=H)
 
 
 def test_settling_time_vs_bound_matches_per_bound_and_closed_form() -> None:

@@ -131,8 +131,7 @@ def _validate_task(axis: Any, ctx: TuningContext, eid: str, ctrl: Any, seed: int
     res = _run(axis, ctx, f"{eid}-task", ctrl, seed, TASK_DWELL_S)
     if res.status != "ok":
         return {"task_settling_ms": None, "task_censored": True}
-    ts = metrics.worst_settling_time(res.e, ctx.fs, res.segments, E_B_M)
-    censored = bool(metrics.unsettled_moves(res.e, res.segments, E_B_M).size)
+    ts, censored = metrics.censored_worst_settling_time(res.e, ctx.fs, res.segments, E_B_M)
     return {"task_settling_ms": round(1e3 * ts, 3), "task_censored": censored}
 
 

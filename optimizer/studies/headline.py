@@ -144,9 +144,9 @@ def _validate(
     res = client.run_experiment(validation_request(cfg, ctrl, ff, eid))
     if res.status != "ok":
         return Validation(math.inf, True)
-    ts = metrics.worst_settling_time(res.e, res.fs_hz, res.segments, cfg.e_b_m)
-    censored = metrics.unsettled_moves(res.e, res.segments, cfg.e_b_m).size > 0
-    return Validation(float(ts), censored)
+    return Validation(
+        *metrics.censored_worst_settling_time(res.e, res.fs_hz, res.segments, cfg.e_b_m)
+    )
 
 
 def run_headline(

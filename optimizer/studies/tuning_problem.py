@@ -198,9 +198,8 @@ def validate(
     res = task_experiment(problem, theta, eid, dwell, problem.seed + VALIDATION_SEED_OFFSET, family)
     if res.status != "ok":
         return math.inf
-    if metrics.unsettled_moves(res.e, res.segments, d.e_b_m).size:
-        return math.inf
-    return float(metrics.worst_settling_time(res.e, res.fs_hz, res.segments, d.e_b_m))
+    ts, censored = metrics.censored_worst_settling_time(res.e, res.fs_hz, res.segments, d.e_b_m)
+    return math.inf if censored else ts
 
 
 def job_headline_row(machine: str, seed: int = 0, budget: int = 300, per_tau: int = 200) -> dict:

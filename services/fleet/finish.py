@@ -226,10 +226,10 @@ class _Common:
 
 
 def _settling_ms(res: ExperimentResult, e_b_m: float) -> float | None:
-    if res.status != "ok" or metrics.unsettled_moves(res.e, res.segments, e_b_m).size:
+    if res.status != "ok":
         return None
-    ts = metrics.worst_settling_time(res.e, res.fs_hz, res.segments, e_b_m)
-    return round(1e3 * ts, 3) if math.isfinite(ts) else None
+    ts, censored = metrics.censored_worst_settling_time(res.e, res.fs_hz, res.segments, e_b_m)
+    return None if censored or not math.isfinite(ts) else round(1e3 * ts, 3)
 
 
 def _slowest(values: dict[str, float | None], k: int) -> list[str]:

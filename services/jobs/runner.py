@@ -177,10 +177,11 @@ class JobRun(JobAxis):
     def _settling_in_window(self, res: ExperimentResult) -> tuple[float, bool]:
         """Worst-case settling time (s) of ``res`` and whether it is censored: still outside
         the bound at the end of a move's window (the time is then a lower bound) or not run."""
-        censored = res.status != "ok" or bool(
-            metrics.unsettled_moves(res.e, res.segments, self.spec.task.e_b_m).size
+        if res.status != "ok" or res.e.size == 0:
+            return math.inf, True
+        return metrics.censored_worst_settling_time(
+            res.e, res.fs_hz, res.segments, self.spec.task.e_b_m
         )
-        return self._settling_s(res), censored
 
     def _validate_gated(self, design: Design, ctx: TuningContext) -> dict[str, Any]:
         """:meth:`_validate` after the design's gate: a controller designed on an approximation
