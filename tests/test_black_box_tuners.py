@@ -116,7 +116,8 @@ def test_a_job_tunes_with_the_selected_tuner_and_logs_every_experiment(tmp_path,
     job_id, result, log = run_job(tmp_path, "wb-003", spec)
     tuning = [x for x in log.experiments if x.request.experiment_id.startswith(f"{job_id}-esc-")]
     assert len(tuning) == n == result["tuner"]["experiments"]
-    assert result["tuner"]["method"] == key and method.NAME in result["controllers"]
+    assert result["tuner"]["method"] == key and result["tuned"] == method.NAME
+    assert method.NAME in result["controllers"]
     # every tuning experiment's controller passed the certificate first (its record says so)
     ok = {tuple(np.round(f.theta, 12)) for f in log.feasibility if f.accepted}
     assert all(tuple(np.round(x.theta, 12)) in ok for x in tuning)

@@ -202,6 +202,37 @@ def test_page_offers_the_demo_spec_and_controls_a_job(page, api):
     assert plotted == measured > 100  # FrfIn's default log grid (200 lines, duplicates merged)
 
 
+def test_a_cmaes_job_shows_its_tuned_controller(page, api):
+    """A job whose tuner is CMA-ES (``[controller] tuner = "cmaes"``): the progress line, the
+    result's reduction and the best-controller panel name CMA-ES's design, not an ESC's."""
+
+    def edit(spec: dict) -> dict:
+        spec["controller"]["tuner"] = "cmaes"
+        spec["budget"]["max_experiments"] = 24
+        spec["baselines"] = ["fba"]
+        return spec
+
+    job_id = _start_from_page(page, edit)
+    page.wait_for_function(
+        "document.querySelector('#progress-text').textContent.includes('CMA-ES experiments')",
+        timeout=90_000, polling=POLL_MS,
+    )  # fmt: skip
+    _state_badge(page, "done", timeout_s=180.0)
+    result = api.get(f"/jobs/{job_id}").json()["result"]
+    assert result["tuned"] == "CMA-ES" and list(result["controllers"]) == ["CMA-ES", "FBA"]
+    assert result["controllers"]["CMA-ES"]["experiments"] == 24
+    page.wait_for_function(
+        "document.querySelector('#best-name').textContent.startsWith('CMA-ES')",
+        timeout=15_000, polling=POLL_MS,
+    )  # fmt: skip
+    drive = json.loads(page.text_content("#best-drive"))
+    assert drive["controller"] == "CMA-ES"
+    assert drive["theta"] == result["controllers"]["CMA-ES"]["theta"]
+    assert drive["experiment_id"] == result["controllers"]["CMA-ES"]["validation_id"]
+    if result["reduction_vs_fba"] is not None:
+        assert "CMA-ES settling-time reduction" in page.text_content("#result-table")
+
+
 def _flat_out_spec(offered: dict) -> dict:
     """The demo job of 800 experiments (``settle demo --controller higs``), as the page's
     default spec is written (``GET /jobs/demo-spec``)."""

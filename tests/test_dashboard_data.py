@@ -183,3 +183,40 @@ def test_live_iterations_keep_the_last_point_of_each_run():
             else:
                 merged.append(p)
         assert merged == last_of_runs(its), cut
+
+
+def test_loop_data_names_the_tuned_controller_whatever_the_tuner(tmp_path: Path):
+    """The page's best-controller panel shows the controller ``loop_data`` names as tuned: the
+    best tuning experiment while the tuner runs, its validation once logged (baselines are
+    validated before the tuner's first experiment), the result's ``tuned`` at the end."""
+    path = tmp_path / "job.mcap"
+    frf, frf_req = _frf()
+
+    def validation(log: JobLog, i: int, name: str) -> None:
+        req, res = _esc(i, 0.0)
+        vid = f"{JOB}-val-{name}"
+        log.write_experiment(req.model_copy(update={"experiment_id": vid}),
+                             res.model_copy(update={"experiment_id": vid}), theta=[1.0, 2.0],
+                             theta_names=["fc", "ri"], metrics={})  # fmt: skip
+
+    with JobLog(path, JOB) as log:
+        log.write_spec({"task": {"e_b_m": E_B}})
+        log.write_frf(frf, frf_req)
+        validation(log, 0, "fba")
+        tail = LogTail(path, JOB).update()
+        assert loop_data(tail, None, 6.02)["tuned"] is None  # no tuning experiment yet
+        _write(log, 1, 0.0)
+        _write(log, 2, 0.0)
+        out = loop_data(tail.update(), None, 6.02)
+        assert out["tuned"] == "best tuning experiment so far"
+        assert set(out["controllers"]) == {"FBA", out["tuned"]}
+        assert out["controllers"][out["tuned"]]["experiment_id"] == f"{JOB}-esc-e00001"
+        validation(log, 3, "cma-es")
+    out = loop_data(tail.update(), None, 6.02)
+    assert out["tuned"] == "CMA-ES" and set(out["controllers"]) == {"FBA", "CMA-ES"}
+    ids = {"FBA": f"{JOB}-val-fba", "CMA-ES": f"{JOB}-val-cma-es"}
+    done = {"controllers": {n: {"validation_id": v} for n, v in ids.items()}, "tuned": "CMA-ES"}
+    assert loop_data(tail, done, 6.02)["tuned"] == "CMA-ES"
+    # a result from before the field existed: the runner lists the tuned controller first
+    done = {"controllers": {n: {"validation_id": ids[n]} for n in ("CMA-ES", "FBA")}}
+    assert loop_data(tail, done, 6.02)["tuned"] == "CMA-ES"

@@ -1,13 +1,13 @@
 """The loop analysis the dashboard plots, computed from a job's log and result with numpy.
 
 For the measured plant FRF ``P(j 2 pi f)`` (m/N) and each controller the job put on the axis
-(the baselines' and the ESC validation experiments, or during the tuning the best ESC
-experiment so far): the controller response ``C`` (N/m) evaluated from the very description the
-drive ran (its logged second-order sections at the axis rate), ``L = P C``, ``S = 1 / (1 + L)``,
-the peak ``|S|`` against the job's modulus-margin bound, the crossover, and ``L`` at a few marked
-frequencies for the Nyquist plot. A HIGS controller is shown with the HIGS replaced by its
-describing function (an approximation, first harmonic only; the job certified it on the FRF
-with the circle criterion instead).
+(the baselines' and the tuned controller's validation experiments, or during the tuning the
+best tuning experiment so far): the controller response ``C`` (N/m) evaluated from the very
+description the drive ran (its logged second-order sections at the axis rate), ``L = P C``,
+``S = 1 / (1 + L)``, the peak ``|S|`` against the job's modulus-margin bound, the crossover, and
+``L`` at a few marked frequencies for the Nyquist plot. A HIGS controller is shown with the
+HIGS replaced by its describing function (an approximation, first harmonic only; the job
+certified it on the FRF with the circle criterion instead).
 """
 
 from __future__ import annotations
@@ -48,29 +48,42 @@ def _crossover(f: np.ndarray, mag: np.ndarray) -> float | None:
     return float(np.exp(np.log(f[i]) + w * (np.log(f[i + 1]) - np.log(f[i]))))
 
 
-def _controllers(tail: LogTail, result: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
-    """Name -> the logged experiment of each controller: the result's validation experiments,
-    or (job still running) the validations logged so far and the best ESC experiment."""
+def _controllers(
+    tail: LogTail, result: dict[str, Any] | None
+) -> tuple[dict[str, dict[str, Any]], str | None]:
+    """Name -> the logged experiment of each controller, and the tuned controller's name: the
+    result's validation experiments, or (job still running) the validations logged so far and,
+    until the tuned controller's own validation is logged, the best tuning experiment so far."""
     out: dict[str, dict[str, Any]] = {}
     if result:
         for name, c in (result.get("controllers") or {}).items():
             x = tail.experiment(c.get("validation_id") or "")
             if x is not None:
                 out[name] = {"x": x, "summary": c}
-        return out
+        # results before the field existed list the tuned controller first
+        tuned = result.get("tuned") or next(iter(result.get("controllers") or {}), None)
+        return out, tuned if tuned in out else None
     prefix = f"{tail.job_id}-val-"
+    tuned: str | None = None
+    tuning_started = False
     for row in tail.rows:
+        tuning_started = tuning_started or row.kind == "esc"
         if row.kind == "validation":
             x = tail.experiment(row.experiment_id)
             if x is not None:
-                out[row.experiment_id[len(prefix) :].upper()] = {"x": x, "summary": {}}
+                name = row.experiment_id[len(prefix) :].upper()
+                out[name] = {"x": x, "summary": {}}
+                # the baselines are validated before the tuner's first experiment, the tuned
+                # controller after its last, whatever the tuner (ESC, CMA-ES, DIRECT)
+                tuned = name if tuning_started else tuned
     settled = [r for r in tail.rows if r.kind == "esc" and r.settling_s is not None]
-    if settled and "ESC" not in out and "ESC-HIGS" not in out:
+    if settled and tuned is None:
         best = min(settled, key=lambda r: r.settling_s)
         x = tail.experiment(best.experiment_id)
         if x is not None:
-            out["ESC (best so far)"] = {"x": x, "summary": {}}
-    return out
+            tuned = "best tuning experiment so far"
+            out[tuned] = {"x": x, "summary": {}}
+    return out, tuned
 
 
 def loop_data(
@@ -86,6 +99,7 @@ def loop_data(
         "circle_radius": 1.0 / bound,  # |1 + L| >= 1/bound  <=>  |S| <= bound
         "frf": None,
         "controllers": {},
+        "tuned": None,
     }
     if frf is None or frf.result.status != "ok":
         return out
@@ -100,7 +114,8 @@ def loop_data(
         }
     marks = [m for m in MARK_FREQUENCIES_HZ if f[0] <= m <= f[-1]]
     mark_idx = [int(np.argmin(np.abs(np.log(f / m)))) for m in marks]
-    for name, item in _controllers(tail, result).items():
+    controllers, out["tuned"] = _controllers(tail, result)
+    for name, item in controllers.items():
         x = item["x"]
         ctrl = x.request.controller
         c, kind = controller_response(ctrl, f)

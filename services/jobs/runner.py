@@ -331,6 +331,7 @@ class JobRun(JobAxis):
                 "theta_names": list(setup.search.names),
                 "box": {"lower": setup.search.lower.tolist(), "upper": setup.search.upper.tolist()},
                 "controllers": controllers,
+                "tuned": tuned.name,  # which of the controllers the tuner designed
                 **reductions,
                 "tuner": tuned.summary,
                 "wall_s": round(time.perf_counter() - self._t0, 3),

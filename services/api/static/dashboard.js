@@ -222,13 +222,13 @@ function renderJob() {
   const fs = model.fs || 10000;
   const tau = p.tau_lo != null ? `τ ∈ [${p.tau_lo}, ${p.tau_hi ?? "end"}] samples = [${fmt(1e3 * p.tau_lo / fs)}, ${p.tau_hi == null ? "end" : fmt(1e3 * p.tau_hi / fs)}] ms` : "τ interval: not yet";
   const e = eta(job);
-  $("progress-text").textContent = `${n} / ${budget} ESC experiments · phase ${p.phase || "—"} · ${tau}` + (e != null ? ` · ETA ${e.toFixed(0)} s` : "");
+  $("progress-text").textContent = `${n} / ${budget} ${tunerLabel(job)} experiments · phase ${p.phase || "—"} · ${tau}` + (e != null ? ` · ETA ${e.toFixed(0)} s` : "");
   $("progress").setAttribute("aria-valuenow", String(n));
   const v = model.verdicts;
   const cert = v && Object.keys(v.certificate || {}).length
     ? " · certificate " + Object.entries(v.certificate).map(([k, c]) => `${k} ${c}`).join(", ") : "";
   const facts = [
-    ["best ESC settling time so far", model.bestEsc == null ? "—" : fmt(model.bestEsc, 3) + " ms"],
+    [`best ${tunerLabel(job)} settling time so far`, model.bestEsc == null ? "—" : fmt(model.bestEsc, 3) + " ms"],
     ["J* (current DIRECT run)", p.j_best_m == null ? "—" : um(p.j_best_m) + " µm"],
     ["e_b", model.eb == null ? "—" : um(model.eb, 2) + " µm"],
     ["experiments on the axis", String((p.executed || 0) + (p.replayed || 0))],
@@ -264,7 +264,15 @@ function renderResult(result) {
   const reductions = (prefix) => Object.entries(result).filter(([k, x]) => k.startsWith(prefix) && x != null)
     .map(([k, x]) => `${x} % vs ${k.slice(prefix.length).toUpperCase()}`).join(", ");
   const red = reductions("reduction_vs_"), task = reductions("reduction_task_vs_");
-  if (red) box.appendChild(el("div", "ESC settling-time reduction: " + red + (task ? `; on the task's dwell: ${task}` : ""), "facts"));
+  if (red) box.appendChild(el("div", `${result.tuned || "ESC"} settling-time reduction: ` + red + (task ? `; on the task's dwell: ${task}` : ""), "facts"));
+}
+
+// the tuner's name as the result gives it, or as the spec asks for it while the job runs
+const TUNER_NAMES = { esc: "ESC", cmaes: "CMA-ES", direct: "DIRECT" };
+function tunerLabel(job) {
+  if (job.result && job.result.tuned) return job.result.tuned;
+  const t = ((job.spec || {}).controller || {}).tuner;
+  return TUNER_NAMES[t || "esc"] || String(t);
 }
 
 // a validated settling time (ms): censored = still outside the bound when its window ended
@@ -303,7 +311,7 @@ function renderBest() {
   model.bestEsc = b;
   chart("chart-best", {
     height: 220, scales: { x: { time: false } },
-    axes: [axis("ESC experiments"), axis("settling time (ms)")],
+    axes: [axis("tuning experiments"), axis("settling time (ms)")],
     series: [{ label: "experiment" }, dots("settled experiment", "#9ecae1"), line("best so far", "#08519c", { width: 2, paths: uPlot.paths.stepped({ align: 1 }) })],
   }, [x, each, best]);
   $("exp-count").textContent = `(${model.rows.length})`;
@@ -317,7 +325,7 @@ function renderJ() {
   const target = (model.job && model.job.result && model.job.result.tuner) ? model.job.result.tuner.e_b_m : model.eb;
   chart("chart-j", {
     height: 220, scales: { x: { time: false }, y: { distr: 3 }, tau: {} },
-    axes: [axis("ESC experiments"), axis("J* (µm)"), axis("τ (samples)", { side: 1, scale: "tau", grid: { show: false } })],
+    axes: [axis("tuning experiments"), axis("J* (µm)"), axis("τ (samples)", { side: 1, scale: "tau", grid: { show: false } })],
     series: [{ label: "experiments" }, line("J*", "#d62728", { points: { show: true, size: 3 } }),
       line("tuner bound", "#333", { dash: [5, 4] }), line("τ", "#2ca02c", { scale: "tau", paths: uPlot.paths.stepped({ align: 1 }) })],
   }, [x, j, x.map(() => (target == null ? null : 1e6 * target)), tau]);
@@ -422,9 +430,9 @@ async function traceOf(eid) {
 function bestController() {
   const L = model.loop;
   if (!L || !L.controllers) return null;
-  const names = Object.keys(L.controllers);
-  const esc = names.find((n) => n.startsWith("ESC"));
-  return esc ? [esc, L.controllers[esc]] : null;
+  // the loop data names the tuned controller (ESC, CMA-ES, DIRECT, ...; while the job runs its
+  // best tuning experiment so far)
+  return L.tuned != null && L.controllers[L.tuned] ? [L.tuned, L.controllers[L.tuned]] : null;
 }
 
 function renderBestController() {
@@ -591,7 +599,7 @@ async function poll() {
       model.loopFinal = final;
       const loop = await api(`/jobs/${enc(jobId)}/loop`);
       if (gen !== generation) return;
-      // redraw only when a controller came or went (a new baseline, a better ESC experiment)
+      // redraw only when a controller came or went (a new baseline, a better tuning experiment)
       const key = (l) => JSON.stringify([!!l.frf, Object.entries(l.controllers || {}).map(([n, c]) => [n, c.experiment_id])]);
       const changed = !model.loop || key(model.loop) !== key(loop);
       model.loop = loop;
