@@ -117,6 +117,12 @@ class TunerConfig:
     model_trust_region / model_trust_region_min / model_failures: the ``"model"`` level's trust
     region: initial and smallest side (fractions of the unit cube) and the experiments without
     improvement that halve it (see :meth:`SettlingTuner.search_model`).
+    model_face_reach: the trust region's candidates also include copies of some of its points
+    with one coordinate moved onto the box face nearer to the region's centre, for every
+    coordinate whose centre lies within this distance of that face (a fraction of the unit
+    cube; 0 = none): the settling optimum of a tuning box often lies on a face (wb-ref's fast
+    loops have the low-pass ratio at its upper bound), which a region around a prior design
+    inside the box does not reach.
     model_restarts / model_restarts_per_level: trust regions that collapsed without reaching
     ``e_b`` restart elsewhere this many times a job / a level; with restarts left, a failed
     level below a converged interval is rerun once, starting with a restart.
@@ -144,6 +150,7 @@ class TunerConfig:
     model_trust_region: float = 0.2
     model_trust_region_min: float = 0.01
     model_failures: int = 4
+    model_face_reach: float = 0.0
     model_restarts: int = 0
     model_restarts_per_level: int = 1
     tau_rel_tol: float = 0.0
@@ -180,6 +187,11 @@ class TunerConfig:
             raise ValueError(
                 "model_trust_region / model_trust_region_min: expected 0 < min < initial <= 1, "
                 f"got {self.model_trust_region_min} / {self.model_trust_region}"
+            )
+        if not 0.0 <= self.model_face_reach <= 0.5:
+            raise ValueError(
+                "model_face_reach: must be in [0, 0.5] of the unit cube, got "
+                f"{self.model_face_reach}"
             )
         if self.model_failures < 1:
             raise ValueError(f"model_failures: must be >= 1, got {self.model_failures}")
@@ -272,6 +284,8 @@ _CERTIFY_MAX = 128
 # improving experiments in a row that double it, the relative decrease of J that counts
 _TR_UNIFORM = 256
 _TR_GAUSSIAN = 64
+# points of each kind (uniform, Gaussian) copied onto a box face (``model_face_reach``)
+_TR_FACE = 64
 _TR_MAX = 0.8
 _TR_WINS = 3
 _IMPROVEMENT = 1e-3
@@ -595,7 +609,24 @@ class SettlingTuner:
         near = centre + (side / 4.0) * rng.standard_normal((_TR_GAUSSIAN, d))
         pool = self._pool()
         inside = pool[np.all(np.abs(pool - centre) <= side / 2.0, axis=1)]
-        return np.clip(np.concatenate([inside, box, near]), 0.0, 1.0)
+        faces = self._face_copies(centre, np.concatenate([box[:_TR_FACE], near[:_TR_FACE]]), rng)
+        return np.clip(np.concatenate([inside, box, near, faces]), 0.0, 1.0)
+
+    def _face_copies(
+        self, centre: np.ndarray, points: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
+        """``points`` (unit cube) each with one random coordinate moved onto the face nearer to
+        ``centre``; only the copies whose coordinate's face lies within ``model_face_reach``
+        of the centre are kept (none at reach 0)."""
+        reach = self.config.model_face_reach
+        if reach <= 0.0 or points.shape[0] == 0:
+            return np.empty((0, centre.size))
+        k = rng.integers(0, centre.size, points.shape[0])
+        face = np.where(centre[k] >= 0.5, 1.0, 0.0)
+        keep = np.abs(centre[k] - face) <= reach
+        out = points[keep].copy()
+        out[np.arange(out.shape[0]), k[keep]] = face[keep]
+        return out
 
     def search_model(
         self, tau: int, budget: int | None = None, restart: bool = False
@@ -610,7 +641,8 @@ class SettlingTuner:
         (candidates are certified in that order: a rejected one costs a check, no experiment).
         Candidates lie in a trust region around the level's best trace (TuRBO, Eriksson et al.
         2019): a box of side ``model_trust_region`` of the unit cube, doubled after 3 improving
-        experiments in a row, halved after ``model_failures`` experiments without improvement.
+        experiments in a row, halved after ``model_failures`` experiments without improvement;
+        with ``model_face_reach`` some of its candidates are copied onto the box faces near it.
         When the region is smaller than ``model_trust_region_min`` its basin cannot reach
         ``e_b``; while the job has restarts left (``model_restarts``, at most
         ``model_restarts_per_level`` per level) a new region of the initial side starts at

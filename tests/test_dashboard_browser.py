@@ -1,13 +1,13 @@
 """The dashboard in a real browser: headless Chromium (Debian package) driven by Playwright,
 against a real ``settle serve --embedded-axis wb-ref`` on a free port.
 
-Two jobs, both started from the page: one (the spec the page offers, the PID demo's) is paused,
-resumed and cancelled with the page's buttons; the other is the demo job of 800 experiments that
-issue 14's speed goal names, flat out: ``settle demo --controller higs`` (the PID demo stops on
-its own after ~400 since issue 18; a family without a ``demo_budget`` gets 800 and spends them
-all), during which every main-thread task longer than 50 ms is recorded with a
-PerformanceObserver. A missing Chromium fails these tests (``tests/browser.py``); ``.ci/run``
-installs it.
+Three jobs, all started from the page: one (the spec the page offers, the PID demo's) is paused,
+resumed and cancelled with the page's buttons; a short CMA-ES job shows its tuned controller;
+the third is the demo job of 800 experiments that issue 14's speed goal names, flat out:
+``settle demo --controller higs`` (the PID demo's budget is 200 since issue 18; a family
+without a ``demo_budget`` gets 800 and spends them all), during which every main-thread task
+longer than 50 ms is recorded with a PerformanceObserver. A missing Chromium fails these tests
+(``tests/browser.py``); ``.ci/run`` installs it.
 
 The goal "no main-thread task over 200 ms" is checked on the main thread's CPU time per task,
 from Chromium's own trace (``RunTask`` events, thread time): on an engineer's desk the browser

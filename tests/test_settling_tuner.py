@@ -212,10 +212,10 @@ _FS = 1000.0
 _WRONG, _RIGHT = np.array([0.3, 0.6]), np.array([0.8, 0.2])
 
 
-def _decay_samples(u: np.ndarray) -> float:
+def _decay_samples(u: np.ndarray, wrong: np.ndarray = _WRONG, right: np.ndarray = _RIGHT) -> float:
     """Time constant (samples) of the error after a move at the unit point ``u``: a broad basin
-    around ``_WRONG`` (at best 20 samples) and a narrower, faster one around ``_RIGHT`` (10)."""
-    return min(20.0 + 100.0 * np.sum((u - _WRONG) ** 2), 10.0 + 600.0 * np.sum((u - _RIGHT) ** 2))
+    around ``wrong`` (at best 20 samples) and a narrower, faster one around ``right`` (10)."""
+    return min(20.0 + 100.0 * np.sum((u - wrong) ** 2), 10.0 + 600.0 * np.sum((u - right) ** 2))
 
 
 class _TwoBasinFamily:
@@ -234,11 +234,15 @@ class _TwoBasinAxis:
     """A stand-in for a physical axis with a known answer: after each of the two moves the
     error is ``1e-4 exp(-k / T(theta))`` m, so ``J(tau) = 1e-4 exp(-tau / T)``."""
 
+    def __init__(self, wrong: np.ndarray = _WRONG, right: np.ndarray = _RIGHT) -> None:
+        self.wrong, self.right = wrong, right
+
     def run_experiment(self, req: ExperimentRequest):
         from hal.messages import ExperimentResult
 
         n = 200
-        e = 1e-4 * np.exp(-np.arange(n) / _decay_samples(req.controller.c_pre[0, :2] - 1.0))
+        u = req.controller.c_pre[0, :2] - 1.0
+        e = 1e-4 * np.exp(-np.arange(n) / _decay_samples(u, self.wrong, self.right))
         return ExperimentResult(
             experiment_id=req.experiment_id, status="ok", fs_hz=_FS, e=np.r_[e, -e],
             segments=np.array([[0, 0, n], [n, n, 2 * n]]),
@@ -276,11 +280,56 @@ def test_a_model_level_restarts_away_from_a_wrong_basin(restarts):
         assert np.max(np.abs(theta - 1.0 - _RIGHT)) < 0.1
 
 
+@pytest.mark.parametrize("reach", [0.0, 0.4])
+def test_a_model_level_reaches_a_basin_on_the_box_face(reach):
+    """The fast basin lies on the box's upper face of the second parameter (as wb-ref's fast
+    loops have the low-pass ratio at its bound), 0.35 beyond a prior design in the broad one;
+    the level's trust region (side 0.2) around the prior does not reach it, without restarts
+    the level collapses there. Copies of the region's candidates on the face within
+    ``model_face_reach`` of its centre find the fast basin and its bound."""
+    from optimizer.task import forward_back_moves
+
+    wrong, right = np.array([0.5, 0.65]), np.array([0.5, 1.0])
+    cfg = TunerConfig(inner="model", max_experiments=300, max_experiments_per_tau=200,
+                      model_restarts=0, model_face_reach=reach, noise=False)  # fmt: skip
+    tuner = SettlingTuner(_TwoBasinAxis(wrong, right), _TwoBasinFamily(), None,
+                          forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+                          checker=_all_certified, priors=(1.0 + wrong)[None])  # fmt: skip
+    tuner.measure_priors()
+    j, theta, stop = tuner.search_model(70)
+    assert j == pytest.approx(1e-4 * np.exp(-70 / _decay_samples(theta - 1.0, wrong, right)))
+    if reach == 0.0:
+        assert stop == "converged" and j > 1e-6
+        assert np.max(np.abs(theta - 1.0 - wrong)) < 0.05
+    else:
+        assert stop == "target" and j <= 1e-6 and theta[1] == 2.0  # on the face
+        assert _decay_samples(theta - 1.0, wrong, right) <= 70 / np.log(100.0)
+
+
+def test_face_copies_lie_on_the_face_nearer_to_the_centre_within_reach():
+    cfg = TunerConfig(inner="model", model_face_reach=0.3, noise=False)
+    from optimizer.task import forward_back_moves
+
+    tuner = SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
+                          forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+                          checker=_all_certified)  # fmt: skip
+    rng = np.random.default_rng(0)
+    points = rng.random((400, 2))
+    # coordinate 0 is 0.2 from its lower face, coordinate 1 0.4 from its upper one (beyond reach)
+    out = tuner._face_copies(np.array([0.2, 0.6]), points, rng)
+    assert 100 < out.shape[0] < 300 and np.all(out[:, 0] == 0.0)
+    kept = {tuple(r) for r in out[:, 1:]}
+    assert kept <= {tuple(r) for r in points[:, 1:]}  # only the snapped coordinate changed
+    assert tuner._face_copies(np.array([0.45, 0.5]), points, rng).shape == (0, 2)
+
+
 def test_bad_model_restart_config_names_the_field():
     with pytest.raises(ValueError, match="^model_restarts"):
         TunerConfig(model_restarts=-1)
     with pytest.raises(ValueError, match="^model_restarts_per_level"):
         TunerConfig(model_restarts_per_level=-1)
+    with pytest.raises(ValueError, match="^model_face_reach"):
+        TunerConfig(model_face_reach=0.6)
 
 
 def test_a_converged_interval_reruns_its_failed_level_with_a_restart_left():

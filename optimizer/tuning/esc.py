@@ -25,11 +25,11 @@ __all__ = ["AxisSearch", "EscMethod", "tuner_summary", "MODEL_SEARCH", "experime
 #: the cascade of issue 18: model-based tau levels (a Gaussian process of ``log J`` fitted to
 #: every trace, in a trust region) whose collapsed regions restart elsewhere up to 3 times a
 #: job (once a level), the probe moved to where a trace came within 10 % of the bound or else
-#: 5 % below ``tau_hi``, and the job ends once the tau interval is within 1 % (README, issue-18
-#: section)
+#: 5 % below ``tau_hi``, the region's candidates include copies on the box faces within 0.4 of
+#: its centre, and the job ends once the tau interval is within 1 % (README, issue-18 section)
 MODEL_SEARCH: dict[str, Any] = {
     "inner": "model", "tau_probe_ratio": 1.1, "tau_probe_step": 0.05, "tau_rel_tol": 0.01,
-    "model_restarts": 3, "model_restarts_per_level": 1,
+    "model_restarts": 3, "model_restarts_per_level": 1, "model_face_reach": 0.4,
 }  # fmt: skip
 
 

@@ -106,11 +106,11 @@ class PidTuning(FamilyTuning):
     spec_model = PidSpec
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
-    # the model-based cascade, started from the FBA design, ends on its own before this in
-    # every run of the study (105-434 experiments; wb-ref seed 0 at 434), and 800 is the
-    # smallest study budget at which the wb-ref median is within 2 % of the best known (12.71
-    # vs 12.19 ms at 400; README, issue 18)
-    demo_budget = 800
+    # the smallest study budget at which the model-based cascade (started from the FBA design,
+    # region candidates on the box faces) is within 2 % of the best known on wb-ref and on the
+    # median of the four other machines (12.19 vs 12.16 ms and +1.1 % at 200, on the task's
+    # dwell; README, issue 18); without a budget it ends on its own after 151-419 experiments
+    demo_budget = 200
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
         spec = self.spec
