@@ -205,28 +205,31 @@ def validate(
 def job_headline_row(machine: str, seed: int = 0, budget: int = 300, per_tau: int = 200) -> dict:
     """The headline comparison as a job runs it (two identifications, the robust certificate,
     the ``pid`` plan's ESC with ``budget`` experiments, FBA and LS): one table row, settling
-    times validated in the 200 ms window (ms)."""
+    times (ms) validated in the 200 ms window (``<name>_ms``) and on the task's own dwell
+    (``<name>_task_ms``, as a job's ``task_settling_ms``)."""
     import time
 
     t0 = time.perf_counter()
     problem = build_problem(machine, seed, max_experiments=budget, max_experiments_per_tau=per_tau)
-    ctx, setup = problem.ctx, problem.setup
+    ctx, setup, job = problem.ctx, problem.setup, problem.config.job_id
     row: dict[str, Any] = {"machine": machine, "seed": seed, "budget": budget}
+
+    def validated(key: str, theta: np.ndarray | None, family: Any = None) -> None:
+        for suffix, kind, dwell in (("", "val", None), ("_task", "task", problem.defaults.dwell_s)):
+            v = validate(problem, theta, f"{job}-{kind}-{key}", family, dwell)
+            row[f"{key}{suffix}_ms"] = round(1e3 * v, 3) if math.isfinite(v) else None
+
     designs = {d.name.lower(): d for d in problem.baseline_designs()}
     for key in ("fba", "ls"):
-        d = designs[key]
-        v = validate(problem, d.theta, f"{problem.config.job_id}-val-{key}", d.family)
-        row[f"{key}_ms"] = round(1e3 * v, 3) if math.isfinite(v) else None
+        validated(key, designs[key].theta, designs[key].family)
     t1 = time.perf_counter()
     esc = setup.tuner.design(ctx, problem.lab(problem.config))
-    v = validate(problem, esc.theta, f"{problem.config.job_id}-val-esc")
-    row["esc_ms"] = round(1e3 * v, 3) if math.isfinite(v) else None
+    validated("esc", esc.theta)
     s = esc.summary or {}
     for key in ("fba", "ls"):
-        b = row[f"{key}_ms"]
-        row[f"esc_vs_{key}_pct"] = (
-            round(100 * (1 - row["esc_ms"] / b), 1) if b and row["esc_ms"] else None
-        )
+        for suffix in ("", "_task"):
+            b, e = row[f"{key}{suffix}_ms"], row[f"esc{suffix}_ms"]
+            row[f"esc_vs_{key}{suffix}_pct"] = round(100 * (1 - e / b), 1) if b and e else None
     row.update(
         experiments=esc.experiments, experiments_to_within_2pct=s.get("experiments_to_within_2pct"),
         stop=s.get("stop_reason"), feasibility_checks=s.get("feasibility_checks"),
