@@ -1,7 +1,7 @@
 """The fleet report: per machine the validated worst-case settling time (ms) of the individually
 tuned controller (``ESC``), the common designs (``common``: machine in the loop; ``common-frf``:
 FRF only) and the job's FBA; the fleet's worst and median of each; and ``fleet.png`` (one bar
-group per machine, the medians as lines).
+group per machine, the medians as lines; a panel for each validation).
 
 A controller that did not settle within the validation window counts as not settled (None in
 the table, and as worse than any settled one in the worst / median: the median of a fleet
@@ -33,15 +33,16 @@ TASK = ("task_settling_ms", "task_censored")
 def individual_times(
     result: dict[str, Any] | None, keys: tuple[str, str] = WINDOW
 ) -> dict[str, float | None]:
-    """``ESC`` (the job's tuned controller: listed first in its result) and ``FBA`` (the first
-    baseline whose name starts with FBA) of one job's result, in ms, of the validation
-    ``keys`` (:data:`WINDOW` or :data:`TASK`)."""
+    """``ESC`` (the job's tuned controller: its result's ``tuned``, or listed first in a result
+    from before that field) and ``FBA`` (the first baseline whose name starts with FBA) of one
+    job's result, in ms, of the validation ``keys`` (:data:`WINDOW` or :data:`TASK`)."""
     controllers = (result or {}).get("controllers") or {}
     names = list(controllers)
     out: dict[str, float | None] = {"ESC": None, "FBA": None}
     if names:
-        out["ESC"] = _settled(controllers[names[0]], keys)
-        fba = next((n for n in names[1:] if n.upper().startswith("FBA")), None)
+        tuned = (result or {}).get("tuned") or names[0]
+        out["ESC"] = _settled(controllers.get(tuned) or {}, keys)
+        fba = next((n for n in names if n != tuned and n.upper().startswith("FBA")), None)
         if fba is not None:
             out["FBA"] = _settled(controllers[fba], keys)
     return out
@@ -88,7 +89,8 @@ def fleet_report(
     summary, reduction = _summary(machines, designs, "worst_settling_ms")
     task_summary, task_reduction = _summary(machines, designs, "task_settling_ms")
     run_dir.mkdir(parents=True, exist_ok=True)
-    png = _plot(machines, designs, summary, run_dir / "fleet.png")
+    png = _plot(machines, designs, {"worst_settling_ms": summary, "task_settling_ms": task_summary},
+                run_dir / "fleet.png")  # fmt: skip
     return {
         "fleet_id": fleet_id, "machines": machines, "summary": summary,
         "median_reduction_individual_vs_common": reduction, "task_summary": task_summary,
@@ -108,9 +110,18 @@ def _summary(
     return summary, reduction
 
 
+#: the plot's panels: a machine entry's field and its axis label
+_PANELS = {
+    "worst_settling_ms": "validation window: worst-case settling time (ms)",
+    "task_settling_ms": "task's dwell: worst-case settling time (ms)",
+}
+
+
 def _plot(
-    machines: dict[str, dict[str, Any]], designs: list[str], summary: dict[str, Any], path: Path
-) -> Path:
+    machines: dict[str, dict[str, Any]], designs: list[str], summaries: dict[str, Any],
+    path: Path,
+) -> Path:  # fmt: skip
+    """One panel per validation (``summaries``: field -> its summary), bars per machine."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -119,25 +130,26 @@ def _plot(
     names = list(machines)
     x = np.arange(len(names))
     width = 0.8 / len(designs)
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(names) + 2), 4.0))
-    top = max([v for m in machines.values() for v in m["worst_settling_ms"].values()
-               if v is not None] or [1.0])  # fmt: skip
-    for i, d in enumerate(designs):
-        vals = [machines[n]["worst_settling_ms"].get(d) for n in names]
-        h = [top * 1.05 if v is None else v for v in vals]
-        bars = ax.bar(x + (i - (len(designs) - 1) / 2) * width, h, width, label=d)
-        for b, v in zip(bars, vals, strict=True):
-            if v is None:  # not settled within the validation window
-                b.set_hatch("//")
-                b.set_alpha(0.4)
-        med = summary[d]["median_ms"]
-        if med is not None:
-            ax.axhline(med, color=bars[0].get_facecolor(), lw=1, ls="--")
-    ax.set_xticks(x, names, rotation=45, ha="right")
-    ax.set_ylabel("worst-case settling time (ms)")
-    ax.set_title("individual ESC vs common vs FBA (dashed: medians; hatched: not settled)",
-                 fontsize=9)  # fmt: skip
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(max(6.0, 0.6 * len(names) + 2), 7.0))
+    for ax, (field, label) in zip(axes, _PANELS.items(), strict=True):
+        top = max([v for m in machines.values() for v in m[field].values()
+                   if v is not None] or [1.0])  # fmt: skip
+        for i, d in enumerate(designs):
+            vals = [machines[n][field].get(d) for n in names]
+            h = [top * 1.05 if v is None else v for v in vals]
+            bars = ax.bar(x + (i - (len(designs) - 1) / 2) * width, h, width, label=d)
+            for b, v in zip(bars, vals, strict=True):
+                if v is None:  # not settled before its window ended
+                    b.set_hatch("//")
+                    b.set_alpha(0.4)
+            med = summaries[field][d]["median_ms"]
+            if med is not None:
+                ax.axhline(med, color=bars[0].get_facecolor(), lw=1, ls="--")
+        ax.set_ylabel(label, fontsize=8)
+    axes[-1].set_xticks(x, names, rotation=45, ha="right")
+    axes[0].set_title("individual ESC vs common vs FBA (dashed: medians; hatched: not settled)",
+                      fontsize=9)  # fmt: skip
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
