@@ -229,8 +229,9 @@ def test_a_cmaes_job_shows_its_tuned_controller(page, api):
     assert drive["controller"] == "CMA-ES"
     assert drive["theta"] == result["controllers"]["CMA-ES"]["theta"]
     assert drive["experiment_id"] == result["controllers"]["CMA-ES"]["validation_id"]
-    if result["reduction_vs_fba"] is not None:
-        assert "CMA-ES settling-time reduction" in page.text_content("#result-table")
+    # its first experiment is FBA's design, which settles: the best of them settles too
+    assert result["reduction_vs_fba"] is not None
+    assert "CMA-ES settling-time reduction" in page.text_content("#result-table")
 
 
 def _flat_out_spec(offered: dict) -> dict:

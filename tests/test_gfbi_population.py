@@ -34,8 +34,8 @@ def test_use_case_2_is_validated_in_the_window_and_on_the_task_dwell(reference):
         assert [m.dwell_s for m in gp._trajectory(dwell).moves] == [dwell, dwell]
         per_move = metrics.settling_times(res.e, ctx.fs, res.segments, gp.E_B_M)
         assert got == pytest.approx(1e3 * float(np.max(per_move)), abs=1e-3)
-    check = gp._run(axis, ctx, "t-task-check", ctrl, 0, 0.1)
-    unsettled = metrics.unsettled_moves(check.e, check.segments, gp.E_B_M)
+    # the last one is the task-dwell run again (the same noise seed)
+    unsettled = metrics.unsettled_moves(res.e, res.segments, gp.E_B_M)
     assert task["task_censored"] == bool(unsettled.size)
 
 

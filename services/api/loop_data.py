@@ -20,6 +20,7 @@ from optimizer.drive_response import controller_response
 from optimizer.families.base import parameter_unit
 from services.api.log_tail import LogTail
 from services.api.models import float_list
+from services.jobs.result import tuned_name
 
 __all__ = ["loop_data", "MARK_FREQUENCIES_HZ"]
 
@@ -60,8 +61,7 @@ def _controllers(
             x = tail.experiment(c.get("validation_id") or "")
             if x is not None:
                 out[name] = {"x": x, "summary": c}
-        # results before the field existed list the tuned controller first
-        tuned = result.get("tuned") or next(iter(result.get("controllers") or {}), None)
+        tuned = tuned_name(result)
         return out, tuned if tuned in out else None
     prefix = f"{tail.job_id}-val-"
     tuned: str | None = None

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hal.zenoh_config import add_tls_arguments, check_endpoint, tls_from_args
+from services.jobs.result import tuned_name
 
 __all__ = ["register", "run_job", "format_table"]
 
@@ -58,7 +59,7 @@ def format_table(result: dict[str, Any]) -> str:
             f"{c.get('experiments', 0):>12}  {th}"
         )
     controllers = list(result.get("controllers", {}))
-    tuned = controllers[0] if controllers else "ESC"  # the runner lists the tuned one first
+    tuned = tuned_name(result) or "ESC"
     for key, red in result.items():
         if key.startswith("reduction_vs_") and red is not None:
             base = key.removeprefix("reduction_vs_")  # the baseline's name, lower, '-' -> '_'

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from services.jobs.result import tuned_name
+
 __all__ = ["fleet_report", "DESIGNS", "individual_times"]
 
 DESIGNS = ("ESC", "common", "common-frf", "FBA")
@@ -37,12 +39,11 @@ def individual_times(
     from before that field) and ``FBA`` (the first baseline whose name starts with FBA) of one
     job's result, in ms, of the validation ``keys`` (:data:`WINDOW` or :data:`TASK`)."""
     controllers = (result or {}).get("controllers") or {}
-    names = list(controllers)
     out: dict[str, float | None] = {"ESC": None, "FBA": None}
-    if names:
-        tuned = (result or {}).get("tuned") or names[0]
+    tuned = tuned_name(result)
+    if tuned is not None:
         out["ESC"] = _settled(controllers.get(tuned) or {}, keys)
-        fba = next((n for n in names if n != tuned and n.upper().startswith("FBA")), None)
+        fba = next((n for n in controllers if n != tuned and n.upper().startswith("FBA")), None)
         if fba is not None:
             out["FBA"] = _settled(controllers[fba], keys)
     return out
