@@ -123,9 +123,25 @@ class TunerConfig:
     cube; 0 = none): the settling optimum of a tuning box often lies on a face (wb-ref's fast
     loops have the low-pass ratio at its upper bound), which a region around a prior design
     inside the box does not reach.
+    model_edge_coordinate / model_edge_reach: the trust region's candidates also include
+    copies of some of its points moved along this coordinate (its index; None = none) onto the
+    certificate's boundary within ``model_edge_reach`` (a fraction of the unit cube) either
+    side: the largest value there that passes the checker's screen, found by bisection (see
+    :meth:`SettlingTuner._edge_copies`). For the loop's speed (the
+    crossover) the fastest certified loops lie on that boundary (on wb-002 185 Hz is rejected
+    where 184.6 Hz settles best), and a thin certified set leaves few region candidates near it.
     model_restarts / model_restarts_per_level: trust regions that collapsed without reaching
     ``e_b`` restart elsewhere this many times a job / a level; with restarts left, a failed
     level below a converged interval is rerun once, starting with a restart.
+    confirm_top / confirm_repeats: once the search ends, the ``confirm_top`` measured
+    controllers that settled soonest are measured ``confirm_repeats`` more times each (new
+    experiments: other noise), soonest first and only while one could still beat the best
+    confirmed; the result is the controller whose worst measurement is the smallest, with that
+    worst as its settling time (0 = no confirmation). The search leaves ``confirm_top x
+    confirm_repeats`` experiments of ``max_experiments`` for them (at most a fifth of it). A
+    loop whose error tail ripples just under the bound settles a ripple later in another
+    noise realisation: a wb-ref loop measured 12.16 ms in 5 of 12 realisations and 25.4 ms in
+    the other 7 (README, issue 18).
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -151,6 +167,10 @@ class TunerConfig:
     model_trust_region_min: float = 0.01
     model_failures: int = 4
     model_face_reach: float = 0.0
+    model_edge_coordinate: int | None = None
+    model_edge_reach: float = 0.1
+    confirm_top: int = 0
+    confirm_repeats: int = 1
     model_restarts: int = 0
     model_restarts_per_level: int = 1
     tau_rel_tol: float = 0.0
@@ -193,11 +213,22 @@ class TunerConfig:
                 "model_face_reach: must be in [0, 0.5] of the unit cube, got "
                 f"{self.model_face_reach}"
             )
+        if self.model_edge_coordinate is not None and self.model_edge_coordinate < 0:
+            raise ValueError(
+                f"model_edge_coordinate: must be a coordinate index >= 0, got "
+                f"{self.model_edge_coordinate}"
+            )
+        if not 0.0 < self.model_edge_reach <= 1.0:
+            raise ValueError(
+                f"model_edge_reach: must be in (0, 1] of the unit cube, got {self.model_edge_reach}"
+            )
         if self.model_failures < 1:
             raise ValueError(f"model_failures: must be >= 1, got {self.model_failures}")
-        for name in ("model_restarts", "model_restarts_per_level"):
+        for name in ("model_restarts", "model_restarts_per_level", "confirm_top"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.confirm_repeats < 1:
+            raise ValueError(f"confirm_repeats: must be >= 1, got {self.confirm_repeats}")
         if not 0.0 <= self.tau_rel_tol < 1.0:
             raise ValueError(f"tau_rel_tol: must be in [0, 1), got {self.tau_rel_tol}")
         if len(self.ff_gains) != 5:
@@ -244,6 +275,10 @@ class TunerResult:
     there (no experiment); rejections / trips: experiments the axis refused / that tripped;
     status_counts: distinct candidates per checker label (empty for the LTI check).
     priors_measured: prior designs measured before the first level (each one experiment).
+    settling_times_s: the search's experiments' worst-case settling times (s), in order.
+    confirmations: per confirmed controller ``theta`` and the ``settling_times_s`` of its
+    search experiment and its repeats (``TunerConfig.confirm_top``); ``settling_time_s`` is
+    then the chosen one's worst.
     """
 
     theta: np.ndarray | None
@@ -262,6 +297,7 @@ class TunerResult:
     status_counts: dict[str, int] = field(default_factory=dict)
     settling_times_s: list[float] = field(default_factory=list)
     priors_measured: int = 0
+    confirmations: list[dict] = field(default_factory=list)
 
 
 # inner stops that say "not found within the budget", not "converged without reaching e_b"
@@ -286,6 +322,10 @@ _TR_UNIFORM = 256
 _TR_GAUSSIAN = 64
 # points of each kind (uniform, Gaussian) copied onto a box face (``model_face_reach``)
 _TR_FACE = 64
+# points of each kind (uniform, Gaussian, face copies) moved onto the certificate's boundary
+# (``model_edge_coordinate``), and the bisection steps (2 reach / 2^10: ~2e-4 of the cube)
+_TR_EDGE = 16
+_EDGE_STEPS = 10
 _TR_MAX = 0.8
 _TR_WINS = 3
 _IMPROVEMENT = 1e-3
@@ -370,6 +410,10 @@ class SettlingTuner:
         # checker label -> distinct candidates (e.g. certified / uncertified / rejected)
         self.status_counts: dict[str, int] = {}
         self.experiments = 0
+        # experiments the search leaves for the confirmation (TunerConfig.confirm_top)
+        cfg = self.config
+        self._reserved = min(cfg.confirm_top * cfg.confirm_repeats, cfg.max_experiments // 5)
+        self.confirmations: list[dict] = []
         self.feasibility_checks = 0
         self.infeasible = 0
         self.rejections = 0
@@ -444,7 +488,7 @@ class SettlingTuner:
         return np.array([i for i, k in enumerate(keys) if self._feasible_cache.get(k, True)], int)
 
     def _check_budget(self) -> None:
-        if self.experiments >= self.config.max_experiments:
+        if self.experiments >= self.config.max_experiments - self._reserved:
             raise _BudgetExhausted("max_experiments")
         if time.perf_counter() - self._t0 >= self.config.max_wall_s:
             raise _BudgetExhausted("max_wall_s")
@@ -461,6 +505,13 @@ class SettlingTuner:
             return hit
         if not self.feasible(np.asarray(theta, float)[None, :])[0]:
             raise ValueError("theta: rejected by the FRF feasibility check, not run on the axis")
+        m = self._experiment(theta)
+        self.measured[k] = m
+        self.order.append(k)
+        return m
+
+    def _experiment(self, theta: np.ndarray) -> Measurement:
+        """One new experiment of a certified ``theta`` (budget permitting), reported."""
         self._check_budget()
         cfg = self.config
         index = self.experiments
@@ -478,10 +529,31 @@ class SettlingTuner:
         result = self.client.run_experiment(req)
         self.experiments += 1
         m = self._measurement(np.array(theta, float), result)
-        self.measured[k] = m
-        self.order.append(k)
         self.callbacks.on_experiment({"request": req, "result": result, "measurement": m})
         return m
+
+    def confirm(self) -> None:
+        """The confirmation experiments of ``TunerConfig.confirm_top`` (recorded in
+        :attr:`confirmations`, read by :meth:`best_measured`); the search's reserve is theirs."""
+        cfg = self.config
+        self._reserved = 0
+        ranked = sorted(
+            (k for k in self.order if math.isfinite(self.measured[k].settling_time_s)),
+            key=lambda k: self.measured[k].settling_time_s,
+        )[: cfg.confirm_top]
+        best = math.inf
+        for k in ranked:
+            first = self.measured[k]
+            if first.settling_time_s >= best:
+                break  # its worst is at least this: it cannot beat the best confirmed
+            times = [first.settling_time_s]
+            for _ in range(cfg.confirm_repeats):
+                try:
+                    times.append(self._experiment(first.theta).settling_time_s)
+                except _BudgetExhausted:
+                    break
+            self.confirmations.append({"theta": first.theta, "settling_times_s": times})
+            best = min(best, max(times))
 
     def _measurement(self, theta: np.ndarray, result: ExperimentResult) -> Measurement:
         if result.status != "ok" or result.e.size == 0 or not np.all(np.isfinite(result.e)):
@@ -610,7 +682,50 @@ class SettlingTuner:
         pool = self._pool()
         inside = pool[np.all(np.abs(pool - centre) <= side / 2.0, axis=1)]
         faces = self._face_copies(centre, np.concatenate([box[:_TR_FACE], near[:_TR_FACE]]), rng)
-        return np.clip(np.concatenate([inside, box, near, faces]), 0.0, 1.0)
+        edges = self._edge_copies(
+            np.clip(np.concatenate([box[:_TR_EDGE], near[:_TR_EDGE], faces[:_TR_EDGE]]), 0, 1)
+        )
+        return np.clip(np.concatenate([inside, box, near, faces, edges]), 0.0, 1.0)
+
+    def _edge_copies(self, points: np.ndarray) -> np.ndarray:
+        """``points`` (unit cube) moved along ``model_edge_coordinate`` onto the certificate's
+        boundary: per point the bracket ``u +- model_edge_reach`` (clipped to the cube) is
+        bisected between a passing lower and a failing upper end, all points at once; a point
+        whose upper end passes moves there, one whose lower end fails is dropped. The bisection
+        asks the checker's screen (:meth:`_screened`: a tenth of the full check's CPU, and on
+        the wb stages its boundary along the crossover is the full check's within 2e-4 of the
+        cube); a copy the model picks is certified through :meth:`feasible` like any candidate
+        (if rejected there: no experiment)."""
+        c = self.config.model_edge_coordinate
+        if c is None or points.shape[0] == 0:
+            return np.empty((0, points.shape[1]))
+        reach = self.config.model_edge_reach
+        lo = points.copy()
+        hi = points.copy()
+        lo[:, c] = np.clip(points[:, c] - reach, 0.0, 1.0)
+        hi[:, c] = np.clip(points[:, c] + reach, 0.0, 1.0)
+        ok_hi = self._screened(hi)
+        ok_lo = self._screened(lo)
+        done, keep = hi[ok_hi], ~ok_hi & ok_lo
+        lo, hi = lo[keep], hi[keep]
+        for _ in range(_EDGE_STEPS):
+            if lo.shape[0] == 0:
+                break
+            mid = lo.copy()
+            mid[:, c] = 0.5 * (lo[:, c] + hi[:, c])
+            ok = self._screened(mid)
+            lo[ok, c] = mid[ok, c]
+            hi[~ok, c] = mid[~ok, c]
+        return np.concatenate([done, lo])
+
+    def _screened(self, points: np.ndarray) -> np.ndarray:
+        """Which unit-cube ``points`` pass the checker's screen (a necessary test: what fails it
+        is rejected), or the checker itself where it has none; not cached, counted or
+        reported (none of these points is run without :meth:`feasible`)."""
+        if points.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
+        check = getattr(self.checker, "screen", self.checker)
+        return np.asarray(check(self.plant, self.family, self._theta(points)).feasible, bool)
 
     def _face_copies(
         self, centre: np.ndarray, points: np.ndarray, rng: np.random.Generator
@@ -903,10 +1018,16 @@ class SettlingTuner:
                 tau = self._next_tau(lo, hi)
         except _BudgetExhausted as exc:
             stop = exc.reason
+        if cfg.confirm_top > 0:
+            self.confirm()
         return self._result(lo, hi, hi_ok, stop)
 
     def best_measured(self) -> tuple[np.ndarray | None, float]:
-        """The measured theta with the smallest worst-case settling time (s)."""
+        """The measured theta with the smallest worst-case settling time (s); after
+        :meth:`confirm`, the confirmed one whose worst measurement is the smallest."""
+        if self.confirmations:
+            c = min(self.confirmations, key=lambda c: max(c["settling_times_s"]))
+            return c["theta"], max(c["settling_times_s"])
         best, arg = math.inf, None
         for k in self.order:
             m = self.measured[k]
@@ -925,6 +1046,10 @@ class SettlingTuner:
             status_counts=dict(self.status_counts),
             settling_times_s=[self.measured[k].settling_time_s for k in self.order],
             priors_measured=self.priors_measured,
+            confirmations=[
+                {"theta": c["theta"].tolist(), "settling_times_s": c["settling_times_s"]}
+                for c in self.confirmations
+            ],
         )  # fmt: skip
 
 

@@ -87,11 +87,10 @@ def test_job_end_to_end_logs_exactly_the_counted_experiments(fast_node, tmp_path
         assert log.complete and log.result == rec["result"]
         assert rec["result"]["tuner"]["e_b_m"] == rec["result"]["e_b_m"]  # a PID tunes for e_b
         assert len(set(ids)) == len(ids) == rec["progress"]["executed"]
-        assert (
-            sum(i.startswith(f"{job_id}-esc-") for i in ids)
-            == 20
-            == rec["result"]["tuner"]["experiments"]
-        )
+        # the search stops at 16 (a fifth of the 20 kept for the confirmation experiments,
+        # which use what they need): every one counted is logged
+        n_esc = sum(i.startswith(f"{job_id}-esc-") for i in ids)
+        assert n_esc == rec["result"]["tuner"]["experiments"] and 16 < n_esc <= 20
         # every execution at the axis is in the log (+2: the two identifications, on their channel)
         assert len(log.frfs) == 2 and log.second_frf is not None
         assert (
@@ -211,7 +210,7 @@ def test_axis_lost_fails_after_timeout_or_continues_when_back(frf_npz, tmp_path)
         log = read_log(mgr.log_path(j2))
         ids = [x.request.experiment_id for x in log.experiments]
         assert len(ids) == len(set(ids)) == rec["progress"]["executed"]
-        assert rec["result"]["tuner"]["experiments"] == 25
+        assert 20 < rec["result"]["tuner"]["experiments"] <= 25  # 5 kept for the confirmation
         assert any(e.kind == "axis_lost" for e in log.events)
     finally:
         mgr.close()
@@ -291,11 +290,11 @@ def test_demo_json_line(tmp_path):
     line = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(line) == {"controllers", "reduction_vs_fba", "reduction_vs_ls", "wall_s", "log"}
     assert set(line["controllers"]) == {"ESC", "FBA", "LS"}
-    assert line["controllers"]["ESC"]["experiments"] == 6
+    assert line["controllers"]["ESC"]["experiments"] in (5, 6)  # 1 kept for the confirmation
     assert set(line["controllers"]["ESC"]) == {
         "worst_settling_ms", "task_settling_ms", "experiments", "experiments_to_within_2pct"
     }  # fmt: skip
-    assert 1 <= line["controllers"]["ESC"]["experiments_to_within_2pct"] <= 6
+    assert 1 <= line["controllers"]["ESC"]["experiments_to_within_2pct"] <= 5
     for name in ("FBA", "LS"):
         assert set(line["controllers"][name]) == {
             "worst_settling_ms", "task_settling_ms", "experiments"

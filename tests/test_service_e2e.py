@@ -104,7 +104,8 @@ def test_node_killed_mid_job_then_back_on_the_same_port(frf_npz, tmp_path):
         node.stop()
         node = EmbeddedAxis(MACHINE, port=node.port, pace=PACE).start()
         job = until(lambda: (j := svc.job(job_id))["state"] == "done" and j, 60, "done", 0.2)
-        assert job["result"]["tuner"]["experiments"] == n, job
+        # the search stops a fifth short, kept for the confirmation experiments
+        assert n - n // 5 < job["result"]["tuner"]["experiments"] <= n, job
         assert job["error"] == ""  # recovered: the "went away" message is history (in the log)
         log = read_log(tmp_path / "runs" / job_id / "job.mcap")
         ids = [x.request.experiment_id for x in log.experiments]

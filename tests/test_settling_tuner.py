@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -395,3 +397,163 @@ def test_prior_designs_are_measured_first_and_start_the_cascade():
         SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
                       forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
                       checker=certificate, priors=np.ones((1, 3)))  # fmt: skip
+
+
+# ------------------------------------------------------------------ the certificate's boundary
+def _below_edge(plant, family, thetas):
+    """A certificate with a known boundary: certified where ``u0 <= 0.3 + 0.4 u1`` (unit cube
+    of :class:`_TwoBasinFamily`), as a crossover is certified up to a limit set by the rest."""
+    from optimizer.feasibility.checkers import Verdicts
+
+    u = np.asarray(thetas, float) - 1.0
+    ok = u[:, 0] <= 0.3 + 0.4 * u[:, 1]
+    return Verdicts(ok, [[] if f else ["margin"] for f in ok])
+
+
+def test_edge_copies_lie_on_the_certified_boundary_along_their_coordinate():
+    """Each copy keeps its other coordinate and has coordinate 0 on the boundary (certified,
+    within the bisection's resolution below it) or, where its bracket ``u0 +- reach`` is all
+    certified, at the bracket's top; a point whose bracket is all rejected has no copy."""
+    from optimizer.task import forward_back_moves
+
+    reach = 0.1
+    cfg = TunerConfig(inner="model", model_edge_coordinate=0, model_edge_reach=reach, noise=False)
+    tuner = SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
+                          forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
+                          checker=_below_edge)  # fmt: skip
+    points = np.random.default_rng(1).random((300, 2))
+    out = tuner._edge_copies(points)
+    edge = 0.3 + 0.4 * points[:, 1]
+    near = np.abs(points[:, 0] - edge) < reach  # the bracket straddles the boundary
+    below = points[:, 0] + reach <= edge  # the bracket is all certified
+    expect = np.where(near, edge, np.minimum(points[:, 0] + reach, 1.0))
+    keep = near | below
+    assert out.shape == (int(keep.sum()), 2) and 50 < out.shape[0] < 300
+    np.testing.assert_array_equal(out[:, 1], np.r_[points[below, 1], points[near, 1]])
+    got = np.r_[expect[below], expect[near]]
+    assert np.all(out[:, 0] <= got + 1e-12) and np.all(out[:, 0] >= got - 2 * reach / 2**10)
+    assert np.all(_below_edge(None, None, 1.0 + out).feasible)
+    off = TunerConfig(inner="model", noise=False)
+    tuner.config = off
+    assert tuner._edge_copies(points).shape == (0, 2)
+
+
+def test_the_shape_search_reaches_the_certified_crossover_and_confirms():
+    """The pid plan's ESC on the loop-shape box: its trust region also has copies on the
+    crossover's certified boundary, and the job's best controllers are measured again."""
+    from optimizer.baselines.loop_shaping import LoopShapePidFamily
+    from optimizer.families.pid import PidFamily as Pid
+    from optimizer.tuning.esc import MODEL_SEARCH
+    from optimizer.tuning.pid import esc_search
+
+    shape = esc_search(LoopShapePidFamily(10_000.0, 1.5))
+    assert shape["model_edge_coordinate"] == 0 and shape["confirm_top"] > 0
+    assert esc_search(Pid(10_000.0)) is MODEL_SEARCH
+    assert "model_edge_coordinate" not in MODEL_SEARCH
+    TunerConfig(**shape)  # valid settings
+
+
+# ------------------------------------------------------------------ confirmation experiments
+class _CliffAxis:
+    """A known answer with a cliff: after each move the error is ``1e-4 exp(-k / T)`` m with
+    ``T`` 10 samples for ``theta[0] > 1.5`` ("fast", settles at 10 ln 100 = 46.1 samples) and 12
+    otherwise ("steady", 55.3); the fast loop's tail carries a 2 um bump at sample 150 in every
+    experiment with an odd noise seed (it settles at 151 then), as a loop whose tail ripple
+    lies just under the bound settles a ripple later in another noise realisation."""
+
+    def __init__(self) -> None:
+        self.requests: list[ExperimentRequest] = []
+
+    def run_experiment(self, req: ExperimentRequest):
+        from hal.messages import ExperimentResult
+
+        self.requests.append(req)
+        n, fast = 200, req.controller.c_pre[0, 0] > 1.5
+        e = 1e-4 * np.exp(-np.arange(n) / (10.0 if fast else 12.0))
+        if fast and req.seed % 2 == 1:
+            e[150] = 2e-6
+        return ExperimentResult(
+            experiment_id=req.experiment_id, status="ok", fs_hz=_FS, e=np.r_[e, -e],
+            segments=np.array([[0, 0, n], [n, n, 2 * n]]),
+        )  # fmt: skip
+
+
+def _cliff_tuner(axis, **kw) -> SettlingTuner:
+    from optimizer.task import forward_back_moves
+
+    cfg = TunerConfig(inner="model", noise=False, **kw)
+    return SettlingTuner(axis, _TwoBasinFamily(), None, forward_back_moves(1e-3, 0.01, 0.2),
+                         config=cfg, checker=_all_certified)  # fmt: skip
+
+
+def test_confirmation_keeps_the_controller_whose_worst_measurement_is_best():
+    """Measured once each (seeds 0, 1, 2), the fast loop looks best (46 ms), then the steady
+    one (55 ms), then a slow one; confirmed with two more experiments each, the fast loop
+    settles at 151 ms in the odd-seeded one, so the steady loop is the result with its worst
+    measurement. The slow loop is not measured again: its first measurement is already worse
+    than the steady loop's worst."""
+    axis = _CliffAxis()
+    tuner = _cliff_tuner(axis, confirm_top=3, confirm_repeats=2, max_experiments=50)
+    fast, steady, slow = np.array([1.8, 1.5]), np.array([1.2, 1.5]), np.array([1.0, 1.0])
+    for theta in (fast, steady):
+        tuner.measure(theta)
+    tuner.measured[tuner.key(slow)] = dataclasses.replace(
+        tuner.measure(slow), settling_time_s=0.120
+    )  # as if it settled at 120 ms (its trace is the steady one's)
+    assert tuner.best_measured()[0] is not None and np.array_equal(tuner.best_measured()[0], fast)
+    tuner.confirm()
+    theta, ts = tuner.best_measured()
+    np.testing.assert_array_equal(theta, steady)
+    assert ts == pytest.approx(0.0553, abs=1e-3)
+    (f, s) = tuner.confirmations
+    np.testing.assert_array_equal(f["theta"], fast)
+    assert f["settling_times_s"][0] == pytest.approx(0.0461, abs=1e-3)
+    assert max(f["settling_times_s"]) == pytest.approx(0.151, abs=1e-3)
+    assert len(s["settling_times_s"]) == 3 and tuner.experiments == 3 + 4
+    assert [r.seed for r in axis.requests] == list(range(7))  # every repeat its own noise
+    # a repeat is not a search experiment: the cache keeps the first measurement
+    assert tuner.measured[tuner.key(fast)].settling_time_s == f["settling_times_s"][0]
+
+
+def test_the_search_leaves_the_confirmation_its_experiments_and_replays():
+    """Through :meth:`SettlingTuner.run` with a budget: the search stops at the budget less
+    the confirmation's experiments, the confirmation spends them as needed, the result is a
+    confirmed controller with its worst measurement, and a replay of the log gives it again."""
+    axis = _TwoBasinAxis()
+    results = []
+
+    def run(client):
+        from optimizer.task import forward_back_moves
+
+        cfg = TunerConfig(inner="model", max_experiments=30, max_experiments_per_tau=30,
+                          confirm_top=2, confirm_repeats=2, noise=False)  # fmt: skip
+        cb = TunerCallbacks(on_experiment=lambda d: results.append(d["result"]))
+        tuner = SettlingTuner(client, _TwoBasinFamily(), None,
+                              forward_back_moves(1e-3, 0.01, 0.2), config=cfg, callbacks=cb,
+                              checker=_all_certified)  # fmt: skip
+        return tuner.run()
+
+    res = run(axis)
+    # the search's own experiments, then two repeats per confirmed controller (noise-free: the
+    # second settles no sooner than the first's worst, so it is not measured again)
+    assert res.stop_reason == "max_experiments" and len(res.settling_times_s) == 26
+    assert res.experiments == 26 + 2 * len(res.confirmations) == len(results) <= 30
+    assert res.confirmations and all(len(c["settling_times_s"]) == 3 for c in res.confirmations)
+    chosen = min(res.confirmations, key=lambda c: max(c["settling_times_s"]))
+    np.testing.assert_array_equal(res.theta, chosen["theta"])
+    assert res.settling_time_s == max(chosen["settling_times_s"])
+    logged = list(results)
+    again = run(ReplayingClient(logged))
+    np.testing.assert_array_equal(again.theta, res.theta)
+    assert again.confirmations == res.confirmations
+
+
+def test_bad_confirmation_and_edge_config_names_the_field():
+    with pytest.raises(ValueError, match="^confirm_top"):
+        TunerConfig(confirm_top=-1)
+    with pytest.raises(ValueError, match="^confirm_repeats"):
+        TunerConfig(confirm_repeats=0)
+    with pytest.raises(ValueError, match="^model_edge_coordinate"):
+        TunerConfig(model_edge_coordinate=-1)
+    with pytest.raises(ValueError, match="^model_edge_reach"):
+        TunerConfig(model_edge_reach=0.0)

@@ -72,9 +72,9 @@ def test_peers_run_only_certified_candidates_and_rejections_are_free(problem):
 
 
 def test_model_levels_are_certified_and_replay_identically(problem):
-    """The model-based cascade (GP fits, trust region, Sobol pool) asks the same experiments
-    again when its log is replayed: a resumed job continues instead of failing. Its first
-    experiment is the FBA design, handed over as a job does (LS is on another box)."""
+    """The model-based cascade (GP fits, trust region, Sobol pool, confirmation) asks the same
+    experiments again when its log is replayed: a resumed job continues instead of failing.
+    Its first experiment is the FBA design, handed over as a job does (LS is on another box)."""
     results, requests = [], []
 
     class Recording:
@@ -98,8 +98,10 @@ def test_model_levels_are_certified_and_replay_identically(problem):
     first = problem.setup.tuner.design(
         problem.ctx, dataclasses.replace(lab, client=Recording(problem.client))
     )
-    assert first.experiments == 20 == len(results)
-    assert first.summary["stop_reason"] == "max_experiments"
+    # the search stops 4 experiments short of the budget (a fifth of 20), which its best
+    # controllers' confirmation experiments may use
+    assert first.summary["stop_reason"] == "max_experiments" and first.summary["confirmations"]
+    assert 16 < first.experiments == len(results) <= 20
     fba, ls = problem.baseline_designs()
     assert (fba.name, ls.name) == ("FBA", "LS") and first.summary["priors_measured"] == 1
     fam = problem.setup.search

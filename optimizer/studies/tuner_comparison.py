@@ -54,6 +54,7 @@ from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
 from optimizer.settling_tuner import SettlingTuner, TunerCallbacks
 from optimizer.studies.tuning_problem import TuningProblem, build_problem, validate, with_budget
 from optimizer.tuning.black_box import CmaesMethod, DirectMethod
+from optimizer.tuning.method import Design
 
 __all__ = [
     "METHODS",
@@ -109,10 +110,13 @@ def _best_by_budget(trace: list[tuple[float, np.ndarray]], budgets: tuple[int, .
 
 
 # ---------------------------------------------------------------------- the methods
-def _job_tuner(problem: TuningProblem, budget: int, method: str) -> list[tuple[float, np.ndarray]]:
+def _job_tuner(
+    problem: TuningProblem, budget: int, method: str
+) -> tuple[list[tuple[float, np.ndarray]], Design]:
     """A job's tuner (``esc``: the pid setup's default; ``cmaes-job`` / ``direct-job``:
     ``tuner = "cmaes"`` / ``"direct"``) through a lab with ``budget`` experiments and the
-    baselines' designs, as a job runs it."""
+    baselines' designs, as a job runs it: every experiment's ``(settling s, theta)`` in order
+    and the tuner's design."""
     tuner = problem.setup.tuner
     if method != "esc":
         setup = problem.setup
@@ -126,8 +130,36 @@ def _job_tuner(problem: TuningProblem, budget: int, method: str) -> list[tuple[f
         trace.append((ts, np.asarray(m.theta, float)))
 
     cfg = with_budget(problem.config, budget, f"{problem.config.job_id}-{method}")
-    tuner.design(problem.ctx, problem.lab(cfg, TunerCallbacks(on_experiment=on_exp)))
-    return trace
+    design = tuner.design(problem.ctx, problem.lab(cfg, TunerCallbacks(on_experiment=on_exp)))
+    return trace, design
+
+
+def _esc_by_budget(
+    problem: TuningProblem, budgets: tuple[int, ...], cap: int
+) -> tuple[list[Any], list[tuple[float, np.ndarray]], float]:
+    """The ESC's design at each budget (``(settling s, theta)``, None beyond ``cap``), the
+    largest run's experiments and the runs' wall time (s). The ESC keeps part of its budget
+    for its confirmation experiments, so unlike the peers its first ``b`` experiments are not
+    a run with budget ``b``: each budget is its own run, and a run that ended on its own
+    (not at its budget) stands for every larger budget too (the tuner is deterministic)."""
+    t0 = time.perf_counter()
+    out: list[Any] = []
+    trace: list[tuple[float, np.ndarray]] = []
+    ended: Any = None
+    for b in budgets:
+        if b > cap:
+            out.append(None)
+            continue
+        if ended is None:
+            trace, design = _job_tuner(problem, b, "esc")
+            ts = design.summary["settling_time_s"]
+            best = (math.inf if ts is None else ts, np.asarray(design.theta, float))
+            if design.summary["stop_reason"] not in ("max_experiments", "max_wall_s"):
+                ended = best
+            out.append(best)
+        else:
+            out.append(ended)
+    return out, trace, time.perf_counter() - t0
 
 
 def _optuna(obj: SettlingObjective, seed: int, kind: str) -> None:
@@ -164,7 +196,7 @@ def run_method(
     order, and the wall time (s)."""
     t0 = time.perf_counter()
     if method in JOB_TUNERS:
-        return _job_tuner(problem, budget, method), time.perf_counter() - t0
+        return _job_tuner(problem, budget, method)[0], time.perf_counter() - t0
     obj = objective(problem, budget, method, free_per_experiment)
     try:
         _PEERS[method](obj, seed)
@@ -218,13 +250,16 @@ def compare(
             for method in todo:
                 cap = min(top, caps.get(method, top))
                 cpu0 = time.process_time()
-                trace, wall = run_method(problem, method, cap, seed)
+                if method == "esc":
+                    best, trace, wall = _esc_by_budget(problem, budgets, cap)
+                else:
+                    trace, wall = run_method(problem, method, cap, seed)
+                    # a budget beyond the method's cap was not run: None, not its last value
+                    best = [
+                        x if b <= cap else None
+                        for b, x in zip(budgets, _best_by_budget(trace, budgets), strict=True)
+                    ]
                 cpu = time.process_time() - cpu0
-                # a budget beyond the method's cap was not run: None, not its last value
-                best = [
-                    x if b <= cap else None
-                    for b, x in zip(budgets, _best_by_budget(trace, budgets), strict=True)
-                ]
                 validated: dict[bytes, tuple[float, float]] = {}
                 val_ms: list[float | None] = []
                 task_ms: list[float | None] = []

@@ -11,6 +11,7 @@ tuner's first experiments (:meth:`AxisSearch.prior_thetas`).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
@@ -26,10 +27,13 @@ __all__ = ["AxisSearch", "EscMethod", "tuner_summary", "MODEL_SEARCH", "experime
 #: every trace, in a trust region) whose collapsed regions restart elsewhere up to 3 times a
 #: job (once a level), the probe moved to where a trace came within 10 % of the bound or else
 #: 5 % below ``tau_hi``, the region's candidates include copies on the box faces within 0.4 of
-#: its centre, and the job ends once the tau interval is within 1 % (README, issue-18 section)
+#: its centre, the job ends once the tau interval is within 1 %, and its three best controllers
+#: are measured twice more each, keeping the one whose worst measurement is the smallest
+#: (README, issue-18 section)
 MODEL_SEARCH: dict[str, Any] = {
     "inner": "model", "tau_probe_ratio": 1.1, "tau_probe_step": 0.05, "tau_rel_tol": 0.01,
     "model_restarts": 3, "model_restarts_per_level": 1, "model_face_reach": 0.4,
+    "confirm_top": 3, "confirm_repeats": 2,
 }  # fmt: skip
 
 
@@ -112,9 +116,16 @@ def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
     """The result's account of one tuner run; ``e_b_m`` what it aimed for (m). Certificate
     labels (certified / uncertified / rejected) when the family's check has them.
     ``experiments_to_within_2pct``: experiments until the best tuning-window settling time was
-    within 2 % of the run's final best."""
+    within 2 % of the run's final best (the search's experiments). ``settling_time_s``: the
+    result's tuning-window settling time (s; confirmed: its worst measurement; None: none
+    settled); ``confirmations``: per confirmed controller ``theta`` and ``settling_ms``, its
+    search experiment's and its repeats' (None: not settled in the window)."""
     out: dict[str, Any] = {
-        "e_b_m": e_b_m,
+        "e_b_m": e_b_m, "settling_time_s": _finite(res.settling_time_s),
+        "confirmations": [
+            {"theta": c["theta"], "settling_ms": [_finite(1e3 * t) for t in c["settling_times_s"]]}
+            for c in res.confirmations
+        ],
         "experiments": res.experiments, "stop_reason": res.stop_reason,
         "priors_measured": res.priors_measured,
         "experiments_to_within_2pct": experiments_to_within(res.settling_times_s, 0.02),
@@ -126,6 +137,11 @@ def tuner_summary(res: TunerResult, e_b_m: float) -> dict[str, Any]:
     if res.status_counts:
         out["certificate"] = res.status_counts
     return out
+
+
+def _finite(x: float) -> float | None:
+    """``x``, or None where it is not finite (JSON has no infinity)."""
+    return float(x) if math.isfinite(x) else None
 
 
 def experiments_to_within(settling_s: list[float], rel: float) -> int | None:
