@@ -123,13 +123,6 @@ class TunerConfig:
     cube; 0 = none): the settling optimum of a tuning box often lies on a face (wb-ref's fast
     loops have the low-pass ratio at its upper bound), which a region around a prior design
     inside the box does not reach.
-    model_edge_coordinate / model_edge_reach: the trust region's candidates also include
-    copies of some of its points moved along this coordinate (its index; None = none) onto the
-    certificate's boundary within ``model_edge_reach`` (a fraction of the unit cube) either
-    side: the largest value there that passes the checker's screen, found by bisection (see
-    :meth:`SettlingTuner._edge_copies`). For the loop's speed (the
-    crossover) the fastest certified loops lie on that boundary (on wb-002 185 Hz is rejected
-    where 184.6 Hz settles best), and a thin certified set leaves few region candidates near it.
     model_restarts / model_restarts_per_level: trust regions that collapsed without reaching
     ``e_b`` restart elsewhere this many times a job / a level; with restarts left, a failed
     level below a converged interval is rerun once, starting with a restart.
@@ -167,8 +160,6 @@ class TunerConfig:
     model_trust_region_min: float = 0.01
     model_failures: int = 4
     model_face_reach: float = 0.0
-    model_edge_coordinate: int | None = None
-    model_edge_reach: float = 0.1
     confirm_top: int = 0
     confirm_repeats: int = 1
     model_restarts: int = 0
@@ -212,15 +203,6 @@ class TunerConfig:
             raise ValueError(
                 "model_face_reach: must be in [0, 0.5] of the unit cube, got "
                 f"{self.model_face_reach}"
-            )
-        if self.model_edge_coordinate is not None and self.model_edge_coordinate < 0:
-            raise ValueError(
-                f"model_edge_coordinate: must be a coordinate index >= 0, got "
-                f"{self.model_edge_coordinate}"
-            )
-        if not 0.0 < self.model_edge_reach <= 1.0:
-            raise ValueError(
-                f"model_edge_reach: must be in (0, 1] of the unit cube, got {self.model_edge_reach}"
             )
         if self.model_failures < 1:
             raise ValueError(f"model_failures: must be >= 1, got {self.model_failures}")
@@ -322,10 +304,6 @@ _TR_UNIFORM = 256
 _TR_GAUSSIAN = 64
 # points of each kind (uniform, Gaussian) copied onto a box face (``model_face_reach``)
 _TR_FACE = 64
-# points of each kind (uniform, Gaussian, face copies) moved onto the certificate's boundary
-# (``model_edge_coordinate``), and the bisection steps (2 reach / 2^10: ~2e-4 of the cube)
-_TR_EDGE = 16
-_EDGE_STEPS = 10
 _TR_MAX = 0.8
 _TR_WINS = 3
 _IMPROVEMENT = 1e-3
@@ -682,50 +660,7 @@ class SettlingTuner:
         pool = self._pool()
         inside = pool[np.all(np.abs(pool - centre) <= side / 2.0, axis=1)]
         faces = self._face_copies(centre, np.concatenate([box[:_TR_FACE], near[:_TR_FACE]]), rng)
-        edges = self._edge_copies(
-            np.clip(np.concatenate([box[:_TR_EDGE], near[:_TR_EDGE], faces[:_TR_EDGE]]), 0, 1)
-        )
-        return np.clip(np.concatenate([inside, box, near, faces, edges]), 0.0, 1.0)
-
-    def _edge_copies(self, points: np.ndarray) -> np.ndarray:
-        """``points`` (unit cube) moved along ``model_edge_coordinate`` onto the certificate's
-        boundary: per point the bracket ``u +- model_edge_reach`` (clipped to the cube) is
-        bisected between a passing lower and a failing upper end, all points at once; a point
-        whose upper end passes moves there, one whose lower end fails is dropped. The bisection
-        asks the checker's screen (:meth:`_screened`: a tenth of the full check's CPU, and on
-        the wb stages its boundary along the crossover is the full check's within 2e-4 of the
-        cube); a copy the model picks is certified through :meth:`feasible` like any candidate
-        (if rejected there: no experiment)."""
-        c = self.config.model_edge_coordinate
-        if c is None or points.shape[0] == 0:
-            return np.empty((0, points.shape[1]))
-        reach = self.config.model_edge_reach
-        lo = points.copy()
-        hi = points.copy()
-        lo[:, c] = np.clip(points[:, c] - reach, 0.0, 1.0)
-        hi[:, c] = np.clip(points[:, c] + reach, 0.0, 1.0)
-        ok_hi = self._screened(hi)
-        ok_lo = self._screened(lo)
-        done, keep = hi[ok_hi], ~ok_hi & ok_lo
-        lo, hi = lo[keep], hi[keep]
-        for _ in range(_EDGE_STEPS):
-            if lo.shape[0] == 0:
-                break
-            mid = lo.copy()
-            mid[:, c] = 0.5 * (lo[:, c] + hi[:, c])
-            ok = self._screened(mid)
-            lo[ok, c] = mid[ok, c]
-            hi[~ok, c] = mid[~ok, c]
-        return np.concatenate([done, lo])
-
-    def _screened(self, points: np.ndarray) -> np.ndarray:
-        """Which unit-cube ``points`` pass the checker's screen (a necessary test: what fails it
-        is rejected), or the checker itself where it has none; not cached, counted or
-        reported (none of these points is run without :meth:`feasible`)."""
-        if points.shape[0] == 0:
-            return np.zeros(0, dtype=bool)
-        check = getattr(self.checker, "screen", self.checker)
-        return np.asarray(check(self.plant, self.family, self._theta(points)).feasible, bool)
+        return np.clip(np.concatenate([inside, box, near, faces]), 0.0, 1.0)
 
     def _face_copies(
         self, centre: np.ndarray, points: np.ndarray, rng: np.random.Generator

@@ -399,60 +399,6 @@ def test_prior_designs_are_measured_first_and_start_the_cascade():
                       checker=certificate, priors=np.ones((1, 3)))  # fmt: skip
 
 
-# ------------------------------------------------------------------ the certificate's boundary
-def _below_edge(plant, family, thetas):
-    """A certificate with a known boundary: certified where ``u0 <= 0.3 + 0.4 u1`` (unit cube
-    of :class:`_TwoBasinFamily`), as a crossover is certified up to a limit set by the rest."""
-    from optimizer.feasibility.checkers import Verdicts
-
-    u = np.asarray(thetas, float) - 1.0
-    ok = u[:, 0] <= 0.3 + 0.4 * u[:, 1]
-    return Verdicts(ok, [[] if f else ["margin"] for f in ok])
-
-
-def test_edge_copies_lie_on_the_certified_boundary_along_their_coordinate():
-    """Each copy keeps its other coordinate and has coordinate 0 on the boundary (certified,
-    within the bisection's resolution below it) or, where its bracket ``u0 +- reach`` is all
-    certified, at the bracket's top; a point whose bracket is all rejected has no copy."""
-    from optimizer.task import forward_back_moves
-
-    reach = 0.1
-    cfg = TunerConfig(inner="model", model_edge_coordinate=0, model_edge_reach=reach, noise=False)
-    tuner = SettlingTuner(_TwoBasinAxis(), _TwoBasinFamily(), None,
-                          forward_back_moves(1e-3, 0.01, 0.2), config=cfg,
-                          checker=_below_edge)  # fmt: skip
-    points = np.random.default_rng(1).random((300, 2))
-    out = tuner._edge_copies(points)
-    edge = 0.3 + 0.4 * points[:, 1]
-    near = np.abs(points[:, 0] - edge) < reach  # the bracket straddles the boundary
-    below = points[:, 0] + reach <= edge  # the bracket is all certified
-    expect = np.where(near, edge, np.minimum(points[:, 0] + reach, 1.0))
-    keep = near | below
-    assert out.shape == (int(keep.sum()), 2) and 50 < out.shape[0] < 300
-    np.testing.assert_array_equal(out[:, 1], np.r_[points[below, 1], points[near, 1]])
-    got = np.r_[expect[below], expect[near]]
-    assert np.all(out[:, 0] <= got + 1e-12) and np.all(out[:, 0] >= got - 2 * reach / 2**10)
-    assert np.all(_below_edge(None, None, 1.0 + out).feasible)
-    off = TunerConfig(inner="model", noise=False)
-    tuner.config = off
-    assert tuner._edge_copies(points).shape == (0, 2)
-
-
-def test_the_shape_search_reaches_the_certified_crossover_and_confirms():
-    """The pid plan's ESC on the loop-shape box: its trust region also has copies on the
-    crossover's certified boundary, and the job's best controllers are measured again."""
-    from optimizer.baselines.loop_shaping import LoopShapePidFamily
-    from optimizer.families.pid import PidFamily as Pid
-    from optimizer.tuning.esc import MODEL_SEARCH
-    from optimizer.tuning.pid import esc_search
-
-    shape = esc_search(LoopShapePidFamily(10_000.0, 1.5))
-    assert shape["model_edge_coordinate"] == 0 and shape["confirm_top"] > 0
-    assert esc_search(Pid(10_000.0)) is MODEL_SEARCH
-    assert "model_edge_coordinate" not in MODEL_SEARCH
-    TunerConfig(**shape)  # valid settings
-
-
 # ------------------------------------------------------------------ confirmation experiments
 class _CliffAxis:
     """A known answer with a cliff: after each move the error is ``1e-4 exp(-k / T)`` m with
@@ -548,12 +494,8 @@ def test_the_search_leaves_the_confirmation_its_experiments_and_replays():
     assert again.confirmations == res.confirmations
 
 
-def test_bad_confirmation_and_edge_config_names_the_field():
+def test_bad_confirmation_config_names_the_field():
     with pytest.raises(ValueError, match="^confirm_top"):
         TunerConfig(confirm_top=-1)
     with pytest.raises(ValueError, match="^confirm_repeats"):
         TunerConfig(confirm_repeats=0)
-    with pytest.raises(ValueError, match="^model_edge_coordinate"):
-        TunerConfig(model_edge_coordinate=-1)
-    with pytest.raises(ValueError, match="^model_edge_reach"):
-        TunerConfig(model_edge_reach=0.0)

@@ -13,12 +13,7 @@ from typing import Any, Literal
 
 from pydantic import model_validator
 
-from optimizer.baselines.loop_shaping import (
-    SHAPE_LOWER,
-    SHAPE_NAMES,
-    SHAPE_UPPER,
-    LoopShapePidFamily,
-)
+from optimizer.baselines.loop_shaping import SHAPE_LOWER, SHAPE_UPPER, LoopShapePidFamily
 from optimizer.families.base import ControllerFamily
 from optimizer.families.pid import WIDE_LOWER, WIDE_UPPER, PidFamily
 from optimizer.feasibility.checkers import Checker
@@ -103,15 +98,6 @@ def pid_search_family(
     return factory(lo, hi)
 
 
-def esc_search(family: ControllerFamily) -> dict[str, Any]:
-    """The ESC's settings on ``family``: :data:`MODEL_SEARCH`, and on the loop-shape box the
-    crossover as the coordinate whose certified boundary the trust region's candidates reach
-    (the fastest certified loops have the highest crossover the certificate allows)."""
-    if isinstance(family, LoopShapePidFamily):
-        return {**MODEL_SEARCH, "model_edge_coordinate": SHAPE_NAMES.index("fc")}
-    return MODEL_SEARCH
-
-
 class PidTuning(FamilyTuning):
     """ESC on the PID + low-pass family; baselines ``fba`` (FBA on the searched box) and ``ls``
     (textbook loop shaping)."""
@@ -121,10 +107,10 @@ class PidTuning(FamilyTuning):
     baseline_names = ("fba", "ls")
     default_baselines = ("fba", "ls")
     # the smallest study budget at which the model-based cascade (started from the FBA design,
-    # region candidates on the box faces and the certificate's boundary, confirmed) is within
-    # 2 % of the best known on wb-ref and on the median of the four other machines for every
-    # group of three seeds run (12.17 vs 12.16 ms and +0.9 % at 200 on seeds 0-2, on the
-    # task's dwell; at 100 two of six wb-ref groups miss it; README, issue 18)
+    # region candidates on the box faces, its best controllers confirmed) is within 2 % of the
+    # best known on wb-ref and on the median of the four other machines (12.19 vs 12.16 ms and
+    # +1.2 % at 200, on the task's dwell; README, issue 18); without a budget it ends on its
+    # own after 153-423 experiments
     demo_budget = 200
 
     def setup(self, ctx: TuningContext) -> TuningSetup:
@@ -146,7 +132,7 @@ class PidTuning(FamilyTuning):
         elif spec.tuner == "direct":
             tuner = DirectMethod(family, cert, spec.tuner_bound_ratio)
         else:
-            tuner = EscMethod(family, cert, spec.tuner_bound_ratio, search=esc_search(family))
+            tuner = EscMethod(family, cert, spec.tuner_bound_ratio, search=MODEL_SEARCH)
         return TuningSetup(
             search=family,
             certificate=cert,
