@@ -133,8 +133,8 @@ class TunerConfig:
     worst as its settling time (0 = no confirmation). The search leaves ``confirm_top x
     confirm_repeats`` experiments of ``max_experiments`` for them (at most a fifth of it). A
     loop whose error tail ripples just under the bound settles a ripple later in another
-    noise realisation: a wb-ref loop measured 12.16 ms in 5 of 12 realisations and 25.4 ms in
-    the other 7 (README, issue 18).
+    noise realisation: a wb-ref loop measured 12.16 ms in 5 of 12 realisations and 25.3-25.5
+    ms in the other 7 (README, issue 18).
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -511,7 +511,7 @@ class SettlingTuner:
         return m
 
     def confirm(self) -> None:
-        """The confirmation experiments of ``TunerConfig.confirm_top`` (recorded in
+        """The confirmation experiments of ``TunerConfig.confirm_top`` (none at 0; recorded in
         :attr:`confirmations`, read by :meth:`best_measured`); the search's reserve is theirs."""
         cfg = self.config
         self._reserved = 0
@@ -953,8 +953,7 @@ class SettlingTuner:
                 tau = self._next_tau(lo, hi)
         except _BudgetExhausted as exc:
             stop = exc.reason
-        if cfg.confirm_top > 0:
-            self.confirm()
+        self.confirm()
         return self._result(lo, hi, hi_ok, stop)
 
     def best_measured(self) -> tuple[np.ndarray | None, float]:
