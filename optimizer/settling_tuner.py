@@ -127,14 +127,14 @@ class TunerConfig:
     ``e_b`` restart elsewhere this many times a job / a level; with restarts left, a failed
     level below a converged interval is rerun once, starting with a restart.
     confirm_top / confirm_repeats: once the search ends, the ``confirm_top`` measured
-    controllers that settled soonest are measured ``confirm_repeats`` more times each (new
-    experiments: other noise), soonest first and only while one could still beat the best
-    confirmed; the result is the controller whose worst measurement is the smallest, with that
-    worst as its settling time (0 = no confirmation). The search leaves ``confirm_top x
-    confirm_repeats`` experiments of ``max_experiments`` for them (at most a fifth of it). A
-    loop whose error tail ripples just under the bound settles a ripple later in another
-    noise realisation: a wb-ref loop measured 12.16 ms in 5 of 12 realisations and 25.3-25.5
-    ms in the other 7 (README, issue 18).
+    controllers that settled soonest (inside the window) are measured ``confirm_repeats``
+    more times each (new experiments: other noise), soonest first and only while one could
+    still beat the best confirmed; the result is the controller whose worst measurement is
+    the smallest, with that worst as its settling time (0 = no confirmation). The search
+    leaves ``confirm_top x confirm_repeats`` experiments of ``max_experiments`` for them (at
+    most a fifth of it). A loop whose error tail ripples just under the bound settles a ripple
+    later in another noise realisation: a wb-ref loop measured 12.16 ms in 5 of 12
+    realisations and 25.3-25.5 ms in the other 7 (README, issue 18).
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -247,6 +247,11 @@ class Measurement:
 
     def j(self, tau: int) -> float:
         return float(self.j_profile[min(tau, self.j_profile.size - 1)])
+
+    def settled(self, e_b_m: float) -> bool:
+        """Every move inside ``e_b_m`` (m) before the window's end (the profile is the peak
+        from tau on, so its last value is the latest)."""
+        return bool(self.j_profile[-1] <= e_b_m)
 
 
 @dataclass
@@ -515,8 +520,9 @@ class SettlingTuner:
         :attr:`confirmations`, read by :meth:`best_measured`); the search's reserve is theirs."""
         cfg = self.config
         self._reserved = 0
+        # a move still outside the bound at the window's end has no settling time to confirm
         ranked = sorted(
-            (k for k in self.order if math.isfinite(self.measured[k].settling_time_s)),
+            (k for k in self.order if self.measured[k].settled(cfg.e_b_m)),
             key=lambda k: self.measured[k].settling_time_s,
         )[: cfg.confirm_top]
         best = math.inf
@@ -530,8 +536,11 @@ class SettlingTuner:
                     times.append(self._experiment(first.theta).settling_time_s)
                 except _BudgetExhausted:
                     break
-            self.confirmations.append({"theta": first.theta, "settling_times_s": times})
-            best = min(best, max(times))
+            if len(times) > 1:  # a controller without a repeat is not confirmed
+                self.confirmations.append({"theta": first.theta, "settling_times_s": times})
+                best = min(best, max(times))
+            if len(times) <= cfg.confirm_repeats:
+                break  # the budget ran out
 
     def _measurement(self, theta: np.ndarray, result: ExperimentResult) -> Measurement:
         if result.status != "ok" or result.e.size == 0 or not np.all(np.isfinite(result.e)):
@@ -980,11 +989,15 @@ class SettlingTuner:
             status_counts=dict(self.status_counts),
             settling_times_s=[self.measured[k].settling_time_s for k in self.order],
             priors_measured=self.priors_measured,
-            confirmations=[
-                {"theta": c["theta"].tolist(), "settling_times_s": c["settling_times_s"]}
-                for c in self.confirmations
-            ],
+            confirmations=self.confirmed(),
         )  # fmt: skip
+
+    def confirmed(self) -> list[dict]:
+        """:attr:`confirmations` as a result reports them (theta a list)."""
+        return [
+            {"theta": c["theta"].tolist(), "settling_times_s": c["settling_times_s"]}
+            for c in self.confirmations
+        ]
 
 
 def estimate_search_box(

@@ -1,8 +1,9 @@
 """CMA-ES and the modified DIRECT as a job's tuner (``[controller] tuner = "cmaes"`` /
 ``"direct"``, issue 18) on the in-process simulated wb-ref axis and in a real job against a HAL
-node process: only certified candidates reach the axis, the budget is spent exactly, the result
-is the best measured experiment, a resumed run (its log replayed) asks the same experiments,
-and a bad value names the field."""
+node process: only certified candidates reach the axis, the search spends the budget less the
+confirmation's reserve, the result is its best controller measured twice more and reported
+with the worst of those measurements (nothing to confirm when nothing settled), a resumed run
+(its log replayed) asks the same experiments, and a bad value names the field."""
 
 from __future__ import annotations
 
@@ -88,12 +89,15 @@ def test_the_method_reports_its_best_experiment(setup, method, key):  # noqa: F8
     lab = Lab(_fresh_client(), setup["traj"], cfg, TunerCallbacks(on_iteration=iterations.append))
     d = method(family, cert).design(ctx, lab)
     s = d.summary
-    assert (d.name, d.experiments, s["experiments"], s["method"]) == (method.NAME, 16, 16, key)
+    # the search stops 3 experiments short (the confirmation's reserve: a fifth of 16); from
+    # the box's centre nothing settles in the window within 13, so there is nothing to confirm
+    assert (d.name, d.experiments, s["experiments"], s["method"]) == (method.NAME, 13, 13, key)
+    assert s["confirmations"] == [] and s["settling_time_s"] is None
     assert s["stop_reason"] == "max_experiments" and s["history"] == []
-    assert 1 <= s["experiments_to_within_2pct"] <= 16
+    assert 1 <= s["experiments_to_within_2pct"] <= 13
     assert cert(plant, family, d.theta[None, :]).feasible.all()
     # progress after every generation / batch; its J is the best experiment's at its tau
-    assert iterations and iterations[-1]["experiments"] == 16
+    assert iterations and iterations[-1]["experiments"] == d.experiments
     last = iterations[-1]
     if s["tau_samples"] is None:  # nothing settled in the window: no J to report
         assert last["j_best"] is None
@@ -111,19 +115,31 @@ def test_spec_selects_the_tuner_and_names_a_bad_value():
 @METHODS
 def test_a_job_tunes_with_the_selected_tuner_and_logs_every_experiment(tmp_path, method, key):
     n = 12
-    spec = fast_job("wb-003", n)
+    spec = fast_job("wb-003", n, baselines=["fba"])
+    spec["task"] = {"dwell_s": 0.05, "validation_dwell_s": 0.05}
     spec["controller"] = {**spec["controller"], "tuner": key}
     job_id, result, log = run_job(tmp_path, "wb-003", spec)
     tuning = [x for x in log.experiments if x.request.experiment_id.startswith(f"{job_id}-esc-")]
-    assert len(tuning) == n == result["tuner"]["experiments"]
-    assert result["tuner"]["method"] == key and result["tuned"] == method.NAME
+    s = result["tuner"]
+    # the search stops 2 short of 12 (the confirmation's reserve, a fifth) and its soonest
+    # settling controller (the FBA design, measured first, settles in the 50 ms window) is
+    # measured twice more, which spends the reserve
+    (c,) = s["confirmations"]
+    assert len(tuning) == n == s["experiments"] and len(c["settling_ms"]) == 3
+    assert s["method"] == key and result["tuned"] == method.NAME
     assert method.NAME in result["controllers"]
     # every tuning experiment's controller passed the certificate first (its record says so)
     ok = {tuple(np.round(f.theta, 12)) for f in log.feasibility if f.accepted}
     assert all(tuple(np.round(x.theta, 12)) in ok for x in tuning)
-    # the tuned controller is the tuning experiment that settled soonest
-    best = min(tuning, key=lambda x: x.metrics["worst_settling_time_s"])
+    # the tuned controller is the search experiment that settled soonest, reported with the
+    # worst of its three logged measurements
+    best = min(tuning[: n - 2], key=lambda x: x.metrics["worst_settling_time_s"])
     assert result["controllers"][method.NAME]["theta"] == pytest.approx(list(best.theta))
+    assert c["theta"] == pytest.approx(list(best.theta))
+    logged = [
+        x.metrics["worst_settling_time_s"] for x in tuning if np.array_equal(x.theta, best.theta)
+    ]
+    assert len(logged) == 3 and s["settling_time_s"] == pytest.approx(max(logged))
 
 
 def test_setup_builds_the_selected_method(setup):  # noqa: F811
@@ -148,7 +164,8 @@ def test_the_job_s_baseline_designs_are_measured_first(setup, method, key):  # n
     ctx = TuningContext(float(family.fs), plant, setup["ff"][2], np.array(setup["ff"]),
                         setup["cfg"].spec, 0)  # fmt: skip
     cert = ctx.lti_certificate()
-    first = method(family, cert).design(
+    # a prior that settles in the window: DIRECT's result after 24 experiments (81.8 ms)
+    first = DirectMethod(family, cert).design(
         ctx, Lab(_fresh_client(), setup["traj"], _tuner(setup, None, budget=24).config,
                  TunerCallbacks()),
     )  # fmt: skip
@@ -162,8 +179,19 @@ def test_the_job_s_baseline_designs_are_measured_first(setup, method, key):  # n
                  priors=priors),
     )  # fmt: skip
     np.testing.assert_array_equal(seen[0].theta, prior)  # the design itself, not a round trip
-    assert d.summary["priors_measured"] == 1 and d.experiments == 10 == len(seen)
-    # the result is the experiment that settled soonest, so none later than the prior's
-    assert np.isfinite(seen[0].settling_time_s)
-    ts = {m.theta.tobytes(): m.settling_time_s for m in seen}
-    assert ts[d.theta.tobytes()] == min(ts.values()) <= seen[0].settling_time_s
+    s = d.summary
+    # the search stops 2 short of 10 (the confirmation's reserve, a fifth), then its best
+    # controllers are measured again as the cascade's are, while one could still win
+    repeats = [len(c["settling_ms"]) - 1 for c in s["confirmations"]]
+    assert repeats and repeats[0] == 2 and sum(repeats) <= 2
+    assert s["priors_measured"] == 1 and d.experiments == 8 + sum(repeats) == len(seen)
+    assert s["experiments_to_within_2pct"] <= 8
+    # the result is the confirmed controller whose worst measurement is the smallest: the
+    # soonest-settling search experiment, measured again, none later than the prior's
+    assert seen[0].settled(d.summary["e_b_m"])
+    search = {m.theta.tobytes(): m.settling_time_s for m in seen[:8]}
+    c = min(s["confirmations"], key=lambda c: max(c["settling_ms"]))
+    np.testing.assert_array_equal(d.theta, c["theta"])
+    assert search[d.theta.tobytes()] == min(search.values()) <= seen[0].settling_time_s
+    worst = max(m.settling_time_s for m in seen if np.array_equal(m.theta, d.theta))
+    assert s["settling_time_s"] == worst == pytest.approx(1e-3 * max(c["settling_ms"]))

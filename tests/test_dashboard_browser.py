@@ -220,7 +220,11 @@ def test_a_cmaes_job_shows_its_tuned_controller(page, api):
     _state_badge(page, "done", timeout_s=180.0)
     result = api.get(f"/jobs/{job_id}").json()["result"]
     assert result["tuned"] == "CMA-ES" and list(result["controllers"]) == ["CMA-ES", "FBA"]
-    assert result["controllers"]["CMA-ES"]["experiments"] == 24
+    # 4 of the 24 are kept for the confirmation (a fifth), spent while a controller could win
+    confirmations = result["tuner"]["confirmations"]
+    repeats = sum(len(c["settling_ms"]) - 1 for c in confirmations)
+    assert confirmations and 2 <= repeats <= 4
+    assert result["controllers"]["CMA-ES"]["experiments"] == 20 + repeats
     page.wait_for_function(
         "document.querySelector('#best-name').textContent.startsWith('CMA-ES')",
         timeout=15_000, polling=POLL_MS,
@@ -232,6 +236,21 @@ def test_a_cmaes_job_shows_its_tuned_controller(page, api):
     # its first experiment is FBA's design, which settles: the best of them settles too
     assert result["reduction_vs_fba"] is not None
     assert "CMA-ES settling-time reduction" in page.text_content("#result-table")
+    # the confirmation's repeats: the table's filter shows them, each naming the row of its
+    # controller's first measurement; the panel lists the tuned controller's measurements
+    page.select_option("#f-kind", "repeat")
+    page.wait_for_function(
+        f"document.querySelectorAll('#experiments tbody tr').length === {repeats}",
+        timeout=15_000, polling=POLL_MS,
+    )  # fmt: skip
+    kinds = page.eval_on_selector_all(
+        "#experiments tbody tr td:nth-child(2)", "tds => tds.map(t => t.textContent)"
+    )
+    firsts = {int(k.removeprefix("repeat of #")) for k in kinds}
+    assert len(kinds) == repeats and len(firsts) == len(confirmations), kinds
+    chosen = next(c for c in confirmations if c["theta"] == drive["theta"])
+    shown = ", ".join(f"{v:.3f}" for v in chosen["settling_ms"])
+    assert f"measured in tuning: {shown} ms" in page.text_content("#best-facts")
 
 
 def _flat_out_spec(offered: dict) -> dict:

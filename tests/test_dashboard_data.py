@@ -38,10 +38,33 @@ def _esc(i: int, e_tail: float) -> tuple[ExperimentRequest, ExperimentResult]:
     )
 
 
-def _write(log: JobLog, i: int, e_tail: float) -> None:
+def _write(log: JobLog, i: int, e_tail: float, theta: list[float] | None = None) -> None:
     req, res = _esc(i, e_tail)
-    log.write_experiment(req, res, theta=[1.0 + i, 2.0], theta_names=["fc", "ri"],
+    log.write_experiment(req, res, theta=[1.0 + i, 2.0] if theta is None else theta,
+                         theta_names=["fc", "ri"],
                          metrics={"worst_settling_time_s": 0.01})  # fmt: skip
+
+
+def test_a_tuning_experiment_of_a_controller_measured_before_is_marked_a_repeat(tmp_path):
+    """The tuner's confirmation sends its best controllers again: those rows name the first
+    measurement's row; another controller, or a validation of the same one, is no repeat."""
+    path = tmp_path / "job.mcap"
+    log = JobLog(path, JOB)
+    log.write_spec({"task": {"e_b_m": E_B}})
+    best = [1.0, 2.0]
+    _write(log, 0, 0.0, best)
+    _write(log, 1, 0.0, [1.0, 2.0 + 1e-12])  # a neighbour, not the same controller
+    _write(log, 2, 0.0, best)
+    req, res = _esc(3, 0.0)
+    vid = f"{JOB}-val-e00003"
+    log.write_experiment(req.model_copy(update={"experiment_id": vid}),
+                         res.model_copy(update={"experiment_id": vid}), theta=best,
+                         theta_names=["fc", "ri"])  # fmt: skip
+    _write(log, 4, 0.0, best)
+    log.close()
+    rows = LogTail(path, JOB).update().rows_since(0)[1]
+    assert [r["kind"] for r in rows] == ["esc", "esc", "esc", "validation", "esc"]
+    assert [r["repeat_of"] for r in rows] == [None, None, 0, None, 0]
 
 
 def test_tail_reads_only_what_was_appended_and_matches_read_log(tmp_path: Path):

@@ -405,7 +405,9 @@ class _CliffAxis:
     ``T`` 10 samples for ``theta[0] > 1.5`` ("fast", settles at 10 ln 100 = 46.1 samples) and 12
     otherwise ("steady", 55.3); the fast loop's tail carries a 2 um bump at sample 150 in every
     experiment with an odd noise seed (it settles at 151 then), as a loop whose tail ripple
-    lies just under the bound settles a ripple later in another noise realisation."""
+    lies just under the bound settles a ripple later in another noise realisation; for
+    ``theta[1] > 1.9`` the error ends on a 2 um offset ("never": outside the bound at the
+    window's end)."""
 
     def __init__(self) -> None:
         self.requests: list[ExperimentRequest] = []
@@ -418,6 +420,8 @@ class _CliffAxis:
         e = 1e-4 * np.exp(-np.arange(n) / (10.0 if fast else 12.0))
         if fast and req.seed % 2 == 1:
             e[150] = 2e-6
+        if req.controller.c_pre[0, 1] > 1.9:
+            e = e + 2e-6
         return ExperimentResult(
             experiment_id=req.experiment_id, status="ok", fs_hz=_FS, e=np.r_[e, -e],
             segments=np.array([[0, 0, n], [n, n, 2 * n]]),
@@ -459,6 +463,27 @@ def test_confirmation_keeps_the_controller_whose_worst_measurement_is_best():
     assert [r.seed for r in axis.requests] == list(range(7))  # every repeat its own noise
     # a repeat is not a search experiment: the cache keeps the first measurement
     assert tuner.measured[tuner.key(fast)].settling_time_s == f["settling_times_s"][0]
+
+
+def test_a_controller_that_never_settled_is_not_confirmed():
+    """A move still outside the bound at the window's end counts as the window's length: the
+    figure is a bound, not a settling time to confirm. With only such experiments the
+    confirmation runs none and the result is the best search experiment."""
+    axis = _CliffAxis()
+    tuner = _cliff_tuner(axis, confirm_top=3, confirm_repeats=2, max_experiments=50)
+    for theta in (np.array([1.2, 1.95]), np.array([1.8, 1.95])):
+        assert not tuner.measure(theta).settled(tuner.config.e_b_m)
+    tuner.confirm()
+    assert tuner.confirmations == [] and tuner.experiments == 2
+    theta, ts = tuner.best_measured()
+    assert ts == pytest.approx(tuner.window / _FS)
+    # once one settles, it alone is confirmed
+    steady = np.array([1.2, 1.5])
+    tuner.measure(steady)
+    tuner.confirm()
+    (c,) = tuner.confirmations
+    np.testing.assert_array_equal(c["theta"], steady)
+    assert tuner.experiments == 3 + 2
 
 
 def test_the_search_leaves_the_confirmation_its_experiments_and_replays():

@@ -134,14 +134,14 @@ def _job_tuner(
     return trace, design
 
 
-def _esc_by_budget(
-    problem: TuningProblem, budgets: tuple[int, ...], cap: int
+def _job_by_budget(
+    problem: TuningProblem, method: str, budgets: tuple[int, ...], cap: int
 ) -> tuple[list[Any], list[tuple[float, np.ndarray]], float]:
-    """The ESC's design at each budget (``(settling s, theta)``, None beyond ``cap``), the
-    largest run's experiments and the runs' wall time (s). The ESC keeps part of its budget
-    for its confirmation experiments, so unlike the peers its first ``b`` experiments are not
-    a run with budget ``b``: each budget is its own run, and a run that ended on its own
-    (not at its budget) stands for every larger budget too (the tuner is deterministic)."""
+    """A job's tuner's design at each budget (``(settling s, theta)``, None beyond ``cap``),
+    the largest run's experiments and the runs' wall time (s). A job's tuner keeps part of its
+    budget for its confirmation experiments, so unlike the peers its first ``b`` experiments
+    are not a run with budget ``b``: each budget is its own run, and a run that ended on its
+    own (not at its budget) stands for every larger budget too (the tuners are deterministic)."""
     t0 = time.perf_counter()
     out: list[Any] = []
     trace: list[tuple[float, np.ndarray]] = []
@@ -151,7 +151,7 @@ def _esc_by_budget(
             out.append(None)
             continue
         if ended is None:
-            trace, design = _job_tuner(problem, b, "esc")
+            trace, design = _job_tuner(problem, b, method)
             ts = design.summary["settling_time_s"]
             best = (math.inf if ts is None else ts, np.asarray(design.theta, float))
             if design.summary["stop_reason"] not in ("max_experiments", "max_wall_s"):
@@ -250,8 +250,8 @@ def compare(
             for method in todo:
                 cap = min(top, caps.get(method, top))
                 cpu0 = time.process_time()
-                if method == "esc":
-                    best, trace, wall = _esc_by_budget(problem, budgets, cap)
+                if method in JOB_TUNERS:
+                    best, trace, wall = _job_by_budget(problem, method, budgets, cap)
                 else:
                     trace, wall = run_method(problem, method, cap, seed)
                     # a budget beyond the method's cap was not run: None, not its last value

@@ -10,9 +10,11 @@ family's certificate first (a rejected one costs no experiment), after the job's
 designs as the cascade does (those in its box that pass the certificate are measured first; the
 best is CMA-ES's first mean; DIRECT starts from the box's centre), with the experiments the
 cascade would send (:meth:`SettlingTuner.measure`: logged before they are counted, replayed on
-resume). It spends its whole ``max_experiments`` budget (``max_wall_s`` still ends it; DIRECT
-also ends when its rectangles cannot be divided further) and returns the experiment that
-settled soonest; the job then validates it like any other.
+resume). It searches until ``max_experiments`` less the confirmation's reserve (``max_wall_s``
+still ends it; DIRECT also ends when its rectangles cannot be divided further), then confirms
+its three best controllers as the cascade does (:data:`~optimizer.tuning.esc.CONFIRM`: two more
+experiments each while one could still win) and returns the one whose worst measurement is the
+smallest; the job then validates it like any other.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from optimizer.families.base import ControllerFamily
 from optimizer.feasibility.checkers import Checker
 from optimizer.settling_objective import ObjectiveSpent, SettlingObjective
 from optimizer.settling_tuner import TunerResult
-from optimizer.tuning.esc import AxisSearch, tuner_summary
+from optimizer.tuning.esc import CONFIRM, AxisSearch, tuner_summary
 from optimizer.tuning.method import Design, Lab, TuningContext
 
 __all__ = ["BlackBoxMethod", "CmaesMethod", "DirectMethod"]
@@ -40,7 +42,9 @@ Search = Callable[..., str]
 
 class BlackBoxMethod(AxisSearch):
     """The subclass's ``search`` on ``family`` with ``certificate``; result ``name`` (default
-    ``NAME``: the job's tuned controller), its summary's ``method`` ``KEY``."""
+    ``NAME``: the job's tuned controller), its summary's ``method`` ``KEY``; ``confirm`` the
+    tuner settings of the confirmation (default :data:`CONFIRM`; ``{"confirm_top": 0}``: none,
+    the best search experiment is the result)."""
 
     NAME = ""
     KEY = ""
@@ -54,12 +58,15 @@ class BlackBoxMethod(AxisSearch):
         name: str = "",
         key: str = "",
         free_per_experiment: int = 50,
+        confirm: dict[str, int] | None = None,
     ) -> None:
         super().__init__(family, certificate, bound_ratio, name or self.NAME, key or self.KEY)
         self.free_per_experiment = int(free_per_experiment)
+        self.confirm = dict(CONFIRM if confirm is None else confirm)
 
     def design(self, ctx: TuningContext, lab: Lab | None) -> Design:
-        tuner = self.tuner(ctx, lab, None if lab is None else self.prior_thetas(lab.priors))
+        priors = None if lab is None else self.prior_thetas(lab.priors)
+        tuner = self.tuner(ctx, lab, priors, **self.confirm)
         assert lab is not None  # self.tuner raised otherwise
         cfg = tuner.config
         obj = SettlingObjective(tuner, self.free_per_experiment)
@@ -88,9 +95,13 @@ class BlackBoxMethod(AxisSearch):
             stop = self.search(obj, cfg.seed, progress, obj.start())
         except ObjectiveSpent as spent:  # the priors spent a budget
             stop = spent.reason
+        tuner.confirm()
         if reported[1] != tuner.experiments:  # the budget ran out inside a generation / batch
             progress(reported[0] + 1, obj)
         best = obj.best()
+        if tuner.confirmations:
+            theta, worst = tuner.best_measured()
+            best = (worst, theta)
         tau = None if best is None else settled_tau(best[1])
         res = TunerResult(
             theta=None if best is None else np.array(best[1], float),
@@ -101,6 +112,7 @@ class BlackBoxMethod(AxisSearch):
             cache_hits=tuner.cache_hits, wall_s=time.perf_counter() - t0, stop_reason=stop,
             history=[], status_counts=dict(tuner.status_counts),
             priors_measured=tuner.priors_measured, settling_times_s=[t for t, _ in obj.trace],
+            confirmations=tuner.confirmed(),
         )  # fmt: skip
         summary = {"method": self.KEY, **tuner_summary(res, cfg.e_b_m)}
         return Design(self.name, self.family, res.theta, experiments=res.experiments,

@@ -21,7 +21,13 @@ from optimizer.feasibility.checkers import Checker
 from optimizer.settling_tuner import SettlingTuner, TunerResult
 from optimizer.tuning.method import Design, Lab, TuningContext, TuningMethod
 
-__all__ = ["AxisSearch", "EscMethod", "tuner_summary", "MODEL_SEARCH", "experiments_to_within"]
+__all__ = [
+    "AxisSearch", "EscMethod", "tuner_summary", "CONFIRM", "MODEL_SEARCH", "experiments_to_within",
+]  # fmt: skip
+
+#: confirmation experiments (issue 18): once the search ends its three best controllers are
+#: measured twice more each and the result is the one whose worst measurement is the smallest
+CONFIRM: dict[str, Any] = {"confirm_top": 3, "confirm_repeats": 2}
 
 #: the cascade of issue 18: model-based tau levels (a Gaussian process of ``log J`` fitted to
 #: every trace, in a trust region) whose collapsed regions restart elsewhere up to 3 times a
@@ -32,8 +38,7 @@ __all__ = ["AxisSearch", "EscMethod", "tuner_summary", "MODEL_SEARCH", "experime
 #: (README, issue-18 section)
 MODEL_SEARCH: dict[str, Any] = {
     "inner": "model", "tau_probe_ratio": 1.1, "tau_probe_step": 0.05, "tau_rel_tol": 0.01,
-    "model_restarts": 3, "model_restarts_per_level": 1, "model_face_reach": 0.4,
-    "confirm_top": 3, "confirm_repeats": 2,
+    "model_restarts": 3, "model_restarts_per_level": 1, "model_face_reach": 0.4, **CONFIRM,
 }  # fmt: skip
 
 

@@ -9,7 +9,9 @@ new inode or a smaller size and is read again from the start.
 
 Per experiment it keeps a row: status, settling time (s) or *not settled* (still outside ``e_b``
 at the end of its window: the logged time is then only the window length, a lower bound), the
-peak ``J(tau)`` (m) at the ``tau`` (samples) of the DIRECT batch that asked for it, theta.
+peak ``J(tau)`` (m) at the ``tau`` (samples) of the DIRECT batch that asked for it, theta, and
+for a tuning experiment that measures a controller again (the tuner's confirmation) the row of
+its first measurement.
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ class ExperimentRow:
     theta: list[float] | None
     theta_names: list[str]
     esc_count: int  # ESC experiments up to and including this one (0 for the others)
+    # the index of the first tuning experiment of the same controller when this one measures
+    # it again (the tuner's confirmation of its best controllers), else None
+    repeat_of: int | None = None
     version: int = 0  # the tail's version when this row last changed
 
     def to_json(self) -> dict[str, Any]:
@@ -103,6 +108,7 @@ class LogTail:
         self.rows: list[ExperimentRow] = []
         self.counts = _Counts()
         self._esc = 0
+        self._first_of: dict[bytes, int] = {}  # a tuning controller's theta: its first row
         self._pending: list[int] = []  # ESC rows still waiting for their batch's tau
         self._n_iterations = 0
         self.version = 0  # bumped by every row added or changed
@@ -206,6 +212,10 @@ class LogTail:
             theta=None if x.theta is None else [float(v) for v in x.theta],
             theta_names=list(x.theta_names), esc_count=self._esc if kind == "esc" else 0,
         )  # fmt: skip
+        if kind == "esc" and x.theta is not None:
+            # a repeat sends the very same parameters: compare them bit for bit
+            first = self._first_of.setdefault(np.asarray(x.theta, float).tobytes(), x.index)
+            row.repeat_of = None if first == x.index else first
         self.version += 1
         row.version = self.version
         self.rows.append(row)

@@ -300,11 +300,14 @@ function renderTauSteps() {
 
 function renderBest() {
   const esc = model.rows.filter((r) => r && r.kind === "esc");
-  const x = [], each = [], best = [];
+  const x = [], each = [], again = [], best = [];
   let b = null;
   for (const r of esc) {
-    if (r.settled && r.settling_s != null) { const v = 1e3 * r.settling_s; each.push(v); b = b == null ? v : Math.min(b, v); }
-    else each.push(null);
+    const v = r.settled && r.settling_s != null ? 1e3 * r.settling_s : null;
+    // a repeat (the tuner's confirmation of its best controllers) is drawn apart and does not
+    // move "best so far": the tuner judges a confirmed controller by its worst measurement
+    if (r.repeat_of != null) { each.push(null); again.push(v); }
+    else { each.push(v); again.push(null); if (v != null) b = b == null ? v : Math.min(b, v); }
     x.push(r.esc_count);
     best.push(b);
   }
@@ -312,8 +315,9 @@ function renderBest() {
   chart("chart-best", {
     height: 220, scales: { x: { time: false } },
     axes: [axis("tuning experiments"), axis("settling time (ms)")],
-    series: [{ label: "experiment" }, dots("settled experiment", "#9ecae1"), line("best so far", "#08519c", { width: 2, paths: uPlot.paths.stepped({ align: 1 }) })],
-  }, [x, each, best]);
+    series: [{ label: "experiment" }, dots("settled experiment", "#9ecae1"), dots("repeat (confirmation)", "#fd8d3c"),
+      line("best so far", "#08519c", { width: 2, paths: uPlot.paths.stepped({ align: 1 }) })],
+  }, [x, each, again, best]);
   $("exp-count").textContent = `(${model.rows.length})`;
 }
 
@@ -451,10 +455,18 @@ function renderBestController() {
     ["crossover", c.crossover_hz == null ? "—" : fmt(c.crossover_hz, 1) + " Hz"],
     ["response", c.response],
   ];
+  const conf = confirmationOf(c.theta);
+  if (conf) facts.unshift(["measured in tuning", conf.settling_ms.map((v) => (v == null ? "not settled" : fmt(v, 3))).join(", ") + " ms (the worst is the tuner's figure)"]);
   if (c.task_settling_ms != null) facts.unshift(["on the task's dwell", c.task_censored ? "not settled" : fmt(c.task_settling_ms, 3) + " ms"]);
   if (c.worst_settling_ms != null) facts.unshift(["validated settling time", c.censored ? "not settled" : fmt(c.worst_settling_ms, 3) + " ms"]);
   $("best-facts").replaceChildren(...facts.map(([k, v]) => { const s = el("div"); s.append(el("b", k + ": "), v); return s; }));
   $("best-drive").textContent = JSON.stringify(driveJson(name, c), null, 1);
+}
+// the tuner's confirmation of this controller (its search experiment and repeats), if any
+function confirmationOf(theta) {
+  const t = model.job && model.job.result && model.job.result.tuner;
+  if (!t || !t.confirmations || !theta) return null;
+  return t.confirmations.find((k) => k.theta.length === theta.length && k.theta.every((v, i) => v === theta[i])) || null;
 }
 function driveJson(name, c) {
   return { job_id: model.jobId, controller: name, experiment_id: c.experiment_id, theta_names: c.theta_names,
@@ -463,7 +475,7 @@ function driveJson(name, c) {
 
 function filteredRows() {
   const kind = $("f-kind").value, res = $("f-result").value, text = $("f-text").value.trim().toLowerCase();
-  const out = model.rows.filter((r) => r && (!kind || r.kind === kind)
+  const out = model.rows.filter((r) => r && (!kind || (kind === "repeat" ? r.repeat_of != null : r.kind === kind))
     && (!res || (res === "settled" ? r.settled : res === "unsettled" ? r.status === "ok" && !r.settled : r.status !== "ok"))
     && (!text || r.experiment_id.toLowerCase().includes(text)));
   const { key, dir } = model.sort;
@@ -497,7 +509,8 @@ function renderTable() {
     a.href = `#job=${enc(model.jobId)}&exp=${enc(r.experiment_id)}`;
     a.title = r.experiment_id;
     const theta = (r.theta || []).map((v, i) => `${r.theta_names[i] || "θ" + i}=${sig(v)}`).join(" ");
-    const tr = row([a, r.kind, r.status, el("span", settlingText(r), r.settled ? "" : "muted"), um(r.j_m),
+    const kindCell = r.repeat_of == null ? r.kind : el("span", `repeat of #${r.repeat_of}`, "repeat");
+    const tr = row([a, kindCell, r.status, el("span", settlingText(r), r.settled ? "" : "muted"), um(r.j_m),
       r.tau_samples == null ? "—" : String(r.tau_samples), um(r.max_abs_e_m, 2), el("span", theta, "theta")]);
     tr.dataset.eid = r.experiment_id;
     if (r.experiment_id === model.traceId) tr.className = "selected";
