@@ -45,6 +45,25 @@ def test_missing_study_extra_is_named(monkeypatch):
         tc.compare(["wb-ref"], [0], ("esc", "gp"))
 
 
+def test_a_budget_some_seeds_did_not_reach_shows_the_median_s_bounds():
+    """Three seeds, one capped at 200: at 400 the median over the three lies between the two
+    measured values whatever the third would be; with two of three missing it has no bound."""
+
+    def row(seed, cap, task):
+        return {"machine": "m", "seed": seed, "method": "gp", "budgets": [200, 400],
+                "cap": cap, "task_ms": task}  # fmt: skip
+
+    rows = [row(0, 200, [30.0, None]), row(1, 400, [25.0, 12.0]), row(2, 400, [40.0, 31.0])]
+    m = tc.summarise(rows, "task_ms")["m"]["methods"]["gp"]
+    assert m["median_bounds_ms"] == [None, (12.0, 31.0, 2)]
+    assert "| gp | 30.00 | 12.00-31.00 (2/3) |" in tc.format_table(tc.summarise(rows, "task_ms"))
+    # an unsettled run counts as infinitely slow: no upper bound
+    rows[2]["task_ms"] = [40.0, None]
+    assert "| gp | 30.00 | >= 12.00 (2/3) |" in tc.format_table(tc.summarise(rows, "task_ms"))
+    rows[1]["cap"] = 200
+    assert "| gp | 30.00 | n/r |" in tc.format_table(tc.summarise(rows, "task_ms"))
+
+
 def test_experiments_to_within_known_answer():
     inf = float("inf")
     assert experiments_to_within([inf, 0.05, 0.03, 0.0204, 0.03, 0.02], 0.02) == 4

@@ -317,6 +317,25 @@ def _median(values: list[float | None]) -> float | None:
     return m if math.isfinite(m) else None
 
 
+def _median_bounds(
+    rs: list[dict[str, Any]], measure: str, i: int, budget: int
+) -> tuple[float, float | None, int] | None:
+    """Where some of the runs ``rs`` were capped below ``budget`` (not run that far): the
+    lowest and highest median over all of them the missing values allow (ms; None: no upper
+    bound) and how many ran; None where all ran, or too few for a lower bound. A run's
+    unsettled value (None) counts as infinitely slow, as in the median."""
+    ran = [r for r in rs if budget <= r.get("cap", budget)]
+    missing = len(rs) - len(ran)
+    if not ran or not missing:
+        return None
+    vals = [math.inf if r[measure][i] is None else r[measure][i] for r in ran]
+    lo = float(np.median(vals + [-math.inf] * missing))
+    hi = float(np.median(vals + [math.inf] * missing))
+    if not math.isfinite(lo):
+        return None
+    return lo, (hi if math.isfinite(hi) else None), len(ran)
+
+
 def summarise(rows: list[dict[str, Any]], measure: str = "validated_ms") -> dict[str, Any]:
     """Per machine: the best settling time known (ms, over all methods, budgets and seeds), the
     median over seeds of every method at every budget, and experiments to within 2 %, all of
@@ -344,7 +363,9 @@ def summarise(rows: list[dict[str, Any]], measure: str = "validated_ms") -> dict
                 for r in rs
             ]
             cap = min(r.get("cap", max(budgets)) for r in rs)
-            per[method] = {"median_ms": med, "budget_to_within_2pct": within, "cap": cap}
+            bounds = [_median_bounds(rs, measure, i, b) for i, b in enumerate(budgets)]
+            per[method] = {"median_ms": med, "budget_to_within_2pct": within, "cap": cap,
+                           "median_bounds_ms": bounds}  # fmt: skip
         out[machine] = {"best_known_ms": known, "budgets": budgets, "methods": per,
                         "measure": measure}  # fmt: skip
     return out
@@ -360,17 +381,30 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.append("| --- " * (len(b) + 2) + "|")
         for method, m in s["methods"].items():
             cells = ["-" if v is None else f"{v:.2f}" for v in m["median_ms"]]
-            cells = [c if b_ <= m["cap"] else "n/r" for c, b_ in zip(cells, b, strict=True)]
+            bounds = m.get("median_bounds_ms") or [None] * len(b)
+            cells = [
+                c if b_ <= m["cap"] else _bounded_cell(bd, len(m["budget_to_within_2pct"]))
+                for c, b_, bd in zip(cells, b, bounds, strict=True)
+            ]
             w = ", ".join("-" if x is None else str(x) for x in m["budget_to_within_2pct"])
             lines.append(f"| {method} | " + " | ".join(cells) + f" | {w} |")
         lines.append("")
     return "\n".join(lines)
 
 
+def _bounded_cell(bounds: Any, n: int) -> str:
+    """A budget some runs were not run to: the median's bounds and ``k/n`` runs, else n/r."""
+    if bounds is None:
+        return "n/r"
+    lo, hi, k = bounds
+    return f">= {lo:.2f} ({k}/{n})" if hi is None else f"{lo:.2f}-{hi:.2f} ({k}/{n})"
+
+
 def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Path:
     """Best validated settling time vs experiments: one panel per machine, the median over
     seeds per method with its range, the best known value and the 2 % band (of the summary's
-    measure)."""
+    measure); where not every seed ran a budget, the bounds of the median (a bar from its
+    lower bound, an open triangle)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -385,10 +419,17 @@ def plot(rows: list[dict[str, Any]], summary: dict[str, Any], path: Path) -> Pat
         for method in s["methods"]:
             rs = [r for r in rows if r["machine"] == machine and r["method"] == method]
             v = np.array([[np.nan if x is None else x for x in r[measure]] for r in rs])
-            med = np.array([np.nan if x is None else x for x in s["methods"][method]["median_ms"]])
+            m = s["methods"][method]
+            med = np.array([np.nan if x is None else x for x in m["median_ms"]])
+            med[b > m["cap"]] = np.nan  # not every seed ran that far: its bounds below
             (line,) = ax.plot(b, med, "o-", label=method)
             ax.fill_between(b, np.nanmin(v, axis=0), np.nanmax(v, axis=0), alpha=0.15,
                             color=line.get_color())  # fmt: skip
+            for x, bd in zip(b, m.get("median_bounds_ms") or [None] * b.size, strict=True):
+                if bd is not None and x > m["cap"]:
+                    top = bd[0] if bd[1] is None else bd[1]
+                    ax.plot([x, x], [bd[0], top], "-", color=line.get_color(), lw=2)
+                    ax.plot([x], [bd[0]], "^", mfc="none", color=line.get_color())
         k = s["best_known_ms"]
         ax.axhspan(k, 1.02 * k, color="k", alpha=0.15, label="best known + 2 %")
         ax.set_xscale("log")
