@@ -98,11 +98,8 @@ def test_the_method_reports_its_best_experiment(setup, method, key):  # noqa: F8
     assert cert(plant, family, d.theta[None, :]).feasible.all()
     # progress after every generation / batch; its J is the best experiment's at its tau
     assert iterations and iterations[-1]["experiments"] == d.experiments
-    last = iterations[-1]
-    if s["tau_samples"] is None:  # nothing settled in the window: no J to report
-        assert last["j_best"] is None
-    else:
-        assert last["j_best"] <= cfg.e_b_m and last["tau"] == s["tau_samples"]
+    # nothing settled in the window: no tau and no J to report
+    assert s["tau_samples"] is None and iterations[-1]["j_best"] is None
     assert s["feasibility_checks"] >= 16  # every experiment's controller was checked first
 
 

@@ -134,6 +134,10 @@ def _job_tuner(
     return trace, design
 
 
+#: stop reasons that depend on the budget: a run that stopped otherwise ended on its own
+_BUDGET_STOPS = ("max_experiments", "max_wall_s", "free_candidates")
+
+
 def _job_by_budget(
     problem: TuningProblem, method: str, budgets: tuple[int, ...], cap: int
 ) -> tuple[list[Any], list[tuple[float, np.ndarray]], float]:
@@ -154,7 +158,8 @@ def _job_by_budget(
             trace, design = _job_tuner(problem, b, method)
             ts = design.summary["settling_time_s"]
             best = (math.inf if ts is None else ts, np.asarray(design.theta, float))
-            if design.summary["stop_reason"] not in ("max_experiments", "max_wall_s"):
+            # the free-candidate allowance grows with the budget too (SettlingObjective)
+            if design.summary["stop_reason"] not in _BUDGET_STOPS:
                 ended = best
             out.append(best)
         else:
