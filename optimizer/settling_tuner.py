@@ -130,11 +130,12 @@ class TunerConfig:
     controllers that settled soonest (inside the window) are measured ``confirm_repeats``
     more times each (new experiments: other noise), soonest first and only while one could
     still beat the best confirmed; the result is the controller whose worst measurement is
-    the smallest, with that worst as its settling time (0 = no confirmation). The search
-    leaves ``confirm_top x confirm_repeats`` experiments of ``max_experiments`` for them (at
-    most a fifth of it). A loop whose error tail ripples just under the bound settles a ripple
-    later in another noise realisation: a wb-ref loop measured 12.16 ms in 5 of 12
-    realisations and 25.3-25.5 ms in the other 7 (README, issue 18).
+    the smallest, with that worst as its settling time (0 = no confirmation). Once a
+    controller has settled, the search leaves ``confirm_top x confirm_repeats`` experiments of
+    ``max_experiments`` for them (at most a fifth of it; before that the search may use them:
+    there is nothing to confirm). A loop whose error tail ripples just under the bound
+    settles a ripple later in another noise realisation: a wb-ref loop measured 12.16 ms in 5
+    of 12 realisations and 25.3-25.5 ms in the other 7 (README, issue 18).
     tau_rel_tol: the job stops once the bisection interval is within this fraction of
     ``tau_hi`` (the settling time cannot improve by more; ``tau_tol`` is the absolute floor),
     and a level that only ran out of budget is not retried then.
@@ -397,6 +398,7 @@ class SettlingTuner:
         cfg = self.config
         self._reserved = min(cfg.confirm_top * cfg.confirm_repeats, cfg.max_experiments // 5)
         self.confirmations: list[dict] = []
+        self._settled_any = False
         self.feasibility_checks = 0
         self.infeasible = 0
         self.rejections = 0
@@ -471,7 +473,9 @@ class SettlingTuner:
         return np.array([i for i, k in enumerate(keys) if self._feasible_cache.get(k, True)], int)
 
     def _check_budget(self) -> None:
-        if self.experiments >= self.config.max_experiments - self._reserved:
+        # until a controller has settled there is nothing to confirm: the reserve is the search's
+        reserved = self._reserved if self._settled_any else 0
+        if self.experiments >= self.config.max_experiments - reserved:
             raise _BudgetExhausted("max_experiments")
         if time.perf_counter() - self._t0 >= self.config.max_wall_s:
             raise _BudgetExhausted("max_wall_s")
@@ -512,6 +516,7 @@ class SettlingTuner:
         result = self.client.run_experiment(req)
         self.experiments += 1
         m = self._measurement(np.array(theta, float), result)
+        self._settled_any = self._settled_any or m.settled(cfg.e_b_m)
         self.callbacks.on_experiment({"request": req, "result": result, "measurement": m})
         return m
 

@@ -89,12 +89,12 @@ def test_the_method_reports_its_best_experiment(setup, method, key):  # noqa: F8
     lab = Lab(_fresh_client(), setup["traj"], cfg, TunerCallbacks(on_iteration=iterations.append))
     d = method(family, cert).design(ctx, lab)
     s = d.summary
-    # the search stops 3 experiments short (the confirmation's reserve: a fifth of 16); from
-    # the box's centre nothing settles in the window within 13, so there is nothing to confirm
-    assert (d.name, d.experiments, s["experiments"], s["method"]) == (method.NAME, 13, 13, key)
+    # from the box's centre nothing settles in the window within 16: there is nothing to
+    # confirm, so the confirmation's reserve (3, a fifth of 16) is the search's too
+    assert (d.name, d.experiments, s["experiments"], s["method"]) == (method.NAME, 16, 16, key)
     assert s["confirmations"] == [] and s["settling_time_s"] is None
     assert s["stop_reason"] == "max_experiments" and s["history"] == []
-    assert 1 <= s["experiments_to_within_2pct"] <= 13
+    assert 1 <= s["experiments_to_within_2pct"] <= 16
     assert cert(plant, family, d.theta[None, :]).feasible.all()
     # progress after every generation / batch; its J is the best experiment's at its tau
     assert iterations and iterations[-1]["experiments"] == d.experiments

@@ -38,7 +38,7 @@ def _spec() -> dict:
             "gfa_local_evals": 0,
         },  # fmt: skip
         "baselines": ["gfa", "esc_linear"],
-        "task": {"dwell_s": 0.03, "validation_dwell_s": 0.06},
+        "task": {"dwell_s": 0.1, "validation_dwell_s": 0.1},
         "budget": {"max_experiments": N, "max_experiments_per_tau": N},
     }
 
@@ -86,6 +86,12 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
     ctrl = result["controllers"]
     assert set(ctrl) == {"ESC-GFBI", "linear", "GFBI-serial", "GFBI-parallel", "ESC-linear"}
     assert ctrl["ESC-GFBI"]["experiments"] == ctrl["ESC-linear"]["experiments"] == N
+    # both ESC runs keep a fifth of N for confirming their best (issue 18): the result is a
+    # controller measured at least twice, its figure the worst of them
+    conf = result["tuner"]["confirmations"]
+    assert conf and all(len(c["settling_ms"]) >= 2 for c in conf)
+    worst = min(max(c["settling_ms"]) for c in conf)
+    assert 1e3 * result["tuner"]["settling_time_s"] == pytest.approx(worst, abs=1e-9)
     for name, c in ctrl.items():
         assert c["certified"] is True, name
         assert c["rmse_nm"] > 0 and c["worst_settling_ms"] is not None, name
@@ -105,7 +111,9 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
     box = GfbiBoxFamily(GfbiFamily(result["fs_hz"], "parallel"), design, 1.5)
     tuning = [r for r in log.feasibility
               if "baseline" not in (r.details or {}) and r.theta.size == box.dim]  # fmt: skip
-    assert len(tuning) >= N
+    # every search experiment its own candidate; the confirmation's repeats are not
+    repeats = sum(len(c["settling_ms"]) - 1 for c in conf)
+    assert len(tuning) >= N - repeats
     theta = np.array([r.theta for r in tuning])
     again = reset_set_checker(plants)(plants.plant, box, theta)
     np.testing.assert_array_equal(again.feasible, [r.accepted for r in tuning])

@@ -94,6 +94,10 @@ def test_default_higs_job_runs_only_robustly_certified_lag_candidates(tmp_path) 
     assert len(esc) == N and result["controllers"]["ESC-HIGS"]["experiments"] == N
     # ESC-HIGS tunes for 0.9 e_b (the validation at e_b): optimizer/tuning/higs.py
     assert result["tuner"]["e_b_m"] == pytest.approx(0.9 * result["e_b_m"])
+    # its best is confirmed as the pid family's (issue 18): measured twice, the worst its figure
+    (conf,) = result["tuner"]["confirmations"]
+    assert len(conf["settling_ms"]) == 2
+    assert 1e3 * result["tuner"]["settling_time_s"] == pytest.approx(max(conf["settling_ms"]))
     ok = {r.theta.tobytes() for r in tuning if r.accepted}
     assert all(np.asarray(x.theta, float).tobytes() in ok for x in esc)
     # FBA-HIGS reaches the axis only through the same certificate

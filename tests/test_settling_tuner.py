@@ -519,6 +519,35 @@ def test_the_search_leaves_the_confirmation_its_experiments_and_replays():
     assert again.confirmations == res.confirmations
 
 
+class _NeverSettlingAxis(_TwoBasinAxis):
+    """The two-basin axis with a 2 um offset on every error: no controller settles."""
+
+    def run_experiment(self, req: ExperimentRequest):
+        res = super().run_experiment(req)
+        return res.model_copy(update={"e": res.e + 2e-6})
+
+
+@pytest.mark.parametrize("settles", [True, False])
+def test_the_reserve_is_the_search_s_until_a_controller_settles(settles):
+    """The confirmation's 3 experiments of 15 (a fifth) are kept from the search once a
+    controller has settled; on an axis where none does there is nothing to confirm, and the
+    search (still in its first level: 10 space-filling experiments, then the model) spends
+    the whole budget."""
+    from optimizer.task import forward_back_moves
+
+    cfg = TunerConfig(inner="model", max_experiments=15, max_experiments_per_tau=100,
+                      confirm_top=2, confirm_repeats=2, noise=False)  # fmt: skip
+    axis = _TwoBasinAxis() if settles else _NeverSettlingAxis()
+    tuner = SettlingTuner(axis, _TwoBasinFamily(), None, forward_back_moves(1e-3, 0.01, 0.2),
+                          config=cfg, checker=_all_certified)  # fmt: skip
+    res = tuner.run()
+    assert res.stop_reason == "max_experiments" and res.experiments <= 15
+    assert len(res.settling_times_s) == (12 if settles else 15)
+    assert bool(res.confirmations) == settles
+    if not settles:
+        assert res.settling_time_s == pytest.approx(tuner.window / _FS)
+
+
 def test_bad_confirmation_config_names_the_field():
     with pytest.raises(ValueError, match="^confirm_top"):
         TunerConfig(confirm_top=-1)

@@ -10,9 +10,10 @@ family's certificate first (a rejected one costs no experiment), after the job's
 designs as the cascade does (those in its box that pass the certificate are measured first; the
 best is CMA-ES's first mean; DIRECT starts from the box's centre), with the experiments the
 cascade would send (:meth:`SettlingTuner.measure`: logged before they are counted, replayed on
-resume). It searches until ``max_experiments`` less the confirmation's reserve (``max_wall_s``
-still ends it; DIRECT also ends when its rectangles cannot be divided further), then confirms
-its three best controllers as the cascade does (:data:`~optimizer.tuning.esc.CONFIRM`: two more
+resume). It searches until ``max_experiments`` less the confirmation's reserve (the whole
+budget while no controller has settled: there is nothing to confirm; ``max_wall_s`` still
+ends it; DIRECT also ends when its rectangles cannot be divided further), then confirms its
+three best controllers as the cascade does (:data:`~optimizer.tuning.esc.CONFIRM`: two more
 experiments each while one could still win) and returns the one whose worst measurement is the
 smallest; the job then validates it like any other.
 """

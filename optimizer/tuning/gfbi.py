@@ -40,7 +40,7 @@ from optimizer.feasibility.nyquist import COARSE_GRID, grid_spacing
 from optimizer.feasibility.reset_plant_set import reset_set_checker
 from optimizer.feasibility.robustness import FeasibilitySpec
 from optimizer.gfa import GfaProblem, GfaResult, GfaSpec, reference_linear, run_gfa
-from optimizer.tuning.esc import EscMethod
+from optimizer.tuning.esc import CONFIRM, EscMethod
 from optimizer.tuning.method import (
     ControllerSpecBase,
     Design,
@@ -280,7 +280,7 @@ class GfbiTuning(FamilyTuning):
         if not chosen.passes_gate(ctx):
             raise no_design_error(chosen, ctx)
         box = GfbiBoxFamily(chosen.family, res.theta, spec.esc_box_factor)
-        esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi")
+        esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi", CONFIRM)
         return TuningSetup(
             search=box,
             certificate=cert,
@@ -321,7 +321,7 @@ class _EscAround(_GatedEsc):
 
     def __init__(self, gfa: GfaMethod, spec: GfbiSpec, certificate: Checker) -> None:
         super().__init__(gfa.family, certificate, spec.tuner_bound_ratio, "ESC-linear",
-                         "esc_linear")  # fmt: skip
+                         "esc_linear", CONFIRM)  # fmt: skip
         self.gfa = gfa
         self.factor = spec.esc_box_factor
 

@@ -33,7 +33,7 @@ from optimizer.feasibility.circle import CircleOptions
 from optimizer.frf_data import Frd
 from optimizer.settling_tuner import estimate_search_box
 from optimizer.tuning.baselines import FbaMethod
-from optimizer.tuning.esc import EscMethod
+from optimizer.tuning.esc import CONFIRM, EscMethod
 from optimizer.tuning.method import ControllerSpecBase, FamilyTuning, TuningContext, TuningSetup
 
 __all__ = [
@@ -179,6 +179,8 @@ class HigsTuning(FamilyTuning):
         return TuningSetup(
             search=family,
             certificate=cert,
-            tuner=EscMethod(family, cert, spec.tuner_bound_ratio, "ESC-HIGS", "esc_higs"),
+            tuner=EscMethod(
+                family, cert, spec.tuner_bound_ratio, "ESC-HIGS", "esc_higs", search=CONFIRM
+            ),
             baselines={"fba": fba_methods(ctx.fs, cert)},
         )
