@@ -275,7 +275,11 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     tasks_cpu, worst_inside = _main_thread_tasks(browser.stop_tracing())
     rec = api.get(f"/jobs/{job_id}").json()
     assert rec["state"] == "done"
-    assert rec["result"]["tuner"]["experiments"] == OTHER_BUDGET  # it ran the whole budget
+    # it searched to the budget less the confirmation's reserve (3 x 2), then confirmed
+    tuner = rec["result"]["tuner"]
+    assert tuner["stop_reason"] == "max_experiments" and tuner["confirmations"]
+    repeats = sum(len(c["settling_ms"]) - 1 for c in tuner["confirmations"])
+    assert tuner["experiments"] == OTHER_BUDGET - 6 + repeats
     # the result table appears within 2 s of the job's end (same machine clock)
     page.wait_for_selector("#result tr:nth-child(2)", timeout=5_000)
     # each controller's two validations: the 200 ms window and the task's own dwell
