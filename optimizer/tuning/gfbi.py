@@ -12,7 +12,8 @@
   esc_box_factor`` of the design, ``gamma`` within ``+-0.2``, notches fixed; every candidate
   passes the reset certificate for every plant the FRF could come from
   (:func:`~optimizer.feasibility.reset_plant_set.reset_set_checker` on ``ctx.plants``); the
-  GFA searches under the same certificate, so its designs pass the gate.
+  GFA searches under the same certificate, so its designs pass the gate. Both ESC runs confirm
+  their three best controllers (:data:`~optimizer.tuning.esc.CONFIRM`) as the ``pid`` cascade.
 
 ``use_case`` picks the default target bands of the GFA (seed 002 §5): ``"vibration"`` (use case
 1: the 25 Hz base-frame mode, 15-40 Hz; judged by ``rmse_nm``, the RMS error in the settling and

@@ -8,7 +8,8 @@ Certificate: the FRF circle criterion made robust — it must hold for every pla
 ``P (1 + Delta)``, ``|Delta| <= plant_uncertainty`` (1/3: what the 6 dB modulus margin of the
 linear loops tolerates; 0 certifies the measured plant only) — and, with ``df_robustness``, the
 robustness spec on the describing-function loop. FBA-HIGS is tuned on the describing function,
-an approximation: it reaches the axis only if the same certificate accepts it.
+an approximation: it reaches the axis only if the same certificate accepts it. ESC-HIGS confirms
+its three best controllers (:data:`~optimizer.tuning.esc.CONFIRM`) as the ``pid`` cascade.
 """
 
 from __future__ import annotations
