@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Collection
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -34,11 +35,16 @@ class EmbeddedAxisError(RuntimeError):
     """The node did not come up (exited, or no liveliness token within the timeout)."""
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 free right now (the node binds it a moment later)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def free_port(exclude: Collection[int] = ()) -> int:
+    """A TCP port on 127.0.0.1 free right now (the node binds it a moment later), none of
+    ``exclude``: ports promised to another server that has not bound them yet (``settle
+    serve``'s HTTP port while its embedded nodes start), which the OS may hand out again."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port not in exclude:
+            return port
 
 
 def node_command(backend: str, machine: str, port: int, axis: str = "x", *extra: str) -> list[str]:

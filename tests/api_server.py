@@ -40,6 +40,7 @@ class ServeProcess:
         self.machine = machine
         self.token = token
         self._log = tempfile.TemporaryFile()
+        self._final = ""  # the output once stop() closed the log
         env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
         env.pop("SETTLE_API_TOKEN", None)
         if token is not None:
@@ -75,6 +76,9 @@ class ServeProcess:
         raise RuntimeError(f"settle serve not ready in {timeout_s} s: {self.output()}")
 
     def output(self) -> str:
+        """The server's last 3000 characters of output (also after :meth:`stop`)."""
+        if self._log.closed:
+            return self._final
         self._log.seek(0)
         return self._log.read().decode("utf-8", "replace")[-3000:]
 
@@ -92,7 +96,9 @@ class ServeProcess:
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait(timeout=timeout_s)
-        self._log.close()
+        if not self._log.closed:
+            self._final = self.output()
+            self._log.close()
         return self.proc.returncode
 
 

@@ -77,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from services.api.app import create_app
     from services.api.settings import ApiSettings
-    from services.embedded import EmbeddedAxis, EmbeddedAxisError
+    from services.embedded import EmbeddedAxis, EmbeddedAxisError, free_port
 
     if not 0 < args.port < 65536:
         raise UserError(f"--port: expected 1..65535, got {args.port}")
@@ -123,7 +123,8 @@ def _run(args: argparse.Namespace) -> int:
     with stop_signals(), contextlib.ExitStack() as stack:
         endpoints = list(args.endpoint or args.router)
         for machine in machines:
-            emb = EmbeddedAxis(machine)
+            # uvicorn binds --port only after the nodes are up: a node must not take it first
+            emb = EmbeddedAxis(machine, port=free_port(exclude={args.port}))
             try:
                 stack.enter_context(emb)
             except EmbeddedAxisError as exc:
