@@ -29,6 +29,8 @@ from optimizer.tuning import registry
 from services.commands.demo import OTHER_BUDGET, demo_spec
 from tests.api_server import http_client, serving
 from tests.browser import chromium_page
+from tests.confirmations import RESERVE as CONFIRM_RESERVE
+from tests.confirmations import repeats as confirmation_repeats
 
 # Issue 14's goals for the flat-out demo job of 800 experiments.
 MAX_TASK_MS = 200.0
@@ -222,7 +224,7 @@ def test_a_cmaes_job_shows_its_tuned_controller(page, api):
     assert result["tuned"] == "CMA-ES" and list(result["controllers"]) == ["CMA-ES", "FBA"]
     # 4 of the 24 are kept for the confirmation (a fifth), spent while a controller could win
     confirmations = result["tuner"]["confirmations"]
-    repeats = sum(len(c["settling_ms"]) - 1 for c in confirmations)
+    repeats = confirmation_repeats(confirmations)
     assert confirmations and 2 <= repeats <= 4
     assert result["controllers"]["CMA-ES"]["experiments"] == 20 + repeats
     page.wait_for_function(
@@ -275,11 +277,11 @@ def test_flat_out_demo_job_never_blocks_and_shows_the_result_at_once(page, api, 
     tasks_cpu, worst_inside = _main_thread_tasks(browser.stop_tracing())
     rec = api.get(f"/jobs/{job_id}").json()
     assert rec["state"] == "done"
-    # it searched to the budget less the confirmation's reserve (3 x 2), then confirmed
+    # it searched to the budget less the confirmation's reserve, then confirmed
     tuner = rec["result"]["tuner"]
     assert tuner["stop_reason"] == "max_experiments" and tuner["confirmations"]
-    repeats = sum(len(c["settling_ms"]) - 1 for c in tuner["confirmations"])
-    assert tuner["experiments"] == OTHER_BUDGET - 6 + repeats
+    repeats = confirmation_repeats(tuner["confirmations"])
+    assert tuner["experiments"] == OTHER_BUDGET - CONFIRM_RESERVE + repeats
     # the result table appears within 2 s of the job's end (same machine clock)
     page.wait_for_selector("#result tr:nth-child(2)", timeout=5_000)
     # each controller's two validations: the 200 ms window and the task's own dwell

@@ -21,6 +21,7 @@ from services.jobs.connectors import HalConnector
 from services.jobs.manager import JobManager
 from services.mcap_log import read_log
 from services.replay import summarise_contents
+from tests.confirmations import repeats as confirmation_repeats
 from tests.process_helpers import executions, until
 
 MACHINE = "wb-ref"
@@ -112,8 +113,7 @@ def test_gfbi_job_interrupted_resumed_from_its_log_and_replayed(tmp_path) -> Non
     tuning = [r for r in log.feasibility
               if "baseline" not in (r.details or {}) and r.theta.size == box.dim]  # fmt: skip
     # every search experiment its own candidate; the confirmation's repeats are not
-    repeats = sum(len(c["settling_ms"]) - 1 for c in conf)
-    assert len(tuning) >= N - repeats
+    assert len(tuning) >= N - confirmation_repeats(conf)
     theta = np.array([r.theta for r in tuning])
     again = reset_set_checker(plants)(plants.plant, box, theta)
     np.testing.assert_array_equal(again.feasible, [r.accepted for r in tuning])

@@ -281,7 +281,7 @@ class GfbiTuning(FamilyTuning):
         if not chosen.passes_gate(ctx):
             raise no_design_error(chosen, ctx)
         box = GfbiBoxFamily(chosen.family, res.theta, spec.esc_box_factor)
-        esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi", CONFIRM)
+        esc = _GatedEsc(box, cert, spec.tuner_bound_ratio, "ESC-GFBI", "esc_gfbi", search=CONFIRM)
         return TuningSetup(
             search=box,
             certificate=cert,
@@ -322,7 +322,7 @@ class _EscAround(_GatedEsc):
 
     def __init__(self, gfa: GfaMethod, spec: GfbiSpec, certificate: Checker) -> None:
         super().__init__(gfa.family, certificate, spec.tuner_bound_ratio, "ESC-linear",
-                         "esc_linear", CONFIRM)  # fmt: skip
+                         "esc_linear", search=CONFIRM)  # fmt: skip
         self.gfa = gfa
         self.factor = spec.esc_box_factor
 
